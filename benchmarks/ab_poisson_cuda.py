@@ -1,104 +1,94 @@
-"""CUDA A/B of the Poisson stage on one card in one process, pipeline end to end, 20 k points.
+"""CUDA A/B of the Poisson stage in one process, pipeline end to end (20 k points), same card, same run.
 
-Variants of the Poisson stage's CUDA path, applied at run time to the committed code (no file edits):
-  A  as committed
-  B  small levels relaxed by one thread per cell on CUDA (_SMALL_LEVEL_CELLS = 0)
-  C  B + residual norms by one thread per cell with a block reduction (tile_sum) instead of one thread per row
-  D  C with the coarsest level's former 2 SOR sweeps per cell of its side (30 at 120 x 120) instead of <= 8
-
-Run on a CUDA machine (about 30 s; results as a table and ``$OUT/ab.json`` or ``/tmp/ab.json``):
+Variants of the committed code, switched at run time through module knobs (no file edits):
+  block      as committed: the coarse end of the hierarchy as one block V-cycle (256 threads a block)
+  block1024  the same with 1024 threads a block
+  percell    no block V-cycle: every level relaxed by per-cell launches (``_BLOCK_CELLS = 0``)
+and, with ``AB_BASE=DIR`` (an older version installed there, e.g. ``git archive`` of a commit, then
+``pip install --no-deps --target DIR``), the same loop run on that code in a subprocess ("base").
 
     python benchmarks/ab_poisson_cuda.py            # AB_SIZES=120 for 120 x 120 x 18 only
 
-Written for the Poisson solver of commit e6aefd2 (``_SMALL_LEVEL_CELLS``, ``_coarsest_sweeps``,
-``kernels.poisson.cell_residual_masked``); a variant that no longer applies reports its error and the rest go on.
+Prints a table; writes ``$OUT/ab.json`` (or ``/tmp/ab.json``).
 """
 import json
 import os
+import subprocess
+import sys
 import time
 
 import numpy as np
 import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
-import layered_safety.poisson as P
-from layered_safety.kernels import poisson as kpois  # noqa: E402
-from layered_safety import MapConfig, PoissonConfig
-from layered_safety.pipeline import PerceptionPipeline
-from layered_safety.bench import bench_clouds, frame_pose, stats_ms, device_name
-from layered_safety.footprint import Footprint
 
-BLOCK = 256
+VARIANTS = {"block": {}, "block1024": {"_BLOCK_DIM": 1024}, "percell": {"_BLOCK_CELLS": 0}}
 
 
-@wp.kernel
-def residual_norms_cells(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
-                         rhs: wp.array4d(dtype=wp.float64), dirichlet: wp.array2d(dtype=int),
-                         regular: wp.array4d(dtype=wp.uint8), r2_out: wp.array(dtype=wp.float64),
-                         b2_out: wp.array(dtype=wp.float64)):
-    w, i = wp.tid()
-    K = phi.shape[1]
-    ny = phi.shape[2]
-    nx = phi.shape[3]
-    r2 = wp.float64(0.0)
-    b2 = wp.float64(0.0)
-    if i < K * ny * nx:
-        k = i // (ny * nx)
-        rem = i - k * ny * nx
-        iy = rem // nx
-        ix = rem - iy * nx
-        b = rhs[w, k, iy, ix]
-        r = kpois.cell_residual_masked(s_min, phi, u, rhs, regular, dirichlet[w, k], w, k, iy, ix)
-        r2 = r * r
-        b2 = b * b
-    s = wp.tile_sum(wp.tile(r2))
-    wp.tile_atomic_add(r2_out, s, offset=w)
-    t = wp.tile_sum(wp.tile(b2))
-    wp.tile_atomic_add(b2_out, t, offset=w)
+def run(label, size, K, frames, device):
+    import layered_safety.poisson as P
+    from layered_safety import MapConfig, PoissonConfig
+    from layered_safety.bench import bench_clouds, device_name, frame_pose, stats_ms
+    from layered_safety.footprint import Footprint
+    from layered_safety.pipeline import PerceptionPipeline
+
+    saved = {name: getattr(P, name) for name in VARIANTS.get(label, {}) if hasattr(P, name)}
+    for name, value in VARIANTS.get(label, {}).items():
+        setattr(P, name, value)
+    try:
+        cl = bench_clouds(20000, 4)
+        p = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(), PoissonConfig(num_theta=K),
+                               device=device)
+        lat, cyc = [], []
+        for k in range(frames):
+            s = time.perf_counter()
+            _, f = p.update(cl[k % 4], frame_pose(k), 0.05 * (k + 1))
+            wp.synchronize_device(device)
+            if k >= min(5, frames // 2):
+                lat.append(time.perf_counter() - s)
+                cyc.append(f.diagnostics.cycles)
+        d = f.diagnostics
+        return dict(grid=f"{size}x{size}x{K}", variant=label, device=device_name(wp.get_device(device)),
+                    wall=stats_ms(lat), cycles_median=float(np.median(cyc)), converged=d.converged,
+                    residual=d.residual, source=P.__file__)
+    finally:
+        for name, value in saved.items():
+            setattr(P, name, value)
 
 
-def tiled_norms(psf):
-    top = psf._levels[0]
-    n, K = psf.nworld, psf.config.num_theta
-    cells = K * top.ny * top.nx
-    padded = -(-cells // BLOCK) * BLOCK
+def main():
+    if len(sys.argv) > 1 and sys.argv[1] == "--one":  # subprocess mode: one record as JSON on stdout
+        print("AB_JSON " + json.dumps(run(sys.argv[2], int(sys.argv[3]), int(sys.argv[4]), int(sys.argv[5]),
+                                          sys.argv[6])))
+        return
+    device = os.environ.get("AB_DEVICE", "cuda:0")
+    frames = int(os.environ.get("AB_FRAMES", "25"))
+    sizes = ((120, 18),) if os.environ.get("AB_SIZES") == "120" else ((120, 18), (256, 32))
+    base = os.environ.get("AB_BASE")
+    out = []
+    for size, K in sizes:
+        labels = list(VARIANTS) + (["base"] if base else [])
+        for label in labels:
+            try:
+                if label == "base":
+                    env = dict(os.environ, PYTHONPATH=base + os.pathsep + os.environ.get("PYTHONPATH", ""))
+                    res = subprocess.run([sys.executable, __file__, "--one", label, str(size), str(K), str(frames),
+                                          device], env=env, capture_output=True, text=True, timeout=300)
+                    line = [ln for ln in res.stdout.splitlines() if ln.startswith("AB_JSON ")]
+                    if not line:
+                        raise RuntimeError(res.stderr[-400:])
+                    rec = json.loads(line[-1][8:])
+                else:
+                    rec = run(label, size, K, frames, device)
+                out.append(rec)
+                print(f"{rec['grid']:12s} {label:10s} median {rec['wall']['median_ms']:8.3f} ms  p99 "
+                      f"{rec['wall']['p99_ms']:8.3f} ms  cycles {rec['cycles_median']:4.1f}  converged "
+                      f"{rec['converged']}  residual {rec['residual']:.1e}", flush=True)
+            except Exception as exc:  # a variant that fails reports and the rest go on
+                print(f"{size} {label} failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)
+    with open(os.path.join(os.environ.get("OUT", "/tmp"), "ab.json"), "w") as fh:
+        json.dump(out, fh, indent=1)
 
-    def norms():
-        psf._r2.zero_()
-        psf._b2.zero_()
-        wp.launch(residual_norms_cells, dim=(n, padded), block_dim=BLOCK, device=psf.device,
-                  inputs=[wp.float64(psf.config.min_fraction), top.phi, top.u, top.rhs, psf._dirichlet, top.regular,
-                          psf._r2, psf._b2])
-    return norms
 
-
-
-dev = wp.get_device(os.environ.get("AB_DEVICE", "cuda:0"))
-FRAMES = int(os.environ.get("AB_FRAMES", "25"))
-cl = bench_clouds(20000, 4)
-default_small = getattr(P, "_SMALL_LEVEL_CELLS", None)
-out = []
-for size, K in (((120, 18),) if os.environ.get("AB_SIZES") == "120" else ((120, 18), (256, 32))):
-    for label in "ABCD":
-        try:
-            P._SMALL_LEVEL_CELLS = default_small if label == "A" else 0
-            p = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(), PoissonConfig(num_theta=K), device=dev)
-            if label in "CD":
-                p.poisson._norms = tiled_norms(p.poisson)
-            if label == "D":
-                last = p.poisson._levels[-1]
-                p.poisson._coarsest_sweeps = 2 * max(last.nx, last.ny)
-            lat, cyc = [], []
-            for k in range(FRAMES):
-                s = time.perf_counter(); m, f = p.update(cl[k % 4], frame_pose(k), 0.05 * (k + 1)); wp.synchronize_device(dev)
-                if k >= min(5, FRAMES // 2):
-                    lat.append(time.perf_counter() - s); cyc.append(f.diagnostics.cycles)
-            d = f.diagnostics
-            rec = dict(grid=f"{size}x{size}x{K}", variant=label, device=device_name(dev), wall=stats_ms(lat),
-                       cycles_median=float(np.median(cyc)), converged=d.converged, residual=d.residual)
-            out.append(rec)
-            print(f"{rec['grid']:12s} {label} median {rec['wall']['median_ms']:.3f} ms p99 {rec['wall']['p99_ms']:.3f} cycles {rec['cycles_median']} conv {d.converged} res {d.residual:.1e}", flush=True)
-        except Exception as exc:
-            print(f"{size} {label} failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)
-P._SMALL_LEVEL_CELLS = default_small
-json.dump(out, open(os.path.join(os.environ.get("OUT", "/tmp"), "ab.json"), "w"), indent=1)
+if __name__ == "__main__":
+    main()

@@ -5,8 +5,9 @@
 #   run(command="bash .gpu/b/stage.sh && bash benchmarks/cuda_check.sh", carry=[".gpu/b"])
 # or, on a machine that is still warm and staged:
 #   run(command="bash benchmarks/cuda_check.sh")
-# QUICK=1 (default) takes about 2 minutes: the pipeline and mapping tests, the A/B at 120x120x18 and the bench
-# at 120x120x18 and 256x256x32; QUICK=0 runs every test file and every size (about 6 minutes).
+# QUICK=1 (default): the Poisson, field, pipeline and mapping tests, the A/B and the bench at 120x120x18 and
+# 256x256x32; QUICK=0: every test file and every size. BASE=DIR: a copy of an older tree (src/, kernels/, e.g.
+# `git archive <commit> src kernels | tar -x -C DIR`) for the A/B's "base" row.
 # Results go to $OUT (what comes back from the device); the last lines of each step are printed.
 set -u
 export PYTHONUNBUFFERED=1
@@ -19,14 +20,23 @@ mkdir -p "$OUT"
 QUICK=${QUICK:-1}
 nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/card.txt"
 git rev-parse --short HEAD 2>/dev/null | tee "$OUT/rev.txt"
+ab_base=""
+if [ -n "${BASE:-}" ] && [ -d "$BASE/src/layered_safety" ]; then
+  rm -rf /tmp/ab_base && mkdir -p /tmp/ab_base && cp -r "$BASE/src/layered_safety" /tmp/ab_base/ \
+    && cp -r "$BASE/kernels" /tmp/ab_base/layered_safety/kernels && ab_base=/tmp/ab_base
+fi
 # The device's Warp has no CPU compiler: the [cpu] cases are deselected, and tests that run kernels on the
 # CPU device fail there with "'NoneType' object has no attribute 'wp_compile_cpp'" (not a CUDA failure).
-if [ "$QUICK" = 1 ]; then files="tests/test_pipeline.py tests/test_mapping.py"; else files="tests/"; fi
-timeout 200 python3 -m pytest -q -p no:cacheprovider --continue-on-collection-errors -k "not cpu" $files \
+if [ "$QUICK" = 1 ]; then
+  files="tests/test_poisson.py tests/test_field.py tests/test_pipeline.py tests/test_mapping.py"
+else
+  files="tests/"
+fi
+timeout 400 python3 -m pytest -q -p no:cacheprovider --continue-on-collection-errors -k "not cpu" $files \
   > "$OUT/tests_cuda.txt" 2>&1
 grep -E "passed|failed" "$OUT/tests_cuda.txt" | tail -1
 grep -E "^(FAILED|ERROR)" "$OUT/tests_cuda.txt" | cut -c1-160 | head -20
-AB_SIZES=$([ "$QUICK" = 1 ] && echo 120 || echo all) timeout 90 python3 benchmarks/ab_poisson_cuda.py 2>&1 | tail -8
+AB_BASE=$ab_base AB_SIZES=${AB_SIZES:-all} timeout 240 python3 benchmarks/ab_poisson_cuda.py 2>&1 | tail -10
 if [ "$QUICK" = 1 ]; then sizes="120x120x18,256x256x32"; else sizes="120x120x18,256x256x32,512x512x64"; fi
 timeout 300 python3 -m layered_safety.cli bench --device cuda:0 --sizes $sizes --frames 20 --no-baselines \
   --solver multigrid --json "$OUT/bench_cuda.json" 2>&1 | tail -14

@@ -12,6 +12,8 @@ or 0 on a boundary. A Neumann border arm has s = 1 and no term. Cells with an ar
 ``s_min``, or with phi exactly 0, are pinned: h_i = 0.
 """
 
+from typing import Any
+
 import warp as wp
 
 @wp.func
@@ -27,54 +29,15 @@ def arm(p: float, inside: int, q: float, vq: wp.float64, dirichlet: int):
 
 
 @wp.func
-def stencil(phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int,
-            dirichlet: int, s_min: wp.float64):
-    """(W, S, pinned) of cell i: the row reads S - W h_i = b_i; pinned cells read h_i = 0."""
-    ny = phi.shape[2]
-    nx = phi.shape[3]
-    p = phi[w, k, iy, ix]
-    zero = wp.float64(0.0)
+def cut_cell_row(p: float, ql: float, qr: float, qd: float, qu: float, il: int, ir: int, id: int, iu: int,
+                 ul: wp.float64, ur: wp.float64, ud: wp.float64, uu: wp.float64, dirichlet: int, s_min: wp.float64):
+    """(W, S, pinned) of a cell with clearance p from its four neighbours' clearances q, inside-window flags i and
+    values u (-x, +x, -y, +y): the one place of the Shortley-Weller arithmetic (global arrays and block tiles)."""
     two = wp.float64(2.0)
-    if ix > 0 and iy > 0 and ix < nx - 1 and iy < ny - 1 and p != 0.0:
-        # Fast path (most cells): all four neighbours on the same side, the regular 5-point stencil.
-        pos = p > 0.0
-        if ((phi[w, k, iy, ix - 1] > 0.0) == pos and (phi[w, k, iy, ix + 1] > 0.0) == pos
-                and (phi[w, k, iy - 1, ix] > 0.0) == pos and (phi[w, k, iy + 1, ix] > 0.0) == pos):
-            return wp.float64(4.0), (u[w, k, iy, ix - 1] + u[w, k, iy, ix + 1] + u[w, k, iy - 1, ix]
-                                     + u[w, k, iy + 1, ix]), 0
-    # x axis
-    qn = p
-    vn = zero
-    ins = 0
-    if ix > 0:
-        qn = phi[w, k, iy, ix - 1]
-        vn = u[w, k, iy, ix - 1]
-        ins = 1
-    sl, al, vl = arm(p, ins, qn, vn, dirichlet)
-    qn = p
-    vn = zero
-    ins = 0
-    if ix < nx - 1:
-        qn = phi[w, k, iy, ix + 1]
-        vn = u[w, k, iy, ix + 1]
-        ins = 1
-    sr, ar, vr = arm(p, ins, qn, vn, dirichlet)
-    qn = p
-    vn = zero
-    ins = 0
-    if iy > 0:
-        qn = phi[w, k, iy - 1, ix]
-        vn = u[w, k, iy - 1, ix]
-        ins = 1
-    sd, ad, vd = arm(p, ins, qn, vn, dirichlet)
-    qn = p
-    vn = zero
-    ins = 0
-    if iy < ny - 1:
-        qn = phi[w, k, iy + 1, ix]
-        vn = u[w, k, iy + 1, ix]
-        ins = 1
-    su, au, vu = arm(p, ins, qn, vn, dirichlet)
+    sl, al, vl = arm(p, il, ql, ul, dirichlet)
+    sr, ar, vr = arm(p, ir, qr, ur, dirichlet)
+    sd, ad, vd = arm(p, id, qd, ud, dirichlet)
+    su, au, vu = arm(p, iu, qu, uu, dirichlet)
     smin = wp.min(wp.min(sl, sr), wp.min(sd, su))
     pinned = 0
     if smin < s_min or p == 0.0:
@@ -86,6 +49,52 @@ def stencil(phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64), w: in
     W = wl + wr + wd + wu
     S = wl * vl + wr * vr + wd * vd + wu * vu
     return W, S, pinned
+
+
+@wp.func
+def stencil(phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int,
+            dirichlet: int, s_min: wp.float64):
+    """(W, S, pinned) of cell i: the row reads S - W h_i = b_i; pinned cells read h_i = 0."""
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    p = phi[w, k, iy, ix]
+    zero = wp.float64(0.0)
+    if ix > 0 and iy > 0 and ix < nx - 1 and iy < ny - 1 and p != 0.0:
+        # Fast path (most cells): all four neighbours on the same side, the regular 5-point stencil.
+        pos = p > 0.0
+        if ((phi[w, k, iy, ix - 1] > 0.0) == pos and (phi[w, k, iy, ix + 1] > 0.0) == pos
+                and (phi[w, k, iy - 1, ix] > 0.0) == pos and (phi[w, k, iy + 1, ix] > 0.0) == pos):
+            return wp.float64(4.0), (u[w, k, iy, ix - 1] + u[w, k, iy, ix + 1] + u[w, k, iy - 1, ix]
+                                     + u[w, k, iy + 1, ix]), 0
+    ql = p
+    qr = p
+    qd = p
+    qu = p
+    ul = zero
+    ur = zero
+    ud = zero
+    uu = zero
+    il = 0
+    ir = 0
+    id = 0
+    iu = 0
+    if ix > 0:
+        ql = phi[w, k, iy, ix - 1]
+        ul = u[w, k, iy, ix - 1]
+        il = 1
+    if ix < nx - 1:
+        qr = phi[w, k, iy, ix + 1]
+        ur = u[w, k, iy, ix + 1]
+        ir = 1
+    if iy > 0:
+        qd = phi[w, k, iy - 1, ix]
+        ud = u[w, k, iy - 1, ix]
+        id = 1
+    if iy < ny - 1:
+        qu = phi[w, k, iy + 1, ix]
+        uu = u[w, k, iy + 1, ix]
+        iu = 1
+    return cut_cell_row(p, ql, qr, qd, qu, il, ir, id, iu, ul, ur, ud, uu, dirichlet, s_min)
 
 
 @wp.func
@@ -205,6 +214,40 @@ def residual_norms(
         b2 += b * b
     wp.atomic_add(r2_out, w, r2)
     wp.atomic_add(b2_out, w, b2)
+
+
+@wp.kernel
+def residual_norms_cells(
+    # In:
+    s_min: wp.float64,
+    phi: wp.array4d(dtype=float),
+    u: wp.array4d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    dirichlet: wp.array2d(dtype=int),
+    # Out:
+    r2_out: wp.array(dtype=wp.float64),
+    b2_out: wp.array(dtype=wp.float64),
+):
+    """``residual_norms`` with one thread per cell and one atomic per block (the CUDA form). Launch with
+    ``wp.launch_tiled`` over [w, ceil(K ny nx / block)]."""
+    w, blk, lane = wp.tid()
+    K = phi.shape[1]
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    i = blk * wp.block_dim() + lane
+    r2 = wp.float64(0.0)
+    b2 = wp.float64(0.0)
+    if i < K * ny * nx:
+        k = i // (ny * nx)
+        rem = i - k * ny * nx
+        iy = rem // nx
+        ix = rem - iy * nx
+        b = rhs[w, k, iy, ix]
+        r = cell_residual(s_min, phi, u, rhs, dirichlet[w, k], w, k, iy, ix)
+        r2 = r * r
+        b2 = b * b
+    wp.tile_atomic_add(r2_out, wp.tile_sum(wp.tile(r2)), offset=w)
+    wp.tile_atomic_add(b2_out, wp.tile_sum(wp.tile(b2)), offset=w)
 
 
 @wp.func
@@ -424,6 +467,38 @@ def normal_share(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int,
     return wp.abs(g[axis]) / n
 
 
+@wp.func
+def region_terms(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int):
+    """One cell's share of ``measure_regions``: (free 0/1, window-edge faces, interface length / res, crossings)
+    over its +x and +y faces."""
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    free = phi[w, k, iy, ix] > 0.0
+    f = float(0.0)
+    if free:
+        f = 1.0
+    faces = float(0.0)
+    if ix == 0:
+        faces += 1.0
+    if ix == nx - 1:
+        faces += 1.0
+    if iy == 0:
+        faces += 1.0
+    if iy == ny - 1:
+        faces += 1.0
+    per = float(0.0)
+    cross = float(0.0)
+    if ix + 1 < nx:
+        if (phi[w, k, iy, ix + 1] > 0.0) != free:
+            per += normal_share(phi, w, k, iy, ix, iy, ix + 1, 0)
+            cross += 1.0
+    if iy + 1 < ny:
+        if (phi[w, k, iy + 1, ix] > 0.0) != free:
+            per += normal_share(phi, w, k, iy, ix, iy + 1, ix, 1)
+            cross += 1.0
+    return f, faces, per, cross
+
+
 @wp.kernel
 def measure_regions(
     # In:
@@ -434,49 +509,62 @@ def measure_regions(
 ):
     """Per (world, slice) accumulate [A_free, A_obs, P_interface, border_free, border_obs, crossings]
     (areas m^2, lengths m; zero ``stats_out`` first). Interface crossings between neighbours along axis a
-    contribute res |n_a|, which sums to the true length of a straight boundary. Launch over [w, k, iy]."""
+    contribute res |n_a|, which sums to the true length of a straight boundary. Launch over [w, k, iy] (the CPU
+    form; ``measure_regions_cells`` is the CUDA one)."""
     w, k, iy = wp.tid()
-    ny = phi.shape[2]
-    nx = phi.shape[3]
     a_free = float(0.0)
-    a_obs = float(0.0)
-    per = float(0.0)
     b_free = float(0.0)
     b_obs = float(0.0)
+    per = float(0.0)
     cross = float(0.0)
+    nx = phi.shape[3]
     for ix in range(nx):
-        p = phi[w, k, iy, ix]
-        free = p > 0.0
-        faces = float(0.0)
-        if ix == 0:
-            faces += 1.0
-        if ix == nx - 1:
-            faces += 1.0
-        if iy == 0:
-            faces += 1.0
-        if iy == ny - 1:
-            faces += 1.0
-        if free:
-            a_free += 1.0
-            b_free += faces
-        else:
-            a_obs += 1.0
-            b_obs += faces
-        if ix + 1 < nx:
-            if (phi[w, k, iy, ix + 1] > 0.0) != free:
-                per += normal_share(phi, w, k, iy, ix, iy, ix + 1, 0)
-                cross += 1.0
-        if iy + 1 < ny:
-            if (phi[w, k, iy + 1, ix] > 0.0) != free:
-                per += normal_share(phi, w, k, iy, ix, iy + 1, ix, 1)
-                cross += 1.0
+        free, faces, p, c = region_terms(phi, w, k, iy, ix)
+        a_free += free
+        b_free += free * faces
+        b_obs += (1.0 - free) * faces
+        per += p
+        cross += c
     r2 = resolution * resolution
     wp.atomic_add(stats_out, w, k, 0, a_free * r2)
-    wp.atomic_add(stats_out, w, k, 1, a_obs * r2)
+    wp.atomic_add(stats_out, w, k, 1, (float(nx) - a_free) * r2)
     wp.atomic_add(stats_out, w, k, 2, per * resolution)
     wp.atomic_add(stats_out, w, k, 3, b_free * resolution)
     wp.atomic_add(stats_out, w, k, 4, b_obs * resolution)
     wp.atomic_add(stats_out, w, k, 5, cross)
+
+
+@wp.kernel
+def measure_regions_cells(
+    # In:
+    resolution: float,
+    phi: wp.array4d(dtype=float),
+    # Out:
+    stats_out: wp.array(dtype=float),
+):
+    """``measure_regions`` with one thread per cell and one atomic per block and statistic (the CUDA form), into
+    the flat view of the (world, K, 6) statistics. Launch with ``wp.launch_tiled`` over [w, k, ceil(ny nx / block)]."""
+    w, k, blk, lane = wp.tid()
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    i = blk * wp.block_dim() + lane
+    free = float(0.0)
+    obs = float(0.0)
+    faces = float(0.0)
+    per = float(0.0)
+    cross = float(0.0)
+    if i < ny * nx:
+        iy = i // nx
+        free, faces, per, cross = region_terms(phi, w, k, iy, i - iy * nx)
+        obs = 1.0 - free
+    r2 = resolution * resolution
+    base = (w * phi.shape[1] + k) * 6
+    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(free * r2)), offset=base)
+    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(obs * r2)), offset=base + 1)
+    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(per * resolution)), offset=base + 2)
+    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(free * faces * resolution)), offset=base + 3)
+    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(obs * faces * resolution)), offset=base + 4)
+    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(cross)), offset=base + 5)
 
 
 @wp.kernel
@@ -697,3 +785,259 @@ def time_derivative(
             old = dhdt_prev[w, k, sy, sx]
             d = old + alpha[w] * (raw - old)
     dhdt_out[w, k, iy, ix] = d
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Block V-cycle: the coarse end of the hierarchy relaxed, restricted and prolonged inside one thread block per
+# (world, slice), every level held in shared memory (CUDA: one launch instead of ~10 per level; the CPU runs the
+# same code with one thread per block, i.e. in sequence).
+
+
+@wp.func
+def tile_cut_cell(q: Any, u: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int, s_min: wp.float64):
+    """``stencil`` of the cell at ``slot`` of a level stored row-major in the 1-D block tiles ``q`` (clearance) and
+    ``u`` (values), ``nx`` x ``ny`` cells, (iy, ix) its coordinates."""
+    p = q[slot]
+    zero = wp.float64(0.0)
+    ql = p
+    qr = p
+    qd = p
+    qu = p
+    ul = zero
+    ur = zero
+    ud = zero
+    uu = zero
+    il = 0
+    ir = 0
+    id = 0
+    iu = 0
+    if ix > 0:
+        ql = q[slot - 1]
+        ul = u[slot - 1]
+        il = 1
+    if ix < nx - 1:
+        qr = q[slot + 1]
+        ur = u[slot + 1]
+        ir = 1
+    if iy > 0:
+        qd = q[slot - nx]
+        ud = u[slot - nx]
+        id = 1
+    if iy < ny - 1:
+        qu = q[slot + nx]
+        uu = u[slot + nx]
+        iu = 1
+    return cut_cell_row(p, ql, qr, qd, qu, il, ir, id, iu, ul, ur, ud, uu, dirichlet, s_min)
+
+
+@wp.func
+def tile_residual(q: Any, u: Any, b: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int,
+                  s_min: wp.float64):
+    """``cell_residual`` on block tiles."""
+    W, S, pinned = tile_cut_cell(q, u, slot, nx, ny, iy, ix, dirichlet, s_min)
+    if pinned == 1:
+        return -u[slot]
+    return b[slot] - (S - W * u[slot])
+
+
+@wp.func
+def tile_coarse_value(u: Any, offset: int, nx: int, ny: int, iy: int, ix: int, ghost: wp.float64):
+    """``coarse_value`` on a block tile level."""
+    sgn = wp.float64(1.0)
+    if iy < 0:
+        iy = 0
+        sgn = sgn * ghost
+    if iy >= ny:
+        iy = ny - 1
+        sgn = sgn * ghost
+    if ix < 0:
+        ix = 0
+        sgn = sgn * ghost
+    if ix >= nx:
+        ix = nx - 1
+        sgn = sgn * ghost
+    return sgn * u[offset + iy * nx + ix]
+
+
+@wp.func
+def tile_prolonged(u: Any, offset: int, nx: int, ny: int, iy: int, ix: int, ghost: wp.float64):
+    """``prolong_cell``'s bilinear correction at fine cell (iy, ix) from the coarse level at ``offset``."""
+    cy = iy // 2
+    cx = ix // 2
+    oy = cy - 1
+    if iy % 2 == 1:
+        oy = cy + 1
+    ox = cx - 1
+    if ix % 2 == 1:
+        ox = cx + 1
+    v = (wp.float64(9.0) * tile_coarse_value(u, offset, nx, ny, cy, cx, ghost)
+         + wp.float64(3.0) * tile_coarse_value(u, offset, nx, ny, oy, cx, ghost)
+         + wp.float64(3.0) * tile_coarse_value(u, offset, nx, ny, cy, ox, ghost)
+         + tile_coarse_value(u, offset, nx, ny, oy, ox, ghost))
+    return v / wp.float64(16.0)
+
+
+_BLOCK_VCYCLE_KERNELS = {}
+
+
+def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
+    """The kernel running ``cycles`` V-cycles over ``levels`` levels whose finest is ``nx0`` x ``ny0`` (each
+    coarser one half as large on both axes), one block per (world, slice): the same smoothing, restriction,
+    coarse clearance rule and prolongation as the per-level kernels above. Launch with ``wp.launch_tiled`` over
+    [w, k]; shared memory ~20 B per cell of all levels together. Cached per shape."""
+    key = (int(nx0), int(ny0), int(levels))
+    if key in _BLOCK_VCYCLE_KERNELS:
+        return _BLOCK_VCYCLE_KERNELS[key]
+    NX0, NY0, LEVELS = key
+    TOTAL = sum((NX0 >> m) * (NY0 >> m) for m in range(LEVELS)) + 1
+    JUNK = TOTAL - 1  # the slot threads without a cell write to (every thread must reach each tile write)
+
+    @wp.kernel(module="unique")
+    def block_vcycle(
+        # In:
+        cycles: int,
+        pre_smooth: int,
+        post_smooth: int,
+        coarse_sweeps: int,
+        smooth_omega: wp.float64,
+        coarse_omega: wp.float64,
+        s_min: wp.float64,
+        phi: wp.array4d(dtype=float),
+        rhs: wp.array4d(dtype=wp.float64),
+        dirichlet: wp.array2d(dtype=int),
+        active: wp.array(dtype=int),
+        # Out:
+        u_out: wp.array4d(dtype=wp.float64),
+    ):
+        w, k, lane = wp.tid()
+        if active[w] == 0:
+            return
+        bd = wp.block_dim()
+        d = dirichlet[w, k]
+        gs = ghost_sign(d)
+        zero = wp.float64(0.0)
+        U = wp.tile_zeros(shape=TOTAL, dtype=wp.float64, storage="shared")
+        B = wp.tile_zeros(shape=TOTAL, dtype=wp.float64, storage="shared")
+        Q = wp.tile_zeros(shape=TOTAL, dtype=float, storage="shared")
+        n0 = NX0 * NY0
+        for j in range((n0 + bd - 1) // bd):
+            c = j * bd + lane
+            slot = JUNK
+            vu = zero
+            vb = zero
+            vq = float(0.0)
+            if c < n0:
+                iy = c // NX0
+                ix = c - iy * NX0
+                slot = c
+                vu = u_out[w, k, iy, ix]
+                vb = rhs[w, k, iy, ix]
+                vq = phi[w, k, iy, ix]
+            U[slot] = vu
+            B[slot] = vb
+            Q[slot] = vq
+        # Coarse clearances (``coarsen_clearance``).
+        off = int(0)
+        for lev in range(1, LEVELS):
+            fnx = NX0 >> (lev - 1)
+            fny = NY0 >> (lev - 1)
+            cnx = NX0 >> lev
+            ncell = cnx * (NY0 >> lev)
+            coff = off + fnx * fny
+            for j in range((ncell + bd - 1) // bd):
+                c = j * bd + lane
+                slot = JUNK
+                vc = float(0.0)
+                if c < ncell:
+                    cy = c // cnx
+                    cx = c - cy * cnx
+                    f = off + 2 * cy * fnx + 2 * cx
+                    a = Q[f]
+                    b = Q[f + 1]
+                    e = Q[f + fnx]
+                    g = Q[f + fnx + 1]
+                    vc = 0.25 * (a + b + e + g)
+                    lo = wp.min(wp.min(a, b), wp.min(e, g))
+                    hi = wp.max(wp.max(a, b), wp.max(e, g))
+                    if (lo <= 0.0 and hi > 0.0) or a == 0.0 or b == 0.0 or e == 0.0 or g == 0.0:
+                        vc = 0.0
+                    slot = coff + c
+                Q[slot] = vc
+            off = coff
+        for _cycle in range(cycles):
+            for step in range(2 * LEVELS - 1):
+                lev = step
+                if step >= LEVELS:
+                    lev = 2 * (LEVELS - 1) - step
+                lnx = NX0 >> lev
+                lny = NY0 >> lev
+                cells = lnx * lny
+                loff = int(0)
+                for m in range(lev):
+                    loff += (NX0 >> m) * (NY0 >> m)
+                if step >= LEVELS:  # u += prolonged correction of the level below
+                    for j in range((cells + bd - 1) // bd):
+                        c = j * bd + lane
+                        slot = JUNK
+                        v = zero
+                        if c < cells:
+                            iy = c // lnx
+                            ix = c - iy * lnx
+                            slot = loff + c
+                            v = U[slot] + tile_prolonged(U, loff + cells, lnx >> 1, lny >> 1, iy, ix, gs)
+                        U[slot] = v
+                sweeps = pre_smooth
+                om = smooth_omega
+                if step == LEVELS - 1:
+                    sweeps = coarse_sweeps
+                    om = coarse_omega
+                if step >= LEVELS:
+                    sweeps = post_smooth
+                for _s in range(sweeps):
+                    for color in range(2):
+                        for j in range((cells + bd - 1) // bd):
+                            c = j * bd + lane
+                            slot = JUNK
+                            v = zero
+                            if c < cells:
+                                iy = c // lnx
+                                ix = c - iy * lnx
+                                slot = loff + c
+                                v = U[slot]
+                                if (ix + iy) % 2 == color:
+                                    W, S, pinned = tile_cut_cell(Q, U, slot, lnx, lny, iy, ix, d, s_min)
+                                    if pinned == 1:
+                                        v = zero
+                                    else:
+                                        v = v + om * ((S - B[slot]) / W - v)
+                            U[slot] = v
+                if step < LEVELS - 1:  # restrict the residual; the coarse correction starts at 0
+                    cnx = lnx >> 1
+                    ncell = cnx * (lny >> 1)
+                    coff = loff + cells
+                    for j in range((ncell + bd - 1) // bd):
+                        c = j * bd + lane
+                        slot = JUNK
+                        r = zero
+                        if c < ncell:
+                            cy = c // cnx
+                            cx = c - cy * cnx
+                            fy = 2 * cy
+                            fx = 2 * cx
+                            f = loff + fy * lnx + fx
+                            r = (tile_residual(Q, U, B, f, lnx, lny, fy, fx, d, s_min)
+                                 + tile_residual(Q, U, B, f + 1, lnx, lny, fy, fx + 1, d, s_min)
+                                 + tile_residual(Q, U, B, f + lnx, lnx, lny, fy + 1, fx, d, s_min)
+                                 + tile_residual(Q, U, B, f + lnx + 1, lnx, lny, fy + 1, fx + 1, d, s_min))
+                            slot = coff + c
+                        B[slot] = r
+                        U[slot] = zero
+        for j in range((n0 + bd - 1) // bd):
+            c = j * bd + lane
+            if c < n0:
+                iy = c // NX0
+                ix = c - iy * NX0
+                u_out[w, k, iy, ix] = U[c]
+
+    _BLOCK_VCYCLE_KERNELS[key] = block_vcycle
+    return block_vcycle

@@ -112,13 +112,15 @@ _SLOW_RATIO = 0.7
 """A V-cycle that shrinks the residual by less than this factor counts as slow ..."""
 _SLOW_LIMIT = 2
 """... and this many slow cycles in a row switch the solve to SOR."""
-_SMALL_LEVEL_CELLS = 1024
-"""On CUDA, levels of at most this many cells per slice are relaxed by one thread per slice."""
+_BLOCK_CELLS = 1024
+"""The coarse end of the hierarchy, from the first level of at most this many cells per slice down, runs as one
+block V-cycle (``kernels.poisson.block_vcycle_kernel``: every such level in shared memory, one launch)."""
+_BLOCK_DIM = 256
+"""Threads per block of the block V-cycle and of the reductions on CUDA."""
 _COARSEST_SWEEPS_PER_CELL = 2
 """SOR sweeps on the coarsest level per cell of its larger side."""
 _COARSEST_SWEEPS_MAX = 8
-"""... but at most this many in a V-cycle of two or more levels (on CUDA the coarsest level is relaxed by one
-thread per slice, so its sweeps run one after another)."""
+"""... but at most this many in a V-cycle of two or more levels (more do not lower the V-cycle count)."""
 
 
 @dataclass
@@ -247,6 +249,13 @@ class PoissonSafetyFunction:
         self._coarsest_sweeps = _COARSEST_SWEEPS_PER_CELL * max(self._levels[-1].nx, self._levels[-1].ny)
         if len(self._levels) > 1:
             self._coarsest_sweeps = min(self._coarsest_sweeps, _COARSEST_SWEEPS_MAX)
+        # The block V-cycle serves the levels from the first one small enough for shared memory down (None: the
+        # coarsest level is larger and is relaxed by the per-level kernels).
+        self._block_level = next((i for i, lev in enumerate(self._levels) if lev.nx * lev.ny <= _BLOCK_CELLS), None)
+        self._block_kernel = None
+        if self._block_level is not None:
+            b = self._levels[self._block_level]
+            self._block_kernel = kpois.block_vcycle_kernel(b.nx, b.ny, len(self._levels) - self._block_level)
         shape = (n, K, ny, nx)
         self._u_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._dhdt = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -559,14 +568,20 @@ class PoissonSafetyFunction:
             wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
                       outputs=[coarse.phi])
 
-        for lev in self._levels:  # plain-cell masks (read by the CPU sweeps and the residual kernels)
-            wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev, inputs=[lev.phi],
-                      outputs=[lev.regular])
+        if not dev.is_cuda:
+            for lev in self._levels:  # plain-cell masks (read by the CPU row and slice kernels)
+                wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev, inputs=[lev.phi],
+                          outputs=[lev.regular])
 
         # Forcing and right-hand side.
         self._stats.zero_()
         wp.copy(self._forcing_prev, self._forcing)
-        wp.launch(kpois.measure_regions, dim=(n, K, ny), device=dev, inputs=[res, self._phi], outputs=[self._stats])
+        if dev.is_cuda:
+            wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, -(-nx * ny // _BLOCK_DIM)), block_dim=_BLOCK_DIM,
+                            device=dev, inputs=[res, self._phi], outputs=[self._stats.flatten()])
+        else:
+            wp.launch(kpois.measure_regions, dim=(n, K, ny), device=dev, inputs=[res, self._phi],
+                      outputs=[self._stats])
         wp.launch(kpois.compute_forcing, dim=(n, K), device=dev,
                   inputs=[int(cfg.forcing == "flux"), cfg.dh0, cfg.forcing_value, int(cfg.border == "dirichlet"),
                           self._stats], outputs=[self._forcing, self._dirichlet])
@@ -606,11 +621,14 @@ class PoissonSafetyFunction:
     def _full_multigrid(self) -> None:
         """Initial guess of a cold solve: b restricted to every level, the coarsest solved, then on each finer
         level the prolonged coarser solution improved by one V-cycle."""
-        for fine, coarse in zip(self._levels[:-1], self._levels[1:]):
+        bottom = len(self._levels) - 1 if self._block_level is None else self._block_level
+        for fine, coarse in zip(self._levels[:bottom], self._levels[1:bottom + 1]):
             fine.u.zero_()  # with u = 0 the restricted residual is the restricted right-hand side
             self._restrict(fine, coarse)
-        self._vcycle(len(self._levels) - 1)
-        for li in range(len(self._levels) - 2, -1, -1):
+        if bottom == 0:
+            self._levels[0].u.zero_()
+        self._vcycle(bottom)
+        for li in range(bottom - 1, -1, -1):
             self._prolong(li)
             self._vcycle(li)
 
@@ -647,12 +665,18 @@ class PoissonSafetyFunction:
                   outputs=[self._state, self._rel, self._active, self._mode])
 
     def _norms(self) -> None:
-        top, n, K = self._levels[0], self.nworld, self.config.num_theta
+        top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
+        s_min = wp.float64(self.config.min_fraction)
         self._r2.zero_()
         self._b2.zero_()
-        wp.launch(kpois.residual_norms, dim=(n, K, top.ny), device=self.device,
-                  inputs=[wp.float64(self.config.min_fraction), top.phi, top.u, top.rhs, self._dirichlet,
-                          top.regular], outputs=[self._r2, self._b2])
+        if dev.is_cuda:
+            wp.launch_tiled(kpois.residual_norms_cells, dim=(n, -(-K * top.ny * top.nx // _BLOCK_DIM)),
+                            block_dim=_BLOCK_DIM, device=dev,
+                            inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet], outputs=[self._r2, self._b2])
+        else:
+            wp.launch(kpois.residual_norms, dim=(n, K, top.ny), device=dev,
+                      inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular],
+                      outputs=[self._r2, self._b2])
 
     def _relax(self, level: _Level, sweeps: int, omega: float) -> None:
         n, K, dev = self.nworld, self.config.num_theta, self.device
@@ -661,10 +685,9 @@ class PoissonSafetyFunction:
         om = wp.float64(omega)
         if sweeps <= 0:
             return
-        # CPU: one thread per slice (threads run in sequence anyway). CUDA: one thread per cell and two launches
-        # per sweep, except on small grids (the coarsest level), where many tiny launches would cost more than
-        # one thread per slice doing all the sweeps.
-        if not dev.is_cuda or level.nx * level.ny <= _SMALL_LEVEL_CELLS:
+        # CPU: one thread per slice (threads run in sequence anyway, launches cost more than cells); CUDA: one
+        # thread per cell, two launches per sweep.
+        if not dev.is_cuda:
             wp.launch(kpois.sweep_slices, dim=(n, K), device=dev,
                       inputs=[sweeps, om, s_min, level.phi, level.rhs, self._dirichlet, self._active, level.regular],
                       outputs=[level.u])
@@ -685,6 +708,9 @@ class PoissonSafetyFunction:
     def _vcycle(self, li: int) -> None:
         cfg = self.config
         lev = self._levels[li]
+        if li == self._block_level:
+            self._block_vcycle(li)
+            return
         if li == len(self._levels) - 1:
             self._relax(lev, self._coarsest_sweeps, lev.omega)
             return
@@ -694,6 +720,15 @@ class PoissonSafetyFunction:
         self._vcycle(li + 1)
         self._prolong(li)
         self._relax(lev, cfg.post_smooth, self._smooth_omega)
+
+    def _block_vcycle(self, li: int) -> None:
+        """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``)."""
+        cfg, lev, last = self.config, self._levels[li], self._levels[-1]
+        wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_BLOCK_DIM, device=self.device,
+                        inputs=[1, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
+                                wp.float64(self._smooth_omega), wp.float64(last.omega),
+                                wp.float64(cfg.min_fraction), lev.phi, lev.rhs, self._dirichlet, self._active],
+                        outputs=[lev.u])
 
     # ------------------------------------------------------------------ diagnostics (read lazily by SafetyField)
     def _read_diagnostics(self, w: int) -> dict:
