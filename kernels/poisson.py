@@ -646,7 +646,8 @@ def check_convergence(
     active_out: wp.array(dtype=int),
     mode_out: wp.array(dtype=int),
 ):
-    """After one chunk (a V-cycle or ``check_every`` SOR sweeps): per-world relative residual and active flag,
+    """After one chunk (a V-cycle or ``check_every`` SOR sweeps): per-world relative residual and active flag
+    (``r2`` and ``b2`` are read and zeroed),
     then the loop state [continue, mode (1 multigrid, 0 SOR), sweeps, cycles, fallback, slow cycles].
     Multigrid falls back to SOR after ``slow_limit`` cycles in a row that shrink the worst residual by less than
     ``slow_ratio`` (or grow it).
@@ -664,6 +665,8 @@ def check_convergence(
         rel = wp.sqrt(r2[w])
         if b2[w] > wp.float64(0.0):
             rel = wp.sqrt(r2[w] / b2[w])
+        r2[w] = wp.float64(0.0)  # the next residual_norms accumulates into zeros (no memset per cycle)
+        b2[w] = wp.float64(0.0)
         if active_out[w] == 1:
             prev_worst = wp.max(prev_worst, rel_out[w])
             rel_out[w] = rel
@@ -706,7 +709,8 @@ def start_solve(
     active_out: wp.array(dtype=int),
     mode_out: wp.array(dtype=int),
 ):
-    """Initialise the loop state from the residual of the initial guess (a warm start may already be converged;
+    """Initialise the loop state from the residual of the initial guess (``r2``, ``b2`` read and zeroed; a warm
+    start may already be converged;
     ``sweeps0``/``cycles0`` count the work of a full-multigrid start). Launch with dim 1."""
     nw = r2.shape[0]
     go = int(0)
@@ -714,6 +718,8 @@ def start_solve(
         rel = wp.sqrt(r2[w])
         if b2[w] > wp.float64(0.0):
             rel = wp.sqrt(r2[w] / b2[w])
+        r2[w] = wp.float64(0.0)
+        b2[w] = wp.float64(0.0)
         rel_out[w] = rel
         active_out[w] = 0
         if rel > tolerance:

@@ -601,6 +601,8 @@ class PoissonSafetyFunction:
         # Solve: a cold multigrid solve starts with one full-multigrid pass (coarsest solve, then a V-cycle on
         # each finer level from the prolonged coarser solution).
         fmg = cfg.solver == "multigrid" and self._cold_start and len(self._levels) > 1
+        self._r2.zero_()
+        self._b2.zero_()
         if fmg:
             self._active.fill_(1)
             self._full_multigrid()
@@ -665,10 +667,10 @@ class PoissonSafetyFunction:
                   outputs=[self._state, self._rel, self._active, self._mode])
 
     def _norms(self) -> None:
+        """Accumulate ||b - A u||^2 and ||b||^2 per world into ``_r2``/``_b2``, which ``start_solve`` and
+        ``check_convergence`` read and zero again."""
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
-        self._r2.zero_()
-        self._b2.zero_()
         if dev.is_cuda:
             wp.launch_tiled(kpois.residual_norms_cells, dim=(n, -(-K * top.ny * top.nx // _BLOCK_DIM)),
                             block_dim=_BLOCK_DIM, device=dev,
