@@ -898,7 +898,7 @@ def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
     TOTAL = sum((NX0 >> m) * (NY0 >> m) for m in range(LEVELS)) + 1
     JUNK = TOTAL - 1  # the slot threads without a cell write to (every thread must reach each tile write)
 
-    @wp.kernel(module="unique")
+    @wp.kernel(module="unique", enable_backward=False)
     def block_vcycle(
         # In:
         cycles: int,
