@@ -1047,3 +1047,139 @@ def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
 
     _BLOCK_VCYCLE_KERNELS[key] = block_vcycle
     return block_vcycle
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Tile smoother: all the red-black Gauss-Seidel sweeps of one smoothing step in one launch. Each block owns a
+# TILE x TILE tile and relaxes it together with a halo of 2 x sweeps cells in shared memory: every half sweep
+# leaves one more ring at the region's edge stale, so after 2 x sweeps half sweeps the tile holds exactly what
+# the global sweeps (``sweep``) give. Reads ``u_in`` (optionally plus the prolonged coarse correction) and
+# writes ``u_out``: the result does not depend on the order blocks run in.
+
+TILE = 16
+_TILE_KERNELS = {}
+
+
+def tile_smoother_kernel(sweeps: int):
+    """The kernel of ``sweeps`` exact red-black sweeps per launch (see above). Launch with ``wp.launch_tiled``
+    over [w, k, ceil(ny / TILE) ceil(nx / TILE)] (tiles row-major). Cached per sweep count."""
+    key = int(sweeps)
+    if key in _TILE_KERNELS:
+        return _TILE_KERNELS[key]
+    HALO = 2 * key
+    SIDE = TILE + 2 * HALO
+    CELLS = SIDE * SIDE
+    SLOTS = CELLS + 1  # the last is written by threads without a cell (every thread must reach each tile write)
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def smooth_tiles(
+        # In:
+        omega: wp.float64,
+        s_min: wp.float64,
+        prolong: int,
+        scale: wp.float64,
+        phi: wp.array4d(dtype=float),
+        rhs: wp.array4d(dtype=wp.float64),
+        dirichlet: wp.array2d(dtype=int),
+        active: wp.array(dtype=int),
+        e: wp.array4d(dtype=wp.float64),
+        u_in: wp.array4d(dtype=wp.float64),
+        # Out:
+        u_out: wp.array4d(dtype=wp.float64),
+    ):
+        """u_out = the sweeps from u_in (+ scale x the prolonged coarse correction ``e`` where ``prolong`` is 1,
+        as ``prolong_add``); inactive worlds are copied unchanged."""
+        w, k, t, lane = wp.tid()
+        ny = phi.shape[2]
+        nx = phi.shape[3]
+        ntx = (nx + TILE - 1) // TILE
+        ty = t // ntx
+        gx0 = (t - ty * ntx) * TILE - HALO
+        gy0 = ty * TILE - HALO
+        bd = wp.block_dim()
+        act = active[w]
+        d = dirichlet[w, k]
+        gs = ghost_sign(d)
+        zero = wp.float64(0.0)
+        U = wp.tile_zeros(shape=SLOTS, dtype=wp.float64, storage="shared")
+        B = wp.tile_zeros(shape=SLOTS, dtype=wp.float64, storage="shared")
+        Q = wp.tile_zeros(shape=SLOTS, dtype=float, storage="shared")
+        for j in range((CELLS + bd - 1) // bd):
+            c = j * bd + lane
+            slot = CELLS
+            v = zero
+            b = zero
+            q = float(0.0)
+            if c < CELLS:
+                hy = c // SIDE
+                gx = gx0 + c - hy * SIDE
+                gy = gy0 + hy
+                slot = c
+                if gx >= 0 and gy >= 0 and gx < nx and gy < ny:
+                    v = u_in[w, k, gy, gx]
+                    b = rhs[w, k, gy, gx]
+                    q = phi[w, k, gy, gx]
+                    if prolong == 1 and act == 1:
+                        cy = gy // 2
+                        cx = gx // 2
+                        oy = cy - 1
+                        if gy % 2 == 1:
+                            oy = cy + 1
+                        ox = cx - 1
+                        if gx % 2 == 1:
+                            ox = cx + 1
+                        v += scale * (wp.float64(9.0) * coarse_value(e, w, k, cy, cx, gs)
+                                      + wp.float64(3.0) * coarse_value(e, w, k, oy, cx, gs)
+                                      + wp.float64(3.0) * coarse_value(e, w, k, cy, ox, gs)
+                                      + coarse_value(e, w, k, oy, ox, gs)) / wp.float64(16.0)
+            U[slot] = v
+            B[slot] = b
+            Q[slot] = q
+        for _s in range(key * act):
+            for color in range(2):
+                for j in range((CELLS + bd - 1) // bd):
+                    c = j * bd + lane
+                    slot = CELLS
+                    v = zero
+                    if c < CELLS:
+                        hy = c // SIDE
+                        hx = c - hy * SIDE
+                        gx = gx0 + hx
+                        gy = gy0 + hy
+                        slot = c
+                        v = U[c]
+                        # Cells of the region's outer ring have neighbours outside it: left stale.
+                        if (hx > 0 and hy > 0 and hx < SIDE - 1 and hy < SIDE - 1 and gx >= 0 and gy >= 0
+                                and gx < nx and gy < ny and (gx + gy) % 2 == color):
+                            il = 0
+                            ir = 0
+                            id = 0
+                            iu = 0
+                            if gx > 0:
+                                il = 1
+                            if gx < nx - 1:
+                                ir = 1
+                            if gy > 0:
+                                id = 1
+                            if gy < ny - 1:
+                                iu = 1
+                            W, S, pinned = cut_cell_row(Q[c], Q[c - 1], Q[c + 1], Q[c - SIDE], Q[c + SIDE],
+                                                        il, ir, id, iu, U[c - 1], U[c + 1], U[c - SIDE],
+                                                        U[c + SIDE], d, s_min)
+                            if pinned == 1:
+                                v = zero
+                            else:
+                                v = v + omega * ((S - B[c]) / W - v)
+                    U[slot] = v
+        for j in range((TILE * TILE + bd - 1) // bd):
+            c = j * bd + lane
+            if c < TILE * TILE:
+                iy = c // TILE
+                ix = c - iy * TILE
+                gx = gx0 + HALO + ix
+                gy = gy0 + HALO + iy
+                if gx < nx and gy < ny:
+                    u_out[w, k, gy, gx] = U[(iy + HALO) * SIDE + ix + HALO]
+
+    _TILE_KERNELS[key] = smooth_tiles
+    return smooth_tiles

@@ -473,3 +473,91 @@ def test_uneven_and_odd_grids(size):
     ref = spla.spsolve(A.tocsc(), b).reshape(ny, nx)
     h = field.values.numpy()[0]
     assert np.linalg.norm(h - ref) / np.linalg.norm(ref) <= 1e-4
+
+
+# ---------------------------------------------------------------------------------------------- solver paths
+def _solved(device, n=(76, 52), K=3, seed=21):
+    """A solver with a real clearance and right-hand side on every level (one solve of a random map)."""
+    nx, ny = n
+    occ = random_map(np.random.default_rng(seed), max(nx, ny))[:ny, :nx]
+    mc = ls.MapConfig(size_cells=(nx, ny), resolution=RES)
+    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=K), device=device)
+    psf.solve(occ, (0.0, 0.0))
+    psf._active.fill_(1)
+    return psf
+
+
+@pytest.mark.parametrize("sweeps", [1, 2, 3])
+@pytest.mark.parametrize("with_correction", [False, True])
+def test_tile_smoother_gives_the_global_red_black_sweeps(device, sweeps, with_correction):
+    """One launch of the tile smoother (halo of 2 x sweeps cells) = the per-level sweeps (after the prolongation
+    of a coarse correction), on a grid that is no multiple of the tile and on a coarser level."""
+    import warp as wp
+
+    psf = _solved(device)
+    rng = np.random.default_rng(sweeps)
+    for li in (0, 1):
+        lev, coarse = psf._levels[li], psf._levels[li + 1]
+        u0 = rng.normal(size=lev.u.shape)
+        e = rng.normal(size=coarse.u.shape)
+        coarse.u.assign(e)
+        lev.u.assign(u0)
+        if with_correction:
+            psf._prolong(li)
+        psf._relax(lev, sweeps, 1.0)
+        expected = lev.u.numpy().copy()
+        u_in = wp.array(u0, dtype=wp.float64, device=device)
+        u_out = wp.zeros_like(u_in)
+        psf._smooth_tiles(lev, sweeps, u_in, u_out, coarse.u if with_correction else None)
+        assert np.max(np.abs(u_out.numpy() - expected)) <= 1e-12 * np.max(np.abs(expected))
+        assert np.array_equal(u_in.numpy(), u0)  # the input is only read
+
+
+def test_tile_smoother_leaves_inactive_worlds_unchanged(device):
+    import warp as wp
+
+    psf = _solved(device)
+    lev, coarse = psf._levels[0], psf._levels[1]
+    psf._active.fill_(0)
+    u0 = np.random.default_rng(3).normal(size=lev.u.shape)
+    u_in = wp.array(u0, dtype=wp.float64, device=device)
+    u_out = wp.zeros_like(u_in)
+    psf._smooth_tiles(lev, 2, u_in, u_out, coarse.u)
+    assert np.array_equal(u_out.numpy(), u0)
+
+
+def test_block_vcycle_matches_the_per_level_vcycle(device):
+    """The block V-cycle (every level from 32 x 32 down in shared memory, coarse clearances computed there) gives
+    the V-cycle of the per-level kernels."""
+    psf = _solved(device, n=(64, 64), K=2, seed=4)
+    assert psf._block_level == 1 and psf.num_levels == 5
+    lev = psf._levels[1]
+    rhs = np.random.default_rng(5).normal(size=lev.rhs.shape)
+    results = []
+    for block in (1, None):
+        psf._block_level = block
+        lev.rhs.assign(rhs)
+        lev.u.zero_()
+        psf._vcycle(1)
+        results.append(lev.u.numpy().copy())
+    psf._block_level = 1
+    assert np.max(np.abs(results[0])) > 0
+    assert np.max(np.abs(results[0] - results[1])) <= 1e-12 * np.max(np.abs(results[1]))
+
+
+def test_multigrid_with_the_tile_smoother_on_every_device(device, monkeypatch):
+    """The whole solve through the tile smoother (also on the CPU) matches spsolve."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_TILE_SMOOTHER", "always")
+    occ = random_map(np.random.default_rng(8), 64)
+    psf = make(64, 2, ls.Footprint.box(0.2, 0.1), device)
+    assert psf._tile_smoother
+    field = psf.solve(occ, (0.0, 0.0))
+    assert field.diagnostics.converged
+    phi = field.clearance.numpy().copy()
+    h = field.values.numpy().copy()
+    for k in range(2):
+        A, b = reference_system(phi[k], *reference_flux_forcing(phi[k])[:2])
+        ref = spla.spsolve(A.tocsc(), b).reshape(phi[k].shape)
+        assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-4

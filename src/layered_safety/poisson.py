@@ -117,6 +117,9 @@ _BLOCK_CELLS = 1024
 block V-cycle (``kernels.poisson.block_vcycle_kernel``: every such level in shared memory, one launch)."""
 _BLOCK_DIM = 256
 """Threads per block of the block V-cycle and of the reductions on CUDA."""
+_TILE_SMOOTHER = "cuda"
+"""Where the levels above the block level are smoothed by ``kernels.poisson.smooth_tiles`` (see ``_vcycle``):
+"cuda" (CUDA devices), "always" (also the CPU: tests) or "never"."""
 _COARSEST_SWEEPS_PER_CELL = 2
 """SOR sweeps on the coarsest level per cell of its larger side."""
 _COARSEST_SWEEPS_MAX = 8
@@ -134,6 +137,7 @@ class _Level:
     r: wp.array | None  # finest level only: zeroed scratch of assemble_rhs
     omega: float
     regular: wp.array = None
+    u2: wp.array = None  # the tile smoother's second buffer (levels above the block level, when it is used)
 
 
 def _is_convex(v: np.ndarray) -> bool:
@@ -252,6 +256,14 @@ class PoissonSafetyFunction:
         # The block V-cycle serves the levels from the first one small enough for shared memory down (None: the
         # coarsest level is larger and is relaxed by the per-level kernels).
         self._block_level = next((i for i, lev in enumerate(self._levels) if lev.nx * lev.ny <= _BLOCK_CELLS), None)
+        # Levels above the block level are smoothed by per-cell launches (two per sweep; the CPU: one thread per
+        # slice) or, on CUDA, by the tile smoother (kernels.poisson.tile_smoother_kernel: the same sweeps in one
+        # launch per smoothing step, the prolongation fused into the post-smoothing one).
+        self._tile_smoother = _TILE_SMOOTHER == "always" or (_TILE_SMOOTHER == "cuda" and dev.is_cuda)
+        if self._tile_smoother:
+            last_smoothed = len(self._levels) - 1 if self._block_level is None else self._block_level
+            for lev in self._levels[:last_smoothed]:
+                lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
         self._block_kernel = None
         if self._block_level is not None:
             b = self._levels[self._block_level]
@@ -634,17 +646,19 @@ class PoissonSafetyFunction:
             self._prolong(li)
             self._vcycle(li)
 
-    def _restrict(self, fine, coarse) -> None:
-        """Residual of ``fine`` restricted to ``coarse.rhs`` (``coarse.u`` = 0). Thread per cell on CUDA, per row
-        on the CPU (where threads run in sequence and cost more than cells)."""
+    def _restrict(self, fine, coarse, u=None) -> None:
+        """Residual of ``fine`` (its solution ``u``, default ``fine.u``) restricted to ``coarse.rhs``
+        (``coarse.u`` = 0). Thread per cell on CUDA, per row on the CPU (where threads run in sequence and cost
+        more than cells)."""
         n, K, dev = self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
+        u = fine.u if u is None else u
         if dev.is_cuda:
             wp.launch(kpois.restrict_residual, dim=(n, K, coarse.ny, coarse.nx), device=dev,
-                      inputs=[s_min, fine.phi, fine.u, fine.rhs, self._dirichlet], outputs=[coarse.rhs, coarse.u])
+                      inputs=[s_min, fine.phi, u, fine.rhs, self._dirichlet], outputs=[coarse.rhs, coarse.u])
         else:
             wp.launch(kpois.restrict_residual_rows, dim=(n, K, coarse.ny), device=dev,
-                      inputs=[s_min, fine.phi, fine.u, fine.rhs, self._dirichlet, fine.regular],
+                      inputs=[s_min, fine.phi, u, fine.rhs, self._dirichlet, fine.regular],
                       outputs=[coarse.rhs, coarse.u])
 
     def _prolong(self, li: int) -> None:
@@ -717,11 +731,29 @@ class PoissonSafetyFunction:
             self._relax(lev, self._coarsest_sweeps, lev.omega)
             return
         coarse = self._levels[li + 1]
+        if self._tile_smoother:  # u -> u2 (pre-smoothed) -> u (prolonged correction added, post-smoothed)
+            self._smooth_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, None)
+            self._restrict(lev, coarse, lev.u2)
+            self._vcycle(li + 1)
+            self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u)
+            return
         self._relax(lev, cfg.pre_smooth, self._smooth_omega)
         self._restrict(lev, coarse)
         self._vcycle(li + 1)
         self._prolong(li)
         self._relax(lev, cfg.post_smooth, self._smooth_omega)
+
+    def _smooth_tiles(self, lev: _Level, sweeps: int, u_in, u_out, correction) -> None:
+        """``u_out`` = ``sweeps`` red-black sweeps of ``u_in`` (+ the prolonged ``correction``), the same values as
+        ``_relax`` (after ``_prolong``) gives, in one launch (``kernels.poisson.tile_smoother_kernel``)."""
+        n, K, cfg = self.nworld, self.config.num_theta, self.config
+        tiles = -(-lev.ny // kpois.TILE) * -(-lev.nx // kpois.TILE)
+        wp.launch_tiled(kpois.tile_smoother_kernel(sweeps), dim=(n, K, tiles), block_dim=_BLOCK_DIM,
+                        device=self.device,
+                        inputs=[wp.float64(self._smooth_omega), wp.float64(cfg.min_fraction),
+                                int(correction is not None), wp.float64(self._correction_scale), lev.phi, lev.rhs,
+                                self._dirichlet, self._active, u_in if correction is None else correction, u_in],
+                        outputs=[u_out])
 
     def _block_vcycle(self, li: int) -> None:
         """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``)."""
