@@ -1,9 +1,10 @@
 """CUDA A/B of the Poisson stage in one process, pipeline end to end (20 k points), same card, same run.
 
 Variants of the committed code, switched at run time through module knobs (no file edits):
-  block      as committed: the coarse end of the hierarchy as one block V-cycle (256 threads a block)
+  default    as committed: tile smoother on the large levels, the coarse end as one block V-cycle
   block1024  the same with 1024 threads a block
-  percell    no block V-cycle: every level relaxed by per-cell launches (``_BLOCK_CELLS = 0``)
+  sweeps     per-cell sweep launches (two per sweep) instead of the tile smoother, block V-cycle kept
+  percell    per-cell launches on every level (no tile smoother, no block V-cycle)
 and, with ``AB_BASE=DIR`` (an older version installed there, e.g. ``git archive`` of a commit, then
 ``pip install --no-deps --target DIR``), the same loop run on that code in a subprocess ("base").
 
@@ -22,7 +23,8 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-VARIANTS = {"block": {}, "block1024": {"_BLOCK_DIM": 1024}, "percell": {"_BLOCK_CELLS": 0}}
+VARIANTS = {"default": {}, "block1024": {"_BLOCK_DIM": 1024}, "sweeps": {"_TILE_SMOOTHER": "never"},
+            "percell": {"_TILE_SMOOTHER": "never", "_BLOCK_CELLS": 0}}
 
 
 def run(label, size, K, frames, device):
