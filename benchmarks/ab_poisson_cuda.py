@@ -2,7 +2,8 @@
 
 Variants of the committed code, switched at run time through module knobs (no file edits):
   default    as committed: tile smoother on the large levels, the coarse end as one block V-cycle
-  block1024  the same with 1024 threads a block
+  block1024  the same with 1024 threads a block of the block V-cycle
+  tilefull   the tile smoother with one thread per cell of its region (576 for 2 sweeps) instead of 256
   sweeps     per-cell sweep launches (two per sweep) instead of the tile smoother, block V-cycle kept
   percell    per-cell launches on every level (no tile smoother, no block V-cycle)
 and, with ``AB_BASE=DIR`` (an older version installed there, e.g. ``git archive`` of a commit, then
@@ -23,7 +24,7 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-VARIANTS = {"default": {}, "block1024": {"_BLOCK_DIM": 1024}, "sweeps": {"_TILE_SMOOTHER": "never"},
+VARIANTS = {"default": {}, "block1024": {"_BLOCK_DIM": 1024}, "tilefull": {"_TILE_BLOCK_DIM": 0}, "sweeps": {"_TILE_SMOOTHER": "never"},
             "percell": {"_TILE_SMOOTHER": "never", "_BLOCK_CELLS": 0}}
 
 
