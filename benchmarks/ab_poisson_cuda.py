@@ -6,6 +6,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
   tilefull   the tile smoother with one thread per cell of its region (576 for 2 sweeps) instead of 256
   sweeps     per-cell sweep launches (two per sweep) instead of the tile smoother, block V-cycle kept
   percell    per-cell launches on every level (no tile smoother, no block V-cycle)
+  s3, s4     3 + 3 / 4 + 4 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
+  ...t32     tiles of 32 x 32 cells instead of 16 x 16; ...full: one thread per cell of the region
 and, with ``AB_BASE=DIR`` (an older version installed there, e.g. ``git archive`` of a commit, then
 ``pip install --no-deps --target DIR``), the same loop run on that code in a subprocess ("base").
 
@@ -35,12 +37,14 @@ def run(label, size, K, frames, device):
     from layered_safety.footprint import Footprint
     from layered_safety.pipeline import PerceptionPipeline
 
-    saved = {name: getattr(P, name) for name in VARIANTS.get(label, {}) if hasattr(P, name)}
-    for name, value in VARIANTS.get(label, {}).items():
+    knobs = dict(VARIANTS.get(label, {}))
+    config = knobs.pop("config", {})
+    saved = {name: getattr(P, name) for name in knobs if hasattr(P, name)}
+    for name, value in knobs.items():
         setattr(P, name, value)
     try:
         cl = bench_clouds(20000, 4)
-        p = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(), PoissonConfig(num_theta=K),
+        p = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(), PoissonConfig(num_theta=K, **config),
                                device=device)
         lat, cyc = [], []
         for k in range(frames):

@@ -1051,22 +1051,23 @@ def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
 
 # ---------------------------------------------------------------------------------------------------------------
 # Tile smoother: all the red-black Gauss-Seidel sweeps of one smoothing step in one launch. Each block owns a
-# TILE x TILE tile and relaxes it together with a halo of 2 x sweeps cells in shared memory: every half sweep
+# tile x tile tile and relaxes it together with a halo of 2 x sweeps cells in shared memory: every half sweep
 # leaves one more ring at the region's edge stale, so after 2 x sweeps half sweeps the tile holds exactly what
 # the global sweeps (``sweep``) give. Reads ``u_in`` (optionally plus the prolonged coarse correction) and
 # writes ``u_out``: the result does not depend on the order blocks run in.
 
-TILE = 16
 _TILE_KERNELS = {}
 
 
-def tile_smoother_kernel(sweeps: int):
-    """The kernel of ``sweeps`` exact red-black sweeps per launch (see above). Launch with ``wp.launch_tiled``
-    over [w, k, ceil(ny / TILE) ceil(nx / TILE)] (tiles row-major). Cached per sweep count."""
-    key = int(sweeps)
+def tile_smoother_kernel(sweeps: int, tile: int = 16):
+    """The kernel of ``sweeps`` exact red-black sweeps per launch on ``tile`` x ``tile`` tiles (see above).
+    Launch with ``wp.launch_tiled`` over [w, k, ceil(ny / tile) ceil(nx / tile)] (tiles row-major). Cached per
+    (sweeps, tile); shared memory 20 B per cell of the (tile + 4 sweeps)^2 region."""
+    key = (int(sweeps), int(tile))
     if key in _TILE_KERNELS:
         return _TILE_KERNELS[key]
-    HALO = 2 * key
+    SWEEPS, TILE = key
+    HALO = 2 * SWEEPS
     SIDE = TILE + 2 * HALO
     CELLS = SIDE * SIDE
     SLOTS = CELLS + 1  # the last is written by threads without a cell (every thread must reach each tile write)
@@ -1135,7 +1136,7 @@ def tile_smoother_kernel(sweeps: int):
             U[slot] = v
             B[slot] = b
             Q[slot] = q
-        for _s in range(key * act):
+        for _s in range(SWEEPS * act):
             for color in range(2):
                 for j in range((CELLS + bd - 1) // bd):
                     c = j * bd + lane

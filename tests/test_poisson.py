@@ -487,13 +487,16 @@ def _solved(device, n=(76, 52), K=3, seed=21):
     return psf
 
 
-@pytest.mark.parametrize("sweeps", [1, 2, 3])
+@pytest.mark.parametrize("sweeps,tile", [(1, 16), (2, 16), (3, 16), (2, 8), (4, 32)])
 @pytest.mark.parametrize("with_correction", [False, True])
-def test_tile_smoother_gives_the_global_red_black_sweeps(device, sweeps, with_correction):
+def test_tile_smoother_gives_the_global_red_black_sweeps(device, sweeps, tile, with_correction, monkeypatch):
     """One launch of the tile smoother (halo of 2 x sweeps cells) = the per-level sweeps (after the prolongation
     of a coarse correction), on a grid that is no multiple of the tile and on a coarser level."""
     import warp as wp
 
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_TILE", tile)
     psf = _solved(device)
     rng = np.random.default_rng(sweeps)
     for li in (0, 1):

@@ -556,32 +556,36 @@ def profile_stages(device, nx: int, ny: int, num_theta: int, num_points: int, fr
         e0, e1 = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
     per_frame = []
     launches = {}
-    orig = wp.launch
+    originals = {"launch": wp.launch, "launch_tiled": wp.launch_tiled}
 
-    def timed(kernel, *args, **kwargs):
-        if not device.is_cuda:  # CPU launches are synchronous
-            start = time.perf_counter()
-            out = orig(kernel, *args, **kwargs)
-            ms = (time.perf_counter() - start) * 1e3
-        else:
-            device.stream.record_event(e0)
-            out = orig(kernel, *args, **kwargs)
-            device.stream.record_event(e1)
-            wp.synchronize_event(e1)
-            ms = wp.get_event_elapsed_time(e0, e1)
-        stage = _stage_of(kernel.key)
-        acc[stage] = acc.get(stage, 0.0) + ms
-        launches[stage] = launches.get(stage, 0) + 1
-        return out
+    def timer(orig):
+        def timed(kernel, *args, **kwargs):
+            if not device.is_cuda:  # CPU launches are synchronous
+                start = time.perf_counter()
+                out = orig(kernel, *args, **kwargs)
+                ms = (time.perf_counter() - start) * 1e3
+            else:
+                device.stream.record_event(e0)
+                out = orig(kernel, *args, **kwargs)
+                device.stream.record_event(e1)
+                wp.synchronize_event(e1)
+                ms = wp.get_event_elapsed_time(e0, e1)
+            stage = _stage_of(kernel.key)
+            acc[stage] = acc.get(stage, 0.0) + ms
+            launches[stage] = launches.get(stage, 0) + 1
+            return out
+        return timed
 
-    wp.launch = timed
+    for name, orig in originals.items():
+        setattr(wp, name, timer(orig))
     try:
         for _ in range(frames):
             acc = {}
             m, f = pipe.update(*src.next())
             per_frame.append(acc)
     finally:
-        wp.launch = orig
+        for name, orig in originals.items():
+            setattr(wp, name, orig)
     d = f.diagnostics
     stages = {s: float(np.median([fr.get(s, 0.0) for fr in per_frame])) for s in
               ("mapping", "lifting", "forcing", "solve", "derivatives")}

@@ -117,6 +117,8 @@ _BLOCK_CELLS = 1024
 block V-cycle (``kernels.poisson.block_vcycle_kernel``: every such level in shared memory, one launch)."""
 _BLOCK_DIM = 256
 """Threads per block of the block V-cycle and of the reductions on CUDA."""
+_TILE = 16
+"""Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps)^2 region)."""
 _TILE_BLOCK_DIM = 256
 """Threads per block of the tile smoother (0: one per cell of its region, e.g. 576 for 2 sweeps)."""
 _TILE_SMOOTHER = "cuda"
@@ -749,9 +751,9 @@ class PoissonSafetyFunction:
         """``u_out`` = ``sweeps`` red-black sweeps of ``u_in`` (+ the prolonged ``correction``), the same values as
         ``_relax`` (after ``_prolong``) gives, in one launch (``kernels.poisson.tile_smoother_kernel``)."""
         n, K, cfg = self.nworld, self.config.num_theta, self.config
-        tiles = -(-lev.ny // kpois.TILE) * -(-lev.nx // kpois.TILE)
-        block = _TILE_BLOCK_DIM or min(1024, -(-(kpois.TILE + 4 * sweeps) ** 2 // 32) * 32)
-        wp.launch_tiled(kpois.tile_smoother_kernel(sweeps), dim=(n, K, tiles), block_dim=block,
+        tiles = -(-lev.ny // _TILE) * -(-lev.nx // _TILE)
+        block = _TILE_BLOCK_DIM or min(1024, -(-(_TILE + 4 * sweeps) ** 2 // 32) * 32)
+        wp.launch_tiled(kpois.tile_smoother_kernel(sweeps, _TILE), dim=(n, K, tiles), block_dim=block,
                         device=self.device,
                         inputs=[wp.float64(self._smooth_omega), wp.float64(cfg.min_fraction),
                                 int(correction is not None), wp.float64(self._correction_scale), lev.phi, lev.rhs,
