@@ -1051,9 +1051,9 @@ def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
 
 # ---------------------------------------------------------------------------------------------------------------
 # Tile smoother: all the red-black Gauss-Seidel sweeps of one smoothing step in one launch. Each block owns a
-# tile x tile tile and relaxes it together with a halo of 2 x sweeps cells in shared memory: every half sweep
-# leaves one more ring at the region's edge stale, so after 2 x sweeps half sweeps the tile holds exactly what
-# the global sweeps (``sweep``) give. Reads ``u_in`` (optionally plus the prolonged coarse correction) and
+# tile x tile tile and relaxes it together with a halo of 2 x sweeps + 1 cells in shared memory: every half sweep
+# leaves one more ring at the region's edge stale, so after 2 x sweeps half sweeps the tile and the ring around it
+# hold exactly what the global sweeps (``sweep``) give, and the tile's residuals are exact too. Reads ``u_in`` (optionally plus the prolonged coarse correction) and
 # writes ``u_out``: the result does not depend on the order blocks run in.
 
 _TILE_KERNELS = {}
@@ -1062,12 +1062,18 @@ _TILE_KERNELS = {}
 def tile_smoother_kernel(sweeps: int, tile: int = 16):
     """The kernel of ``sweeps`` exact red-black sweeps per launch on ``tile`` x ``tile`` tiles (see above).
     Launch with ``wp.launch_tiled`` over [w, k, ceil(ny / tile) ceil(nx / tile)] (tiles row-major). Cached per
-    (sweeps, tile); shared memory 20 B per cell of the (tile + 4 sweeps)^2 region."""
+    (sweeps, tile); shared memory 20 B per cell of the (tile + 4 sweeps + 2)^2 region.
+
+    One more halo ring than the sweeps need makes the residual of every tile cell exact after them, so the same
+    launch can also restrict it to the coarse level (``residual_mode`` 1, as ``restrict_residual``; ``tile`` even)
+    or accumulate the residual norms (``residual_mode`` 2, as ``residual_norms``)."""
     key = (int(sweeps), int(tile))
     if key in _TILE_KERNELS:
         return _TILE_KERNELS[key]
     SWEEPS, TILE = key
-    HALO = 2 * SWEEPS
+    HALO = 2 * SWEEPS + 1
+    HALF = TILE // 2
+    TILE_SLOTS = TILE * TILE + 1
     SIDE = TILE + 2 * HALO
     CELLS = SIDE * SIDE
     SLOTS = CELLS + 1  # the last is written by threads without a cell (every thread must reach each tile write)
@@ -1085,11 +1091,18 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
         active: wp.array(dtype=int),
         e: wp.array4d(dtype=wp.float64),
         u_in: wp.array4d(dtype=wp.float64),
+        residual_mode: int,
         # Out:
         u_out: wp.array4d(dtype=wp.float64),
+        rhs_coarse_out: wp.array4d(dtype=wp.float64),
+        u_coarse_out: wp.array4d(dtype=wp.float64),
+        r2_out: wp.array(dtype=wp.float64),
+        b2_out: wp.array(dtype=wp.float64),
     ):
         """u_out = the sweeps from u_in (+ scale x the prolonged coarse correction ``e`` where ``prolong`` is 1,
-        as ``prolong_add``); inactive worlds are copied unchanged."""
+        as ``prolong_add``); inactive worlds are copied unchanged. Then, by ``residual_mode``: 1, the coarse
+        right-hand side (sum of the four children's residuals) and a zero coarse correction; 2, ||b - A u||^2 and
+        ||b||^2 added to ``r2_out`` / ``b2_out`` per world."""
         w, k, t, lane = wp.tid()
         ny = phi.shape[2]
         nx = phi.shape[3]
@@ -1172,15 +1185,59 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
                             else:
                                 v = v + omega * ((S - B[c]) / W - v)
                     U[slot] = v
+        R = wp.tile_zeros(shape=TILE_SLOTS, dtype=wp.float64, storage="shared")
+        r2 = zero
+        b2 = zero
         for j in range((TILE * TILE + bd - 1) // bd):
             c = j * bd + lane
+            slot = TILE * TILE
+            r = zero
             if c < TILE * TILE:
                 iy = c // TILE
                 ix = c - iy * TILE
                 gx = gx0 + HALO + ix
                 gy = gy0 + HALO + iy
+                slot = c
                 if gx < nx and gy < ny:
-                    u_out[w, k, gy, gx] = U[(iy + HALO) * SIDE + ix + HALO]
+                    h = (iy + HALO) * SIDE + ix + HALO
+                    u_out[w, k, gy, gx] = U[h]
+                    if residual_mode != 0:
+                        il = 0
+                        ir = 0
+                        id = 0
+                        iu = 0
+                        if gx > 0:
+                            il = 1
+                        if gx < nx - 1:
+                            ir = 1
+                        if gy > 0:
+                            id = 1
+                        if gy < ny - 1:
+                            iu = 1
+                        W, S, pinned = cut_cell_row(Q[h], Q[h - 1], Q[h + 1], Q[h - SIDE], Q[h + SIDE], il, ir, id, iu,
+                                                    U[h - 1], U[h + 1], U[h - SIDE], U[h + SIDE], d, s_min)
+                        r = -U[h]
+                        if pinned == 0:
+                            r = B[h] - (S - W * U[h])
+                        r2 += r * r
+                        b2 += B[h] * B[h]
+            if residual_mode == 1:
+                R[slot] = r
+        if residual_mode == 1:
+            for j in range((HALF * HALF + bd - 1) // bd):
+                c = j * bd + lane
+                if c < HALF * HALF:
+                    cy = c // HALF
+                    cx = c - cy * HALF
+                    cgx = gx0 + HALO + 2 * cx
+                    cgy = gy0 + HALO + 2 * cy
+                    if cgx < nx and cgy < ny:
+                        f = 2 * cy * TILE + 2 * cx
+                        rhs_coarse_out[w, k, cgy // 2, cgx // 2] = R[f] + R[f + 1] + R[f + TILE] + R[f + TILE + 1]
+                        u_coarse_out[w, k, cgy // 2, cgx // 2] = zero
+        if residual_mode == 2:
+            wp.tile_atomic_add(r2_out, wp.tile_sum(wp.tile(r2)), offset=w)
+            wp.tile_atomic_add(b2_out, wp.tile_sum(wp.tile(b2)), offset=w)
 
     _TILE_KERNELS[key] = smooth_tiles
     return smooth_tiles

@@ -514,6 +514,25 @@ def test_tile_smoother_gives_the_global_red_black_sweeps(device, sweeps, tile, w
         psf._smooth_tiles(lev, sweeps, u_in, u_out, coarse.u if with_correction else None)
         assert np.max(np.abs(u_out.numpy() - expected)) <= 1e-12 * np.max(np.abs(expected))
         assert np.array_equal(u_in.numpy(), u0)  # the input is only read
+        # The same launch restricting the residual: coarse.rhs as _restrict gives it, coarse.u = 0.
+        coarse_u = wp.clone(coarse.u)  # the correction (_restrict zeroes coarse.u)
+        psf._restrict(lev, coarse, wp.array(expected, dtype=wp.float64, device=device))
+        rhs_ref = coarse.rhs.numpy().copy()
+        coarse.rhs.zero_()
+        coarse.u.fill_(7.0)
+        psf._smooth_tiles(lev, sweeps, u_in, u_out, coarse_u if with_correction else None, coarse=coarse)
+        assert np.max(np.abs(coarse.rhs.numpy() - rhs_ref)) <= 1e-10 * np.max(np.abs(rhs_ref))
+        assert not np.any(coarse.u.numpy())
+        if li == 0:  # ... or accumulating the residual norms, as _norms does
+            lev.u.assign(expected)
+            psf._r2.zero_()
+            psf._b2.zero_()
+            psf._norms()
+            ref = psf._r2.numpy()[0], psf._b2.numpy()[0]
+            psf._r2.zero_()
+            psf._b2.zero_()
+            psf._smooth_tiles(lev, sweeps, u_in, u_out, coarse_u if with_correction else None, norms=True)
+            assert np.allclose([psf._r2.numpy()[0], psf._b2.numpy()[0]], ref, rtol=1e-9)
 
 
 def test_tile_smoother_leaves_inactive_worlds_unchanged(device):

@@ -264,10 +264,12 @@ class PoissonSafetyFunction:
         # slice) or, on CUDA, by the tile smoother (kernels.poisson.tile_smoother_kernel: the same sweeps in one
         # launch per smoothing step, the prolongation fused into the post-smoothing one).
         self._tile_smoother = _TILE_SMOOTHER == "always" or (_TILE_SMOOTHER == "cuda" and dev.is_cuda)
+        last_smoothed = len(self._levels) - 1 if self._block_level is None else self._block_level
         if self._tile_smoother:
-            last_smoothed = len(self._levels) - 1 if self._block_level is None else self._block_level
             for lev in self._levels[:last_smoothed]:
                 lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
+        # The finest level's post-smoothing launch accumulates the residual norms of a V-cycle too.
+        self._fused_norms = self._tile_smoother and last_smoothed > 0
         self._block_kernel = None
         if self._block_level is not None:
             b = self._levels[self._block_level]
@@ -622,7 +624,8 @@ class PoissonSafetyFunction:
         if fmg:
             self._active.fill_(1)
             self._full_multigrid()
-        self._norms()
+        if not (fmg and self._fused_norms):
+            self._norms()
         wp.launch(kpois.start_solve, dim=1, device=dev,
                   inputs=[int(cfg.solver == "multigrid"), (cfg.pre_smooth + cfg.post_smooth) if fmg else 0, int(fmg),
                           self._r2, self._b2, wp.float64(cfg.tolerance)],
@@ -648,7 +651,7 @@ class PoissonSafetyFunction:
         self._vcycle(bottom)
         for li in range(bottom - 1, -1, -1):
             self._prolong(li)
-            self._vcycle(li)
+            self._vcycle(li, norms=li == 0 and self._fused_norms)
 
     def _restrict(self, fine, coarse, u=None) -> None:
         """Residual of ``fine`` (its solution ``u``, default ``fine.u``) restricted to ``coarse.rhs``
@@ -675,7 +678,8 @@ class PoissonSafetyFunction:
     def _solve_chunk(self) -> None:
         cfg = self.config
         wp.capture_if(self._mode, on_true=self._vcycle_top, on_false=self._sor_chunk)
-        self._norms()
+        if not self._fused_norms:
+            self._norms()
         wp.launch(kpois.check_convergence, dim=1, device=self.device,
                   inputs=[wp.float64(cfg.tolerance),
                           cfg.pre_smooth + cfg.post_smooth if len(self._levels) > 1 else self._coarsest_sweeps,
@@ -721,11 +725,15 @@ class PoissonSafetyFunction:
     def _sor_chunk(self) -> None:
         top = self._levels[0]
         self._relax(top, self.config.check_every, top.omega)
+        if self._fused_norms:  # the V-cycle branch accumulates them itself
+            self._norms()
 
     def _vcycle_top(self) -> None:
-        self._vcycle(0)
+        self._vcycle(0, norms=self._fused_norms)
 
-    def _vcycle(self, li: int) -> None:
+    def _vcycle(self, li: int, norms: bool = False) -> None:
+        """One V-cycle from level ``li`` down; with ``norms`` (level 0 under the tile smoother only) its last
+        launch also accumulates the residual norms (``_fused_norms``)."""
         cfg = self.config
         lev = self._levels[li]
         if li == self._block_level:
@@ -735,11 +743,10 @@ class PoissonSafetyFunction:
             self._relax(lev, self._coarsest_sweeps, lev.omega)
             return
         coarse = self._levels[li + 1]
-        if self._tile_smoother:  # u -> u2 (pre-smoothed) -> u (prolonged correction added, post-smoothed)
-            self._smooth_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, None)
-            self._restrict(lev, coarse, lev.u2)
+        if self._tile_smoother:  # u -> u2 (pre-smoothed, residual restricted) -> u (correction added, post-smoothed)
+            self._smooth_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, None, coarse=coarse)
             self._vcycle(li + 1)
-            self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u)
+            self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u, norms=norms)
             return
         self._relax(lev, cfg.pre_smooth, self._smooth_omega)
         self._restrict(lev, coarse)
@@ -747,18 +754,23 @@ class PoissonSafetyFunction:
         self._prolong(li)
         self._relax(lev, cfg.post_smooth, self._smooth_omega)
 
-    def _smooth_tiles(self, lev: _Level, sweeps: int, u_in, u_out, correction) -> None:
+    def _smooth_tiles(self, lev: _Level, sweeps: int, u_in, u_out, correction, coarse: _Level | None = None,
+                      norms: bool = False) -> None:
         """``u_out`` = ``sweeps`` red-black sweeps of ``u_in`` (+ the prolonged ``correction``), the same values as
-        ``_relax`` (after ``_prolong``) gives, in one launch (``kernels.poisson.tile_smoother_kernel``)."""
+        ``_relax`` (after ``_prolong``) gives, in one launch (``kernels.poisson.tile_smoother_kernel``); the same
+        launch restricts the residual to ``coarse`` (as ``_restrict``) or, with ``norms``, accumulates the
+        residual norms (as ``_norms``)."""
         n, K, cfg = self.nworld, self.config.num_theta, self.config
         tiles = -(-lev.ny // _TILE) * -(-lev.nx // _TILE)
-        block = _TILE_BLOCK_DIM or min(1024, -(-(_TILE + 4 * sweeps) ** 2 // 32) * 32)
+        block = _TILE_BLOCK_DIM or min(1024, -(-(_TILE + 4 * sweeps + 2) ** 2 // 32) * 32)
+        mode = 1 if coarse is not None else (2 if norms else 0)
         wp.launch_tiled(kpois.tile_smoother_kernel(sweeps, _TILE), dim=(n, K, tiles), block_dim=block,
                         device=self.device,
                         inputs=[wp.float64(self._smooth_omega), wp.float64(cfg.min_fraction),
                                 int(correction is not None), wp.float64(self._correction_scale), lev.phi, lev.rhs,
-                                self._dirichlet, self._active, u_in if correction is None else correction, u_in],
-                        outputs=[u_out])
+                                self._dirichlet, self._active, u_in if correction is None else correction, u_in,
+                                mode],
+                        outputs=[u_out, (coarse or lev).rhs, (coarse or lev).u, self._r2, self._b2])
 
     def _block_vcycle(self, li: int) -> None:
         """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``)."""
