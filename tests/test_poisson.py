@@ -556,8 +556,8 @@ def test_block_vcycle_matches_the_per_level_vcycle(device):
     lev = psf._levels[1]
     rhs = np.random.default_rng(5).normal(size=lev.rhs.shape)
     results = []
-    for block in (1, None):
-        psf._block_level = block
+    for block in (1, None):  # the reference: per-level sweeps, restriction and prolongation launches
+        psf._block_level, psf._tile_smoother = block, False
         lev.rhs.assign(rhs)
         lev.u.zero_()
         psf._vcycle(1)

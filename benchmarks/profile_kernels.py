@@ -1,0 +1,72 @@
+"""Device time of every kernel of one uncaptured perception frame, by kernel (CUDA events around each launch).
+
+    python benchmarks/profile_kernels.py [SIZE K] [VARIANT ...]    # variants as in ab_poisson_cuda.py
+"""
+import sys
+import time
+
+import numpy as np
+import warp as wp
+
+wp.config.log_level = wp.LOG_WARNING
+
+
+def main():
+    import layered_safety.poisson as P
+    from ab_poisson_cuda import VARIANTS
+    from layered_safety import MapConfig, PoissonConfig
+    from layered_safety.bench import bench_clouds, frame_pose
+    from layered_safety.footprint import Footprint
+    from layered_safety.pipeline import PerceptionPipeline
+
+    size, K = (int(sys.argv[1]), int(sys.argv[2])) if len(sys.argv) > 2 else (120, 18)
+    labels = sys.argv[3:] or ["default"]
+    device = wp.get_device("cuda:0")
+    cl = bench_clouds(20000, 4)
+    for label in labels:
+        knobs = dict(VARIANTS[label])
+        config = knobs.pop("config", {})
+        saved = {n: getattr(P, n) for n in knobs}
+        for n, v in knobs.items():
+            setattr(P, n, v)
+        pipe = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(),
+                                  PoissonConfig(num_theta=K, **config), device=device, use_graph=False)
+        for k in range(4):
+            pipe.update(cl[k % 4], frame_pose(k), 0.05 * (k + 1))
+        wp.synchronize_device(device)
+        e0, e1 = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
+        acc, cnt = {}, {}
+        originals = {"launch": wp.launch, "launch_tiled": wp.launch_tiled}
+
+        def timer(orig):
+            def timed(kernel, *a, **kw):
+                device.stream.record_event(e0)
+                out = orig(kernel, *a, **kw)
+                device.stream.record_event(e1)
+                wp.synchronize_event(e1)
+                key = kernel.key.split("__locals__")[-1] + str(kw.get("dim", ""))
+                acc[key] = acc.get(key, 0.0) + wp.get_event_elapsed_time(e0, e1)
+                cnt[key] = cnt.get(key, 0) + 1
+                return out
+            return timed
+
+        for n, f in originals.items():
+            setattr(wp, n, timer(f))
+        try:
+            s = time.perf_counter()
+            _, field = pipe.update(cl[0], frame_pose(4), 0.25)
+            wall = time.perf_counter() - s
+        finally:
+            for n, f in originals.items():
+                setattr(wp, n, f)
+            for n, v in saved.items():
+                setattr(P, n, v)
+        print(f"== {size}x{size}x{K} {label}: {sum(acc.values()):.3f} ms device in {sum(cnt.values())} launches, "
+              f"cycles {field.diagnostics.cycles}, wall {wall * 1e3:.1f} ms")
+        for key, ms in sorted(acc.items(), key=lambda x: -x[1])[:12]:
+            print(f"  {ms:8.3f} ms {cnt[key]:4d}x {ms / cnt[key] * 1e3:8.1f} us  {key}")
+
+
+if __name__ == "__main__":
+    sys.path.insert(0, __import__("os").path.dirname(__file__))
+    main()
