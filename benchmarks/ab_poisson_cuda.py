@@ -2,12 +2,12 @@
 
 Variants of the committed code, switched at run time through module knobs (no file edits):
   default    as committed: tile smoother on the large levels, the coarse end as one block V-cycle
-  block1024  the same with 1024 threads a block of the block V-cycle
-  tilefull   the tile smoother with one thread per cell of its region (576 for 2 sweeps) instead of 256
+  b512       512 threads a block of the block V-cycle (1024 needs more registers than a block has)
+  t512       512 threads a block of the tile smoother
   sweeps     per-cell sweep launches (two per sweep) instead of the tile smoother, block V-cycle kept
   percell    per-cell launches on every level (no tile smoother, no block V-cycle)
-  s3, s4     3 + 3 / 4 + 4 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
-  ...t32     tiles of 32 x 32 cells instead of 16 x 16; ...full: one thread per cell of the region
+  s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
+  t32        tiles of 32 x 32 cells instead of 16 x 16
 and, with ``AB_BASE=DIR`` (an older version installed there, e.g. ``git archive`` of a commit, then
 ``pip install --no-deps --target DIR``), the same loop run on that code in a subprocess ("base").
 
@@ -26,8 +26,14 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-VARIANTS = {"default": {}, "block1024": {"_BLOCK_DIM": 1024}, "tilefull": {"_TILE_BLOCK_DIM": 0}, "sweeps": {"_TILE_SMOOTHER": "never"},
-            "percell": {"_TILE_SMOOTHER": "never", "_BLOCK_CELLS": 0}}
+VARIANTS = {"default": {}, "b512": {"_BLOCK_DIM": 512}, "t512": {"_TILE_BLOCK_DIM": 512},
+            "t512b512": {"_TILE_BLOCK_DIM": 512, "_BLOCK_DIM": 512},
+            "sweeps": {"_TILE_SMOOTHER": "never"},
+            "sweeps_s3": {"_TILE_SMOOTHER": "never", "config": {"pre_smooth": 3, "post_smooth": 3}},
+            "percell": {"_TILE_SMOOTHER": "never", "_BLOCK_CELLS": 0},
+            "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
+            "s3t32": {"_TILE": 32, "_TILE_BLOCK_DIM": 512, "config": {"pre_smooth": 3, "post_smooth": 3}},
+            "t32": {"_TILE": 32, "_TILE_BLOCK_DIM": 512}}
 
 
 def run(label, size, K, frames, device):

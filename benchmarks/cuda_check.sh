@@ -32,11 +32,12 @@ if [ "$QUICK" = 1 ]; then
 else
   files="tests/"
 fi
-timeout 400 python3 -m pytest -q -p no:cacheprovider --continue-on-collection-errors -k "not cpu" $files \
+timeout 400 python3 -m pytest -q -p no:cacheprovider --continue-on-collection-errors -k "${TESTS_K:-not cpu}" $files \
   > "$OUT/tests_cuda.txt" 2>&1
 grep -E "passed|failed" "$OUT/tests_cuda.txt" | tail -1
 grep -E "^(FAILED|ERROR)" "$OUT/tests_cuda.txt" | cut -c1-160 | head -20
 AB_BASE=$ab_base AB_SIZES=${AB_SIZES:-all} timeout 240 python3 benchmarks/ab_poisson_cuda.py 2>&1 | tail -10
+python3 benchmarks/profile_kernels.py 120 18 default sweeps 2>&1 | tail -30 > "$OUT/profile.txt"; head -16 "$OUT/profile.txt"
 if [ "$QUICK" = 1 ]; then sizes="120x120x18,256x256x32"; else sizes="120x120x18,256x256x32,512x512x64"; fi
 timeout 300 python3 -m layered_safety.cli bench --device cuda:0 --sizes $sizes --frames 20 --no-baselines \
   --solver multigrid --json "$OUT/bench_cuda.json" 2>&1 | tail -14

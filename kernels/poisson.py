@@ -33,6 +33,12 @@ def cut_cell_row(p: float, ql: float, qr: float, qd: float, qu: float, il: int, 
                  ul: wp.float64, ur: wp.float64, ud: wp.float64, uu: wp.float64, dirichlet: int, s_min: wp.float64):
     """(W, S, pinned) of a cell with clearance p from its four neighbours' clearances q, inside-window flags i and
     values u (-x, +x, -y, +y): the one place of the Shortley-Weller arithmetic (global arrays and block tiles)."""
+    if il == 1 and ir == 1 and id == 1 and iu == 1 and p != 0.0:
+        # Fast path (most cells): all four neighbours inside the window on the same side, the plain 5-point row
+        # (no divisions; the general formulas below give the same W = 4 and S).
+        pos = p > 0.0
+        if (ql > 0.0) == pos and (qr > 0.0) == pos and (qd > 0.0) == pos and (qu > 0.0) == pos:
+            return wp.float64(4.0), ul + ur + ud + uu, 0
     two = wp.float64(2.0)
     sl, al, vl = arm(p, il, ql, ul, dirichlet)
     sr, ar, vr = arm(p, ir, qr, ur, dirichlet)
