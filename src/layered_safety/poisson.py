@@ -74,11 +74,20 @@ the tolerance.
 
 Devices
 -------
-The same arithmetic runs in two kernel forms: on CUDA one thread per cell (two launches per red-black
-sweep; the coarsest level one thread per slice); on the CPU, where Warp runs threads one after another,
-one thread per slice (all sweeps of a smoothing step in one launch) or per row, and a per-level mask of
-plain 5-point cells that skips the Shortley-Weller arithmetic. The convergence loop is a
-``wp.capture_while`` on a device flag (checked on the host each V-cycle on the CPU).
+The same arithmetic runs in several kernel forms (one Shortley-Weller row, ``kernels.poisson.cut_cell_row``):
+
+* the coarse end of the hierarchy, from the first level of at most ``_BLOCK_CELLS`` (1024) cells a slice down, is
+  one *block V-cycle* per launch (``block_vcycle_kernel``): one thread block per (world, slice) holds all those
+  levels in shared memory and runs their smoothing, restriction, coarse clearances and prolongation itself;
+* on CUDA the larger levels use the *tile smoother* (``tile_smoother_kernel``): one launch per smoothing step,
+  each block relaxing a 16 x 16 tile with a halo of 2 sweeps + 1 cells, which gives exactly the global red-black
+  sweeps; the pre-smoothing launch also restricts the residual, the post-smoothing one adds the prolonged
+  correction first and (finest level) accumulates the residual norms, so a V-cycle is 2 launches per large level
+  + 1 + the convergence check;
+* on the CPU, where Warp runs threads one after another, one thread per slice (all sweeps of a smoothing step in
+  one launch) or per row, with a per-level mask of plain 5-point cells.
+
+The convergence loop is a ``wp.capture_while`` on a device flag (checked on the host each V-cycle on the CPU).
 
 Time
 ----
