@@ -11,7 +11,7 @@ Variants of the committed code, switched at run time through module knobs (no fi
 and, with ``AB_BASE=DIR`` (an older version installed there, e.g. ``git archive`` of a commit, then
 ``pip install --no-deps --target DIR``), the same loop run on that code in a subprocess ("base").
 
-    python benchmarks/ab_poisson_cuda.py            # AB_SIZES=120 for 120 x 120 x 18 only
+    python benchmarks/ab_poisson_cuda.py            # AB_SIZES=120 for 120 x 120 x 18 only, AB_VARIANTS=a,b
 
 Prints a table; writes ``$OUT/ab.json`` (or ``/tmp/ab.json``).
 """
@@ -80,7 +80,8 @@ def main():
     base = os.environ.get("AB_BASE")
     out = []
     for size, K in sizes:
-        labels = list(VARIANTS) + (["base"] if base else [])
+        chosen = os.environ.get("AB_VARIANTS")
+        labels = (chosen.split(",") if chosen else list(VARIANTS)) + (["base"] if base else [])
         for label in labels:
             try:
                 if label == "base":
