@@ -130,6 +130,7 @@ def scatter_boundary(
     bbox: wp.array(dtype=wp.vec4),
     count: wp.array(dtype=int),
     cells: wp.array2d(dtype=wp.vec2i),
+    split_rows: int,
     # Out:
     phi_out: wp.array4d(dtype=float),
 ):
@@ -138,8 +139,10 @@ def scatter_boundary(
     by the clamp reach. For convex footprints (``kind`` 1 polygon, 2 disc), each row is cut to the interval
     where the value can be below the clamp (``outer_offset``), and cells deeper inside than the clamp
     (``inner_offset``) get -clamp without evaluating sd_F; ``kind`` 0 evaluates the whole box.
-    Launch over [w, k, capacity]; threads past ``count[w]`` return."""
-    w, k, i = wp.tid()
+    Launch over [w, k, capacity, rows]; threads past ``count[w]`` return. ``split_rows`` 1: thread r does row
+    y0 + r of the box only (rows >= the box height in cells; the GPU form: many short threads); 0: every row
+    (rows = 1; the CPU form). The minimum does not depend on the split."""
+    w, k, i, r = wp.tid()
     if i >= count[w]:
         return
     ny = phi_out.shape[2]
@@ -154,6 +157,9 @@ def scatter_boundary(
     y0 = wp.max(int(wp.ceil((py - b[3]) / resolution - 0.5)), 0)
     y1 = wp.min(int(wp.floor((py - b[2]) / resolution - 0.5)), ny - 1)
     disc = 0.70710678 * resolution
+    if split_rows == 1:
+        y0 = y0 + r
+        y1 = wp.min(y1, y0)
     for cy in range(y0, y1 + 1):
         qy = py - (float(cy) + 0.5) * resolution
         a0 = x0

@@ -220,6 +220,10 @@ class PoissonSafetyFunction:
             self._kind, self._inner_offset = 0, 0.0
         self._edges = wp.array(edges, dtype=wp.vec3, device=dev)
         self._bbox = wp.array(bbox, dtype=wp.vec4, device=dev)
+        # On CUDA the boundary sweep runs one thread per (boundary cell, slice, row of its box): enough threads
+        # for the GPU, and fewer atomics in a row per thread. Rows: the tallest box in cells, plus rounding.
+        self._split_rows = dev.is_cuda
+        self._scatter_rows = int(math.ceil(float(np.max(bbox[:, 3] - bbox[:, 2])) / res)) + 2
 
         # Per-frame inputs.
         self._graphs: dict[tuple, object] = {}
@@ -582,10 +586,11 @@ class PoissonSafetyFunction:
                       outputs=[self._boundary_count, self._boundary_cells])
             count = nx * ny if dev.is_cuda else int(self._boundary_count.numpy().max(initial=0))
             if count > 0:
-                wp.launch(klift.scatter_boundary, dim=(n, K, count), device=dev,
+                rows = self._scatter_rows if self._split_rows else 1
+                wp.launch(klift.scatter_boundary, dim=(n, K, count, rows), device=dev,
                           inputs=[res, self.clamp_value, self._num_vertices, self.footprint.radius, self._kind,
                                   self._inner_offset, self._outer_offset, self._verts, self._edges, self._bbox,
-                                  self._boundary_count, self._boundary_cells],
+                                  self._boundary_count, self._boundary_cells, int(self._split_rows)],
                           outputs=[self._phi])
         elif source == "discs":
             wp.launch(klift.lift_discs, dim=grid, device=dev,
