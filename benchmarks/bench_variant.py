@@ -1,0 +1,27 @@
+"""`layered-safety bench` with one of ab_poisson_cuda.py's solver variants applied (its module knobs; variants
+that change PoissonConfig fields are refused: the bench builds its own configs).
+
+    python benchmarks/bench_variant.py sweeps --device cuda:0 --sizes 120x120x18 --no-baselines --json out.json
+"""
+import os
+import sys
+
+sys.path.insert(0, os.path.dirname(__file__))
+
+
+def main():
+    import layered_safety.poisson as P
+    from ab_poisson_cuda import VARIANTS
+    from layered_safety.cli import main as cli_main
+
+    knobs = dict(VARIANTS[sys.argv[1]])
+    config = knobs.pop("config", {})
+    for name, value in knobs.items():
+        setattr(P, name, value)
+    if config:
+        raise SystemExit(f"variant {sys.argv[1]!r} changes PoissonConfig fields ({config}); not supported here")
+    return cli_main(["bench"] + sys.argv[2:])
+
+
+if __name__ == "__main__":
+    sys.exit(main())
