@@ -32,13 +32,14 @@ if [ "$QUICK" = 1 ]; then
 else
   files="tests/"
 fi
-timeout 400 python3 -m pytest -q -p no:cacheprovider --continue-on-collection-errors -k "${TESTS_K:-not cpu}" $files \
+files=${FILES:-$files}
+timeout ${TESTS_TIMEOUT:-400} python3 -m pytest -q -p no:cacheprovider --continue-on-collection-errors -k "${TESTS_K:-not cpu}" $files \
   > "$OUT/tests_cuda.txt" 2>&1
 grep -E "passed|failed" "$OUT/tests_cuda.txt" | tail -1
 grep -E "^(FAILED|ERROR)" "$OUT/tests_cuda.txt" | cut -c1-160 | head -20
-AB_BASE=$ab_base AB_SIZES=${AB_SIZES:-all} timeout 240 python3 benchmarks/ab_poisson_cuda.py 2>&1 | tail -10
+AB_BASE=$ab_base AB_SIZES=${AB_SIZES:-all} timeout ${AB_TIMEOUT:-240} python3 benchmarks/ab_poisson_cuda.py 2>&1 | tail -10
 timeout 120 python3 benchmarks/profile_kernels.py 120 18 default sweeps > "$OUT/profile.txt" 2>&1; grep -v Module "$OUT/profile.txt" | tail -28
 if [ "$QUICK" = 1 ]; then sizes="120x120x18,256x256x32"; else sizes="120x120x18,256x256x32,512x512x64"; fi
 sizes=${SIZES:-$sizes}
-timeout 300 python3 -m layered_safety.cli bench --device cuda:0 --sizes $sizes --frames 20 --no-baselines \
+timeout ${BENCH_TIMEOUT:-300} python3 -m layered_safety.cli bench --device cuda:0 --sizes $sizes --frames ${BENCH_FRAMES:-20} --no-baselines \
   --solver multigrid --json "$OUT/bench_cuda.json" 2>&1 | tail -14
