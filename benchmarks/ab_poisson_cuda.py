@@ -1,15 +1,14 @@
 """CUDA A/B of the Poisson stage in one process, pipeline end to end (20 k points), same card, same run.
 
 Variants of the committed code, switched at run time through module knobs (no file edits):
-  default    as committed: tile smoother on the large levels, the coarse end as one block V-cycle
+  default    as committed: per-cell sweep launches on the large levels, the coarse end as one block V-cycle
   b512       512 threads a block of the block V-cycle (1024 needs more registers than a block has)
-  t512       512 threads a block of the tile smoother
-  sweeps     per-cell sweep launches (two per sweep) instead of the tile smoother, block V-cycle kept
-  percell    per-cell launches on every level (no tile smoother, no block V-cycle)
+  percell    per-cell launches on every level (no block V-cycle)
   s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
-  t32        tiles of 32 x 32 cells instead of 16 x 16
-and, with ``AB_BASE=DIR`` (an older version installed there, e.g. ``git archive`` of a commit, then
-``pip install --no-deps --target DIR``), the same loop run on that code in a subprocess ("base").
+  tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
+  tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles
+and, with ``AB_BASE=DIR`` (a directory holding an older ``layered_safety`` package with its ``kernels`` inside;
+cuda_check.sh makes one from BASE), the same loop run on that code in a subprocess ("base").
 
     python benchmarks/ab_poisson_cuda.py            # AB_SIZES=120 for 120 x 120 x 18 only, AB_VARIANTS=a,b
 
@@ -26,14 +25,13 @@ import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
-VARIANTS = {"default": {}, "b512": {"_BLOCK_DIM": 512}, "t512": {"_TILE_BLOCK_DIM": 512},
-            "t512b512": {"_TILE_BLOCK_DIM": 512, "_BLOCK_DIM": 512},
-            "sweeps": {"_TILE_SMOOTHER": "never"},
-            "sweeps_s3": {"_TILE_SMOOTHER": "never", "config": {"pre_smooth": 3, "post_smooth": 3}},
-            "percell": {"_TILE_SMOOTHER": "never", "_BLOCK_CELLS": 0},
+TILE = {"_TILE_SMOOTHER": "cuda"}
+VARIANTS = {"default": {}, "b512": {"_BLOCK_DIM": 512},
+            "percell": {"_BLOCK_CELLS": 0},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
-            "s3t32": {"_TILE": 32, "_TILE_BLOCK_DIM": 512, "config": {"pre_smooth": 3, "post_smooth": 3}},
-            "t32": {"_TILE": 32, "_TILE_BLOCK_DIM": 512}}
+            "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},
+            "tile_s3": {**TILE, "config": {"pre_smooth": 3, "post_smooth": 3}},
+            "tile_t32": {**TILE, "_TILE": 32, "_TILE_BLOCK_DIM": 512}}
 
 
 def run(label, size, K, frames, device):

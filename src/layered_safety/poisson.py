@@ -79,11 +79,13 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row, ``ker
 * the coarse end of the hierarchy, from the first level of at most ``_BLOCK_CELLS`` (1024) cells a slice down, is
   one *block V-cycle* per launch (``block_vcycle_kernel``): one thread block per (world, slice) holds all those
   levels in shared memory and runs their smoothing, restriction, coarse clearances and prolongation itself;
-* on CUDA the larger levels use the *tile smoother* (``tile_smoother_kernel``): one launch per smoothing step,
-  each block relaxing a 16 x 16 tile with a halo of 2 sweeps + 1 cells, which gives exactly the global red-black
-  sweeps; the pre-smoothing launch also restricts the residual, the post-smoothing one adds the prolonged
-  correction first and (finest level) accumulates the residual norms, so a V-cycle is 2 launches per large level
-  + 1 + the convergence check;
+* on CUDA the larger levels are relaxed by one thread per cell, two launches per red-black sweep, with the
+  restriction, prolongation and residual norms (a block reduction) as launches of their own. The *tile smoother*
+  (``tile_smoother_kernel``, off by default, see ``_TILE_SMOOTHER``) does all the sweeps of a smoothing step in
+  one launch, each block relaxing a 16 x 16 tile with a halo of 2 sweeps + 1 cells, which gives exactly the
+  global red-black sweeps; its pre-smoothing launch also restricts the residual, its post-smoothing one adds
+  the prolonged correction first and (finest level) accumulates the residual norms: a V-cycle of 2 launches per
+  large level + 1 + the convergence check, instead of 10 per large level + 3;
 * on the CPU, where Warp runs threads one after another, one thread per slice (all sweeps of a smoothing step in
   one launch) or per row, with a per-level mask of plain 5-point cells.
 
@@ -130,9 +132,12 @@ _TILE = 16
 """Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps)^2 region)."""
 _TILE_BLOCK_DIM = 256
 """Threads per block of the tile smoother (0: one per cell of its region, e.g. 576 for 2 sweeps)."""
-_TILE_SMOOTHER = "cuda"
-"""Where the levels above the block level are smoothed by ``kernels.poisson.smooth_tiles`` (see ``_vcycle``):
-"cuda" (CUDA devices), "always" (also the CPU: tests) or "never"."""
+_TILE_SMOOTHER = "never"
+"""Where the levels above the block level are smoothed by ``kernels.poisson.tile_smoother_kernel`` (see
+``_vcycle``): "cuda" (CUDA devices), "always" (also the CPU: tests) or "never". Off by default: on an H100
+(2026-12-13, benchmarks/RESULTS.md) the per-cell sweep launches were faster (4.7 vs 7.4 ms a frame at
+120 x 120 x 18, 13.7 vs 35.5 ms at 256 x 256 x 32), measured before the plain-cell fast path of
+``cut_cell_row`` removed most of the tile kernel's divisions; not re-measured since."""
 _COARSEST_SWEEPS_PER_CELL = 2
 """SOR sweeps on the coarsest level per cell of its larger side."""
 _COARSEST_SWEEPS_MAX = 8
