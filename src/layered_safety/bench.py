@@ -477,7 +477,7 @@ def plot_latency(records: list[dict], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7.0, 4.2), dpi=120)
+    fig, ax = plt.subplots(figsize=(9.5, 4.2), dpi=120)
     series = {}
     for r in records:
         if r["stage"] != "pipeline":
@@ -501,7 +501,7 @@ def plot_latency(records: list[dict], path: str) -> None:
     ax.set_ylabel("perception update, median [ms]")
     ax.set_title("point cloud -> converged safety field, end to end")
     ax.grid(True, which="both", alpha=0.3)
-    ax.legend(fontsize=7)
+    ax.legend(fontsize=7, loc="upper left", bbox_to_anchor=(1.01, 1.0))  # beside the axes: no data hidden
     fig.tight_layout()
     fig.savefig(path)
     plt.close(fig)
