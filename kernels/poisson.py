@@ -1183,3 +1183,319 @@ def tile_smoother_kernel(sweeps: int):
 
     _TILE_KERNELS[key] = smooth_tiles
     return smooth_tiles
+
+# ---------------------------------------------------------------------------------------------- GCR acceleration
+# Restarted GCR(m) with the V-cycle as right preconditioner (``PoissonConfig.acceleration = "gcr"``). Per world w
+# and iteration with slot j (0 <= j < m; the restart clears the stored directions by starting again at j = 0):
+#
+#     z = M r                      (one V-cycle on A z = r from z = 0)
+#     q = A z,  beta_i = <AP_i, q>  (i < j; AP_i orthonormal)
+#     P_j = z - sum beta_i P_i,  AP_j = q - sum beta_i AP_i
+#     alpha = <AP_j, r> / <AP_j, AP_j>,   x += alpha P_j,  r -= alpha AP_j,  then P_j, AP_j scaled to |AP_j| = 1
+#
+# so r stays b - A x and ||r|| is minimal over x0 + span(P_0..P_j). Dot products of a world sum over all its
+# slices and cells: per-row partial sums and atomics on the CPU, a block reduction (tile_sum) per world on CUDA.
+# Stored directions are [slot * nworld + w, k, iy, ix]; ``dots`` is [w, m + 2]: beta_0..beta_{m-1}, <q', q'>,
+# <q', r>. Worlds with ``active[w] == 0`` are not touched.
+
+
+@wp.func
+def cell_apply_masked(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
+                      regular: wp.array4d(dtype=wp.uint8), dirichlet: int, w: int, k: int, iy: int, ix: int):
+    """(A u)_i of the scaled row (pinned rows: u_i), the operator of ``cell_residual``."""
+    if regular[w, k, iy, ix] == wp.uint8(1):
+        return (u[w, k, iy, ix - 1] + u[w, k, iy, ix + 1] + u[w, k, iy - 1, ix] + u[w, k, iy + 1, ix]
+                - wp.float64(4.0) * u[w, k, iy, ix])
+    W, S, pinned = stencil(phi, u, w, k, iy, ix, dirichlet, s_min)
+    if pinned == 1:
+        return u[w, k, iy, ix]
+    return S - W * u[w, k, iy, ix]
+
+
+@wp.func
+def gcr_slot(state: wp.array(dtype=int), cycles0: int, restart: int):
+    """Slot of the current GCR iteration: V-cycles counted by ``check_convergence`` since the loop began, mod m."""
+    return (state[3] - cycles0) % restart
+
+
+@wp.func
+def cell_index(i: int, ny: int, nx: int):
+    k = i // (ny * nx)
+    rem = i - k * ny * nx
+    iy = rem // nx
+    return k, iy, rem - iy * nx
+
+
+@wp.kernel
+def krylov_start_rows(
+    # In:
+    s_min: wp.float64,
+    phi: wp.array4d(dtype=float),
+    u: wp.array4d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    dirichlet: wp.array2d(dtype=int),
+    regular: wp.array4d(dtype=wp.uint8),
+    active: wp.array(dtype=int),
+    # Out:
+    r_out: wp.array4d(dtype=wp.float64),
+    z_out: wp.array4d(dtype=wp.float64),
+):
+    """r = b - A x of the initial guess and z = 0 (the preconditioner's start). Launch over [w, k, iy]."""
+    w, k, iy = wp.tid()
+    if active[w] == 0:
+        return
+    d = dirichlet[w, k]
+    for ix in range(phi.shape[3]):
+        r_out[w, k, iy, ix] = cell_residual_masked(s_min, phi, u, rhs, regular, d, w, k, iy, ix)
+        z_out[w, k, iy, ix] = wp.float64(0.0)
+
+
+@wp.kernel
+def krylov_start_cells(
+    # In:
+    s_min: wp.float64,
+    phi: wp.array4d(dtype=float),
+    u: wp.array4d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    dirichlet: wp.array2d(dtype=int),
+    regular: wp.array4d(dtype=wp.uint8),
+    active: wp.array(dtype=int),
+    # Out:
+    r_out: wp.array4d(dtype=wp.float64),
+    z_out: wp.array4d(dtype=wp.float64),
+):
+    """``krylov_start_rows`` with one thread per cell (CUDA). Launch over [w, k, iy, ix]."""
+    w, k, iy, ix = wp.tid()
+    if active[w] == 0:
+        return
+    r_out[w, k, iy, ix] = cell_residual_masked(s_min, phi, u, rhs, regular, dirichlet[w, k], w, k, iy, ix)
+    z_out[w, k, iy, ix] = wp.float64(0.0)
+
+
+@wp.kernel
+def gcr_apply_rows(
+    # In:
+    s_min: wp.float64,
+    restart: int,
+    cycles0: int,
+    state: wp.array(dtype=int),
+    phi: wp.array4d(dtype=float),
+    z: wp.array4d(dtype=wp.float64),
+    ap: wp.array4d(dtype=wp.float64),
+    dirichlet: wp.array2d(dtype=int),
+    regular: wp.array4d(dtype=wp.uint8),
+    active: wp.array(dtype=int),
+    # Out:
+    q_out: wp.array4d(dtype=wp.float64),
+    dots_out: wp.array2d(dtype=wp.float64),
+):
+    """q = A z and beta_i = <AP_i, q> for the stored slots i < j (zero ``dots_out`` first). Launch over [w, k, iy]."""
+    w, k, iy = wp.tid()
+    if active[w] == 0:
+        return
+    j = gcr_slot(state, cycles0, restart)
+    n = active.shape[0]
+    d = dirichlet[w, k]
+    for ix in range(phi.shape[3]):
+        q_out[w, k, iy, ix] = cell_apply_masked(s_min, phi, z, regular, d, w, k, iy, ix)
+    for i in range(j):
+        s = wp.float64(0.0)
+        for ix in range(phi.shape[3]):
+            s += ap[i * n + w, k, iy, ix] * q_out[w, k, iy, ix]
+        wp.atomic_add(dots_out, w, i, s)
+
+
+@wp.kernel
+def gcr_apply_cells(
+    # In:
+    s_min: wp.float64,
+    restart: int,
+    cycles0: int,
+    state: wp.array(dtype=int),
+    phi: wp.array4d(dtype=float),
+    z: wp.array4d(dtype=wp.float64),
+    ap: wp.array4d(dtype=wp.float64),
+    dirichlet: wp.array2d(dtype=int),
+    regular: wp.array4d(dtype=wp.uint8),
+    active: wp.array(dtype=int),
+    # Out:
+    q_out: wp.array4d(dtype=wp.float64),
+    dots_out: wp.array(dtype=wp.float64),
+):
+    """``gcr_apply_rows`` with one thread per cell and a block reduction (CUDA); ``dots_out`` is the flat
+    [w * (m + 2) + i] view. Launch over [w, padded cells] with a block size that divides the padding."""
+    w, c = wp.tid()
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    n = active.shape[0]
+    j = gcr_slot(state, cycles0, restart)
+    go = active[w] == 1 and c < phi.shape[1] * ny * nx
+    k, iy, ix = cell_index(c, ny, nx)
+    q = wp.float64(0.0)
+    if go:
+        q = cell_apply_masked(s_min, phi, z, regular, dirichlet[w, k], w, k, iy, ix)
+        q_out[w, k, iy, ix] = q
+    for i in range(restart):  # uniform bound: every thread of the block takes part in the reduction
+        v = wp.float64(0.0)
+        if go and i < j:
+            v = ap[i * n + w, k, iy, ix] * q
+        t = wp.tile_sum(wp.tile(v))
+        if i < j:
+            wp.tile_atomic_add(dots_out, t, offset=w * (restart + 2) + i)
+
+
+@wp.func
+def gcr_orthogonal_cell(j: int, n: int, w: int, k: int, iy: int, ix: int, dots: wp.array2d(dtype=wp.float64),
+                        z: wp.array4d(dtype=wp.float64), q: wp.array4d(dtype=wp.float64),
+                        p_out: wp.array4d(dtype=wp.float64), ap_out: wp.array4d(dtype=wp.float64)):
+    pz = z[w, k, iy, ix]
+    pq = q[w, k, iy, ix]
+    for i in range(j):
+        b = dots[w, i]
+        pz -= b * p_out[i * n + w, k, iy, ix]
+        pq -= b * ap_out[i * n + w, k, iy, ix]
+    p_out[j * n + w, k, iy, ix] = pz
+    ap_out[j * n + w, k, iy, ix] = pq
+    return pq
+
+
+@wp.kernel
+def gcr_orthogonalize_rows(
+    # In:
+    restart: int,
+    cycles0: int,
+    state: wp.array(dtype=int),
+    z: wp.array4d(dtype=wp.float64),
+    q: wp.array4d(dtype=wp.float64),
+    r: wp.array4d(dtype=wp.float64),
+    active: wp.array(dtype=int),
+    # Out:
+    p_out: wp.array4d(dtype=wp.float64),
+    ap_out: wp.array4d(dtype=wp.float64),
+    dots_out: wp.array2d(dtype=wp.float64),
+):
+    """P_j = z - sum beta_i P_i, AP_j = q - sum beta_i AP_i (classical Gram-Schmidt against the orthonormal AP_i),
+    and accumulate <AP_j, AP_j>, <AP_j, r> into ``dots_out[w, m]``, ``[w, m + 1]``. Launch over [w, k, iy]."""
+    w, k, iy = wp.tid()
+    if active[w] == 0:
+        return
+    j = gcr_slot(state, cycles0, restart)
+    n = active.shape[0]
+    qq = wp.float64(0.0)
+    qr = wp.float64(0.0)
+    for ix in range(z.shape[3]):
+        pq = gcr_orthogonal_cell(j, n, w, k, iy, ix, dots_out, z, q, p_out, ap_out)
+        qq += pq * pq
+        qr += pq * r[w, k, iy, ix]
+    wp.atomic_add(dots_out, w, restart, qq)
+    wp.atomic_add(dots_out, w, restart + 1, qr)
+
+
+@wp.kernel
+def gcr_orthogonalize_cells(
+    # In:
+    restart: int,
+    cycles0: int,
+    state: wp.array(dtype=int),
+    z: wp.array4d(dtype=wp.float64),
+    q: wp.array4d(dtype=wp.float64),
+    r: wp.array4d(dtype=wp.float64),
+    active: wp.array(dtype=int),
+    dots: wp.array2d(dtype=wp.float64),
+    # Out:
+    p_out: wp.array4d(dtype=wp.float64),
+    ap_out: wp.array4d(dtype=wp.float64),
+    dots_flat_out: wp.array(dtype=wp.float64),
+):
+    """``gcr_orthogonalize_rows`` with one thread per cell and a block reduction (CUDA): reads beta from ``dots``
+    and adds the two new sums to its flat view ``dots_flat_out``. Launch over [w, padded cells]."""
+    w, c = wp.tid()
+    ny = z.shape[2]
+    nx = z.shape[3]
+    n = active.shape[0]
+    j = gcr_slot(state, cycles0, restart)
+    go = active[w] == 1 and c < z.shape[1] * ny * nx
+    k, iy, ix = cell_index(c, ny, nx)
+    qq = wp.float64(0.0)
+    qr = wp.float64(0.0)
+    if go:
+        pq = gcr_orthogonal_cell(j, n, w, k, iy, ix, dots, z, q, p_out, ap_out)
+        qq = pq * pq
+        qr = pq * r[w, k, iy, ix]
+    t = wp.tile_sum(wp.tile(qq))
+    wp.tile_atomic_add(dots_flat_out, t, offset=w * (restart + 2) + restart)
+    t2 = wp.tile_sum(wp.tile(qr))
+    wp.tile_atomic_add(dots_flat_out, t2, offset=w * (restart + 2) + restart + 1)
+
+
+@wp.func
+def gcr_update_cell(j: int, n: int, w: int, k: int, iy: int, ix: int, alpha: wp.float64, scale: wp.float64,
+                    x_out: wp.array4d(dtype=wp.float64), r_out: wp.array4d(dtype=wp.float64),
+                    p_out: wp.array4d(dtype=wp.float64), ap_out: wp.array4d(dtype=wp.float64),
+                    z_out: wp.array4d(dtype=wp.float64)):
+    s = j * n + w
+    x_out[w, k, iy, ix] = x_out[w, k, iy, ix] + alpha * p_out[s, k, iy, ix]
+    r_out[w, k, iy, ix] = r_out[w, k, iy, ix] - alpha * ap_out[s, k, iy, ix]
+    p_out[s, k, iy, ix] = scale * p_out[s, k, iy, ix]
+    ap_out[s, k, iy, ix] = scale * ap_out[s, k, iy, ix]
+    z_out[w, k, iy, ix] = wp.float64(0.0)
+
+
+@wp.func
+def gcr_step_size(dots: wp.array2d(dtype=wp.float64), w: int, restart: int):
+    """(alpha, 1 / |AP_j|); both 0 when AP_j vanished (z was 0 or already in the span: nothing to add)."""
+    qq = dots[w, restart]
+    if qq > wp.float64(0.0):
+        return dots[w, restart + 1] / qq, wp.float64(1.0) / wp.sqrt(qq)
+    return wp.float64(0.0), wp.float64(0.0)
+
+
+@wp.kernel
+def gcr_update_rows(
+    # In:
+    restart: int,
+    cycles0: int,
+    state: wp.array(dtype=int),
+    dots: wp.array2d(dtype=wp.float64),
+    active: wp.array(dtype=int),
+    # Out:
+    x_out: wp.array4d(dtype=wp.float64),
+    r_out: wp.array4d(dtype=wp.float64),
+    p_out: wp.array4d(dtype=wp.float64),
+    ap_out: wp.array4d(dtype=wp.float64),
+    z_out: wp.array4d(dtype=wp.float64),
+):
+    """x += alpha P_j, r -= alpha AP_j with alpha = <AP_j, r> / <AP_j, AP_j>; P_j, AP_j scaled to |AP_j| = 1;
+    z = 0 for the next preconditioner application. Launch over [w, k, iy]."""
+    w, k, iy = wp.tid()
+    if active[w] == 0:
+        return
+    j = gcr_slot(state, cycles0, restart)
+    n = active.shape[0]
+    alpha, scale = gcr_step_size(dots, w, restart)
+    for ix in range(x_out.shape[3]):
+        gcr_update_cell(j, n, w, k, iy, ix, alpha, scale, x_out, r_out, p_out, ap_out, z_out)
+
+
+@wp.kernel
+def gcr_update_cells(
+    # In:
+    restart: int,
+    cycles0: int,
+    state: wp.array(dtype=int),
+    dots: wp.array2d(dtype=wp.float64),
+    active: wp.array(dtype=int),
+    # Out:
+    x_out: wp.array4d(dtype=wp.float64),
+    r_out: wp.array4d(dtype=wp.float64),
+    p_out: wp.array4d(dtype=wp.float64),
+    ap_out: wp.array4d(dtype=wp.float64),
+    z_out: wp.array4d(dtype=wp.float64),
+):
+    """``gcr_update_rows`` with one thread per cell (CUDA). Launch over [w, k, iy, ix]."""
+    w, k, iy, ix = wp.tid()
+    if active[w] == 0:
+        return
+    j = gcr_slot(state, cycles0, restart)
+    alpha, scale = gcr_step_size(dots, w, restart)
+    gcr_update_cell(j, active.shape[0], w, k, iy, ix, alpha, scale, x_out, r_out, p_out, ap_out, z_out)

@@ -132,6 +132,80 @@ def test_matches_spsolve_on_random_maps(device, solver, seed):
         assert err <= 1e-4, (k, err)
 
 
+@pytest.mark.parametrize("seed", [0, 2])
+def test_plain_vcycles_match_spsolve(device, seed):
+    """acceleration="none" (plain V-cycles) solves the same system as "gcr"."""
+    rng = np.random.default_rng(seed)
+    occ = random_map(rng, 32)
+    border = "neumann" if seed == 2 else "dirichlet"
+    psf = make(32, 4, ls.Footprint.box(0.20, 0.10), device, acceleration="none", border=border)
+    field = psf.solve(occ, (0.3, -0.2), t=0.0)
+    assert field.diagnostics.converged and field.diagnostics.residual <= 1e-6
+    phi, h = field.clearance.numpy().copy(), field.values.numpy().copy()
+    for k in range(4):
+        f_free, f_obs, dirichlet = reference_flux_forcing(phi[k], border == "dirichlet")
+        A, b = reference_system(phi[k], f_free, f_obs, dirichlet)
+        ref = spla.spsolve(A.tocsc(), b).reshape(phi[k].shape)
+        assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-4, k
+
+
+def crowded_map(n=128, seed=2):
+    """A map on which plain V-cycles are slow (29 cycles at 128 x 128 with the Go2 footprint)."""
+    return random_map(np.random.default_rng(seed), n)
+
+
+def test_gcr_needs_fewer_vcycles_than_plain_multigrid_for_the_same_answer(device):
+    occ = crowded_map()
+    fields = {}
+    for acc in ("gcr", "none"):
+        fields[acc] = make(128, 2, ls.Footprint.go2(), device, acceleration=acc).solve(occ, (0.0, 0.0))
+        assert fields[acc].converged and not fields[acc].diagnostics.fallback
+    assert fields["gcr"].diagnostics.cycles < fields["none"].diagnostics.cycles
+    h, hr = fields["gcr"].values.numpy().copy(), fields["none"].values.numpy().copy()
+    assert np.linalg.norm(h - hr) / np.linalg.norm(hr) < 1e-4
+    phi = fields["gcr"].clearance.numpy().copy()
+    A, b = reference_system(phi[1], *reference_flux_forcing(phi[1])[:2])
+    ref = spla.spsolve(A.tocsc(), b).reshape(phi[1].shape)
+    assert np.linalg.norm(h[1] - ref) / np.linalg.norm(ref) <= 1e-4
+
+
+@pytest.mark.parametrize("acceleration", ["gcr", "none"])
+def test_worlds_stop_separately_and_converged_worlds_are_untouched(device, acceleration):
+    """World 0 (crowded) and world 1 (one box) need different iteration counts: each world's answer equals its own
+    single-world solve, i.e. the world that met the tolerance first was left alone from then on. In the second frame world 0 sees
+    the same map again (its warm start is already converged: not one iteration may touch it) and world 1 a
+    changed map."""
+    n = 64
+    mc = ls.MapConfig(size_cells=(n, n), resolution=RES)
+    cfg = ls.PoissonConfig(num_theta=2, acceleration=acceleration)
+    easy = np.zeros((n, n), dtype=bool)
+    easy[20:26, 30:40] = True
+    maps = np.stack([crowded_map(n, 2), easy]).astype(np.float32)
+    batch = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), cfg, device=device, nworld=2)
+    f0 = batch.update_batch(maps, [[0, 0], [0, 0]], 0.0)
+    singles = []
+    for w in range(2):
+        single = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), cfg, device=device)
+        singles.append(single.solve(maps[w] > 0.5, (0.0, 0.0)))
+        np.testing.assert_allclose(f0[w].values.numpy().copy(), singles[w].values.numpy().copy(), rtol=1e-12, atol=1e-15)
+        assert f0[w].converged
+    assert singles[0].diagnostics.cycles != singles[1].diagnostics.cycles  # one world stopped before the other
+    h0 = f0[0].values.numpy().copy()
+    maps2 = maps.copy()
+    maps2[1, 40:44, 10:20] = 1.0
+    f1 = batch.update_batch(maps2, [[0, 0], [0, 0]], 0.1)
+    # Untouched: only the warm start's rescaling by f_new / f_old (= 1 up to rounding) may move it; one iteration
+    # would move it by about the tolerance.
+    np.testing.assert_allclose(f1[0].values.numpy(), h0, rtol=1e-13, atol=1e-16)
+    assert f1[0].converged and f1[1].converged and f1[0].diagnostics.cycles >= 1
+    phi = f1[1].clearance.numpy().copy()
+    h1 = f1[1].values.numpy().copy()
+    for k in range(2):
+        A, b = reference_system(phi[k], *reference_flux_forcing(phi[k])[:2])
+        ref = spla.spsolve(A.tocsc(), b).reshape(n, n)
+        assert np.linalg.norm(h1[k] - ref) / np.linalg.norm(ref) <= 1e-4, k
+
+
 # ---------------------------------------------------------------------------------------------- manufactured
 @pytest.mark.parametrize("solver", ["multigrid", "sor"])
 def test_manufactured_free_disk_is_second_order(device, solver):
@@ -422,7 +496,7 @@ def test_bad_input():
 @pytest.mark.parametrize("bad", [dict(num_theta=0), dict(theta_period=1.0), dict(forcing="x"), dict(dh0=0),
                                  dict(forcing_value=1.0), dict(border="open"), dict(tolerance=0),
                                  dict(max_sweeps=0), dict(omega=2.0), dict(dhdt_time_constant=-1.0),
-                                 dict(solver="cg"), dict(gradient_stencil=0)])
+                                 dict(solver="cg"), dict(gradient_stencil=0), dict(acceleration="bicgstab")])
 def test_config_validation(bad):
     with pytest.raises(ConfigError):
         ls.PoissonConfig(**bad)

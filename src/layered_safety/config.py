@@ -519,6 +519,7 @@ class SimConfig:
 POISSON_FORCINGS = ("flux", "constant")
 POISSON_BORDERS = ("dirichlet", "neumann")
 POISSON_SOLVERS = ("multigrid", "sor")
+POISSON_ACCELERATIONS = ("gcr", "none")
 
 
 @dataclass(frozen=True)
@@ -572,6 +573,9 @@ class PoissonConfig:
     clamped to +-clamp_cells * resolution beyond (crossings and their normals only read the band)."""
     warm_start: bool = True
     """Start each solve from the previous solution shifted with the rolling window."""
+    acceleration: str = "none"
+    """Multigrid only: "gcr" (restarted GCR(4), each iteration one V-cycle as preconditioner plus four launches;
+    about half the V-cycles of "none" on crowded maps) or "none" (plain V-cycles)."""
 
     def __post_init__(self):
         _require(int(self.num_theta) == self.num_theta and self.num_theta >= 1,
@@ -602,6 +606,8 @@ class PoissonConfig:
                  f"PoissonConfig.dhdt_time_constant must be None or >= 0 s, got {self.dhdt_time_constant!r}")
         _require(self.solver in POISSON_SOLVERS,
                  f"PoissonConfig.solver must be one of {POISSON_SOLVERS}, got {self.solver!r}")
+        _require(self.acceleration in POISSON_ACCELERATIONS,
+                 f"PoissonConfig.acceleration must be one of {POISSON_ACCELERATIONS}, got {self.acceleration!r}")
         _require(math.isfinite(self.min_fraction) and 0 < self.min_fraction < 0.5,
                  f"PoissonConfig.min_fraction must lie in (0, 0.5), got {self.min_fraction!r}")
         _require(math.isfinite(self.clamp_cells) and self.clamp_cells >= 2,

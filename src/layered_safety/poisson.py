@@ -124,6 +124,9 @@ _COARSEST_SWEEPS_PER_CELL = 2
 """SOR sweeps on the coarsest level per cell of its larger side."""
 _COARSEST_SWEEPS_MAX = 8
 """... but at most this many in a V-cycle of two or more levels (more do not lower the V-cycle count)."""
+_GCR_RESTART = 4
+"""Stored search directions of ``acceleration="gcr"`` (GCR(m) restarts after m iterations; measured on the crowded
+128 x 128 maps: m = 2, 4, 8, 16 need 8-9, 7-8, 7-8, 7 iterations)."""
 
 
 @dataclass
@@ -283,6 +286,9 @@ class PoissonSafetyFunction:
         self._active = wp.zeros(n, dtype=int, device=dev)
         self._state = wp.zeros(6, dtype=int, device=dev)
         self._mode = wp.zeros(1, dtype=int, device=dev)
+        self._gcr = None
+        if cfg.solver == "multigrid" and cfg.acceleration == "gcr":
+            self._init_gcr()
         self._graph_failed = False
         self._query_cache = _QueryCache(dev)
 
@@ -623,6 +629,9 @@ class PoissonSafetyFunction:
                   inputs=[int(cfg.solver == "multigrid"), (cfg.pre_smooth + cfg.post_smooth) if fmg else 0, int(fmg),
                           self._r2, self._b2, wp.float64(cfg.tolerance)],
                   outputs=[self._state, self._rel, self._active, self._mode])
+        if self._gcr is not None:
+            self._gcr_cycles0 = int(fmg)
+            self._krylov_start()
         wp.capture_while(self._state[:1], self._solve_chunk)  # the condition must be one int (state[0])
 
         # dh/dt and the packed derivatives.
@@ -670,7 +679,8 @@ class PoissonSafetyFunction:
 
     def _solve_chunk(self) -> None:
         cfg = self.config
-        wp.capture_if(self._mode, on_true=self._vcycle_top, on_false=self._sor_chunk)
+        wp.capture_if(self._mode, on_true=self._vcycle_top if self._gcr is None else self._gcr_step,
+                      on_false=self._sor_chunk)
         self._norms()
         wp.launch(kpois.check_convergence, dim=1, device=self.device,
                   inputs=[wp.float64(cfg.tolerance),
@@ -763,6 +773,77 @@ class PoissonSafetyFunction:
                                 wp.float64(self._smooth_omega), wp.float64(last.omega),
                                 wp.float64(cfg.min_fraction), lev.phi, lev.rhs, self._dirichlet, self._active],
                         outputs=[lev.u])
+
+    # ------------------------------------------------------------------ GCR acceleration
+    def _init_gcr(self) -> None:
+        """Buffers of GCR(m) (see kernels/poisson.py): the residual r, the preconditioned z, q = A z, m stored
+        directions P and A P, and per world m + 2 dot products. The preconditioner is a V-cycle on a copy of the
+        finest level whose solution is z and right-hand side r (phi, plain-cell mask and the coarse levels shared)."""
+        n, K, dev, top = self.nworld, self.config.num_theta, self.device, self._levels[0]
+        m = _GCR_RESTART
+        shape = (n, K, top.ny, top.nx)
+        z = wp.zeros(shape, dtype=wp.float64, device=dev)
+        r = wp.zeros(shape, dtype=wp.float64, device=dev)
+        dots = wp.zeros((n, m + 2), dtype=wp.float64, device=dev)
+        self._gcr = {
+            "m": m, "r": r, "z": z, "q": wp.zeros(shape, dtype=wp.float64, device=dev),
+            "p": wp.zeros((m * n, K, top.ny, top.nx), dtype=wp.float64, device=dev),
+            "ap": wp.zeros((m * n, K, top.ny, top.nx), dtype=wp.float64, device=dev),
+            "dots": dots, "dots_flat": dots.reshape(n * (m + 2)),
+            # u2 (the tile smoother's scratch within one V-cycle) is shared with the finest level.
+            "level": _Level(top.nx, top.ny, top.resolution, top.phi, z, r, None, top.omega, top.regular, top.u2),
+        }
+        self._gcr_cycles0 = 0
+
+    def _krylov_start(self) -> None:
+        """r = b - A x of the initial guess, z = 0 (one launch)."""
+        g, top, n, K, dev = self._gcr, self._levels[0], self.nworld, self.config.num_theta, self.device
+        args = dict(device=dev, inputs=[wp.float64(self.config.min_fraction), top.phi, top.u, top.rhs,
+                                        self._dirichlet, top.regular, self._active], outputs=[g["r"], g["z"]])
+        if dev.is_cuda:
+            wp.launch(kpois.krylov_start_cells, dim=(n, K, top.ny, top.nx), **args)
+        else:
+            wp.launch(kpois.krylov_start_rows, dim=(n, K, top.ny), **args)
+
+    def _precondition(self) -> None:
+        """z = M r: one V-cycle from z = 0 on the finest level's copy (``_vcycle`` reads ``self._levels[0]``, so
+        the copy stands in for it while the launches are issued; on CUDA they are captured with its buffers)."""
+        top = self._levels[0]
+        self._levels[0] = self._gcr["level"]
+        try:
+            self._vcycle(0)
+        finally:
+            self._levels[0] = top
+
+    def _gcr_step(self) -> None:
+        """One GCR iteration on x = the finest level's solution: a V-cycle and four launches (dot products zeroed,
+        q = A z with the projections, orthogonalisation with two norms, update)."""
+        g, top, n, K, dev = self._gcr, self._levels[0], self.nworld, self.config.num_theta, self.device
+        m, c0, s_min = g["m"], self._gcr_cycles0, wp.float64(self.config.min_fraction)
+        self._precondition()
+        g["dots"].zero_()
+        if dev.is_cuda:
+            cells = K * top.ny * top.nx
+            padded = -(-cells // _BLOCK_DIM) * _BLOCK_DIM
+            wp.launch(kpois.gcr_apply_cells, dim=(n, padded), block_dim=_BLOCK_DIM, device=dev,
+                      inputs=[s_min, m, c0, self._state, top.phi, g["z"], g["ap"], self._dirichlet, top.regular,
+                              self._active], outputs=[g["q"], g["dots_flat"]])
+            wp.launch(kpois.gcr_orthogonalize_cells, dim=(n, padded), block_dim=_BLOCK_DIM, device=dev,
+                      inputs=[m, c0, self._state, g["z"], g["q"], g["r"], self._active, g["dots"]],
+                      outputs=[g["p"], g["ap"], g["dots_flat"]])
+            wp.launch(kpois.gcr_update_cells, dim=(n, K, top.ny, top.nx), device=dev,
+                      inputs=[m, c0, self._state, g["dots"], self._active],
+                      outputs=[top.u, g["r"], g["p"], g["ap"], g["z"]])
+            return
+        rows = (n, K, top.ny)
+        wp.launch(kpois.gcr_apply_rows, dim=rows, device=dev,
+                  inputs=[s_min, m, c0, self._state, top.phi, g["z"], g["ap"], self._dirichlet, top.regular,
+                          self._active], outputs=[g["q"], g["dots"]])
+        wp.launch(kpois.gcr_orthogonalize_rows, dim=rows, device=dev,
+                  inputs=[m, c0, self._state, g["z"], g["q"], g["r"], self._active],
+                  outputs=[g["p"], g["ap"], g["dots"]])
+        wp.launch(kpois.gcr_update_rows, dim=rows, device=dev, inputs=[m, c0, self._state, g["dots"], self._active],
+                  outputs=[top.u, g["r"], g["p"], g["ap"], g["z"]])
 
     # ------------------------------------------------------------------ diagnostics (read lazily by SafetyField)
     def _read_diagnostics(self, w: int) -> dict:
