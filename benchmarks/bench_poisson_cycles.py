@@ -1,0 +1,111 @@
+"""V-cycles to tolerance of the Poisson multigrid, plain V-cycles against GCR acceleration (iteration counts, not
+time: on CUDA every cycle is a fixed number of launches, so the count is what the frame time is made of).
+
+    python benchmarks/bench_poisson_cycles.py --device cpu --json cycles.json
+
+Scenes: the pipeline bench sequence (PerceptionPipeline, Go2 footprint, 20 k-point clouds of
+``layered_safety.bench``; frame 0 cold, the rest warm) at 120 x 120 x 18 and 256 x 256 x 32, the
+``benchmarks/bench_poisson.py`` box scene (cold, then one box moved by a cell: warm) and nine crowded 128 x 128
+random maps of ``tests/test_poisson.py`` (cold; plain V-cycles need 11-29 there). Counts are the diagnostics'
+``cycles`` (a cold solve's full-multigrid start counts as one). Launches per cycle on CUDA are printed from the
+level sizes (smoothing per cell on levels above ``_SMALL_LEVEL_CELLS``, per slice below).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import sys
+
+import numpy as np
+import warp as wp
+
+import layered_safety as ls
+import layered_safety.poisson as P
+from layered_safety.bench import bench_clouds, frame_pose
+from layered_safety.pipeline import PerceptionPipeline
+
+sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
+sys.path.insert(0, os.path.dirname(__file__))
+from bench_poisson import scene  # noqa: E402
+from test_poisson import RES, random_map  # noqa: E402
+
+
+def cuda_launches_per_cycle(psf) -> int:
+    """Launches of one V-cycle (or GCR iteration) plus the residual check on CUDA, counted from the levels."""
+    cfg, n = psf.config, 0
+    for lev in psf._levels[:-1]:
+        small = lev.nx * lev.ny <= P._SMALL_LEVEL_CELLS
+        n += (2 if small else 2 * (cfg.pre_smooth + cfg.post_smooth)) + 2  # smoothing, restrict, prolong
+    n += 1  # coarsest level
+    n += 4  # residual norms (two zeroings, one launch) and check_convergence
+    return n + (4 if psf._gcr is not None else 0)
+
+
+def pipeline(size, K, frames, cfg, device):
+    clouds = bench_clouds(20000, 4)
+    p = PerceptionPipeline(ls.MapConfig(size_cells=(size, size)), ls.Footprint.go2(), cfg, device=device)
+    cycles, ok = [], True
+    for k in range(frames):
+        _, f = p.update(clouds[k % 4], frame_pose(k), 0.05 * (k + 1))
+        d = f.diagnostics
+        cycles.append(d.cycles)
+        ok = ok and d.converged and not d.fallback
+    return {"cold": cycles[0], "warm": cycles[1:], "ok": ok, "launches_per_cycle": cuda_launches_per_cycle(p.poisson)}
+
+
+def box_scene(n, K, cfg, device):
+    occ, moved = scene(n, 0)
+    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(n, n)), ls.Footprint.go2(), cfg, device=device)
+    c = psf.solve(occ, (0.0, 0.0), t=0.0).diagnostics
+    w = psf.solve(moved, (0.0, 0.0), t=0.1).diagnostics
+    return {"cold": c.cycles, "warm": [w.cycles], "ok": c.converged and w.converged and not (c.fallback or w.fallback),
+            "launches_per_cycle": cuda_launches_per_cycle(psf)}
+
+
+def crowded(cfg, device):
+    cycles, ok = [], True
+    for blobs in (6, 12, 24):
+        for seed in range(3):
+            occ = random_map(np.random.default_rng(seed), 128, blobs)
+            psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(128, 128), resolution=RES), ls.Footprint.go2(),
+                                           cfg.replace(num_theta=4), device=device)
+            d = psf.solve(occ, (0.0, 0.0)).diagnostics
+            cycles.append(d.cycles)
+            ok = ok and d.converged and not d.fallback
+    return {"cold": cycles, "warm": [], "ok": ok, "launches_per_cycle": cuda_launches_per_cycle(psf)}
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--device", default="cpu", help='Warp device (default "cpu")')
+    parser.add_argument("--frames", type=int, default=12, help="pipeline frames per size (first one cold)")
+    parser.add_argument("--json", default=None, help="write the results to this JSON file")
+    args = parser.parse_args(argv)
+    wp.config.quiet = True
+    device = wp.get_device(args.device)
+    rows = []
+    print(f"V-cycles to tolerance 1e-6 on {device}")
+    print(f"{'scene':>28} {'accel':>5} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} {'ok':>4}")
+    for acc in ("none", "gcr"):
+        for name, run in ((f"pipeline 120x120x18", lambda c: pipeline(120, 18, args.frames, c, device)),
+                          (f"pipeline 256x256x32", lambda c: pipeline(256, 32, args.frames, c, device)),
+                          ("box scene 120x120x18", lambda c: box_scene(120, 18, c, device)),
+                          ("box scene 256x256x32", lambda c: box_scene(256, 32, c, device)),
+                          ("crowded 128x128x4 (9 maps)", lambda c: crowded(c, device))):
+            num_theta = 4 if name.startswith("crowded") else int(name.split("x")[-1].split()[0])
+            r = run(ls.PoissonConfig(num_theta=num_theta, acceleration=acc))
+            r.update(scene=name, acceleration=acc)
+            rows.append(r)
+            cold = r["cold"] if isinstance(r["cold"], int) else f"{min(r['cold'])}-{max(r['cold'])}"
+            warm = f"{np.median(r['warm']):.0f} ({min(r['warm'])}-{max(r['warm'])})" if r["warm"] else "-"
+            print(f"{name:>28} {acc:>5} {cold:>12} {warm:>20} {r['launches_per_cycle']:>15} {str(r['ok']):>4}", flush=True)
+    if args.json:
+        with open(args.json, "w") as fh:
+            json.dump({"device": str(device), "runs": rows}, fh, indent=1)
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
