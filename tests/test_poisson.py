@@ -133,12 +133,12 @@ def test_matches_spsolve_on_random_maps(device, solver, seed):
 
 
 @pytest.mark.parametrize("seed", [0, 2])
-def test_plain_vcycles_match_spsolve(device, seed):
-    """acceleration="none" (plain V-cycles) solves the same system as "gcr"."""
+def test_gcr_matches_spsolve(device, seed):
+    """acceleration="gcr" solves the same system as the plain V-cycles of test_matches_spsolve_on_random_maps."""
     rng = np.random.default_rng(seed)
     occ = random_map(rng, 32)
     border = "neumann" if seed == 2 else "dirichlet"
-    psf = make(32, 4, ls.Footprint.box(0.20, 0.10), device, acceleration="none", border=border)
+    psf = make(32, 4, ls.Footprint.box(0.20, 0.10), device, acceleration="gcr", border=border)
     field = psf.solve(occ, (0.3, -0.2), t=0.0)
     assert field.diagnostics.converged and field.diagnostics.residual <= 1e-6
     phi, h = field.clearance.numpy().copy(), field.values.numpy().copy()
@@ -169,12 +169,16 @@ def test_gcr_needs_fewer_vcycles_than_plain_multigrid_for_the_same_answer(device
     assert np.linalg.norm(h[1] - ref) / np.linalg.norm(ref) <= 1e-4
 
 
-@pytest.mark.parametrize("acceleration", ["gcr", "none"])
-def test_worlds_stop_separately_and_converged_worlds_are_untouched(device, acceleration):
+@pytest.mark.parametrize("acceleration,tiles", [("gcr", False), ("gcr", True), ("none", False)])
+def test_worlds_stop_separately_and_converged_worlds_are_untouched(device, acceleration, tiles, monkeypatch):
     """World 0 (crowded) and world 1 (one box) need different iteration counts: each world's answer equals its own
     single-world solve, i.e. the world that met the tolerance first was left alone from then on. In the second frame world 0 sees
     the same map again (its warm start is already converged: not one iteration may touch it) and world 1 a
-    changed map."""
+    changed map. ``tiles``: through the tile smoother (the CUDA default) also on the CPU."""
+    import layered_safety.poisson as P
+
+    if tiles:
+        monkeypatch.setattr(P, "_TILE_SMOOTHER", "always")
     n = 64
     mc = ls.MapConfig(size_cells=(n, n), resolution=RES)
     cfg = ls.PoissonConfig(num_theta=2, acceleration=acceleration)

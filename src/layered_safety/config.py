@@ -574,8 +574,9 @@ class PoissonConfig:
     warm_start: bool = True
     """Start each solve from the previous solution shifted with the rolling window."""
     acceleration: str = "none"
-    """Multigrid only: "gcr" (restarted GCR(4), each iteration one V-cycle as preconditioner plus four launches;
-    about half the V-cycles of "none" on crowded maps) or "none" (plain V-cycles)."""
+    """Multigrid only: "none" (plain V-cycles) or "gcr" (restarted GCR(4), each iteration one V-cycle as
+    preconditioner plus four launches and about 20 extra float64 passes over the finest grid; V-cycles to 1e-6
+    measured on the CPU: crowded 128 x 128 maps 11-29 -> 8-9, pipeline bench 10-13 -> 8-9)."""
 
     def __post_init__(self):
         _require(int(self.num_theta) == self.num_theta and self.num_theta >= 1,

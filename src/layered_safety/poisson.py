@@ -69,8 +69,13 @@ random maps.) The residual is restricted by summing the four children (the coars
 across the window border); the coarsest level gets 2 max(nx, ny) SOR sweeps, at most 8 when there are coarser
 levels than the grid itself (more do not lower the V-cycle count: measured on 120 x 120 x 18, whose coarsest level
 is 15 x 15, 4 to 30 sweeps all need 9-11 cycles). If two V-cycles in a row shrink the residual by less than x0.7, the solve
-continues with SOR and the diagnostics say ``fallback``. ``converged`` is True only when every world met
-the tolerance.
+continues with SOR and the diagnostics say ``fallback``. With ``acceleration="gcr"`` each "cycle" is one
+iteration of restarted GCR(4) with that V-cycle (from a zero guess) as right preconditioner: the update
+minimises ||b - A h|| over the last four preconditioned directions, per world (the mildly non-symmetric
+Shortley-Weller rows need no symmetry). It costs the V-cycle plus four launches and reaches the tolerance in
+8-9 cycles where plain V-cycles need 10-13 on the bench sequence and 11-29 on crowded random maps (CPU,
+measured); whether that pays on CUDA depends on what a V-cycle costs there (see the config field).
+``converged`` is True only when every world met the tolerance.
 
 Devices
 -------
