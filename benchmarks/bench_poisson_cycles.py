@@ -8,7 +8,7 @@ Scenes: the pipeline bench sequence (PerceptionPipeline, Go2 footprint, 20 k-poi
 ``benchmarks/bench_poisson.py`` box scene (cold, then one box moved by a cell: warm) and nine crowded 128 x 128
 random maps of ``tests/test_poisson.py`` (cold; plain V-cycles need 11-29 there). Counts are the diagnostics'
 ``cycles`` (a cold solve's full-multigrid start counts as one). Launches per cycle on CUDA are printed from the
-level sizes (smoothing per cell on levels above ``_SMALL_LEVEL_CELLS``, per slice below).
+level sizes (tile smoother above the block level, one block V-cycle below).
 """
 
 from __future__ import annotations
@@ -33,13 +33,17 @@ from test_poisson import RES, random_map  # noqa: E402
 
 
 def cuda_launches_per_cycle(psf) -> int:
-    """Launches of one V-cycle (or GCR iteration) plus the residual check on CUDA, counted from the levels."""
+    """Launches of one V-cycle (or GCR iteration) plus the residual check on CUDA, counted from the levels as
+    ``_vcycle`` issues them there: levels above the block level 3 each with the tile smoother (pre-smoothing,
+    restriction, post-smoothing with the prolongation fused), else 2 per sweep + 2; the block V-cycle 1; without a
+    block level the coarsest level's sweeps 2 each; residual norms 1, check_convergence 1; GCR 4 more."""
     cfg, n = psf.config, 0
-    for lev in psf._levels[:-1]:
-        small = lev.nx * lev.ny <= P._SMALL_LEVEL_CELLS
-        n += (2 if small else 2 * (cfg.pre_smooth + cfg.post_smooth)) + 2  # smoothing, restrict, prolong
-    n += 1  # coarsest level
-    n += 4  # residual norms (two zeroings, one launch) and check_convergence
+    tiles = P._TILE_SMOOTHER in ("cuda", "always")
+    bottom = len(psf._levels) - 1 if psf._block_level is None else psf._block_level
+    for _ in psf._levels[:bottom]:
+        n += 3 if tiles else 2 * (cfg.pre_smooth + cfg.post_smooth) + 2
+    n += 1 if psf._block_level is not None else 2 * psf._coarsest_sweeps
+    n += 2
     return n + (4 if psf._gcr is not None else 0)
 
 
