@@ -519,6 +519,7 @@ class SimConfig:
 POISSON_FORCINGS = ("flux", "constant")
 POISSON_BORDERS = ("dirichlet", "neumann")
 POISSON_SOLVERS = ("multigrid", "sor")
+POISSON_ACCELERATIONS = ("gcr", "none")
 
 
 @dataclass(frozen=True)
@@ -572,6 +573,11 @@ class PoissonConfig:
     clamped to +-clamp_cells * resolution beyond (crossings and their normals only read the band)."""
     warm_start: bool = True
     """Start each solve from the previous solution shifted with the rolling window."""
+    acceleration: str = "none"
+    """Multigrid only: "none" (plain V-cycles) or "gcr" (restarted GCR(4), each iteration one V-cycle as
+    preconditioner plus four launches and about 20 extra float64 passes over the finest grid; V-cycles to 1e-6
+    measured on the CPU: crowded 128 x 128 maps 11-29 -> 8-9, pipeline bench 10-13 -> 8-9; the CPU frame at
+    120 x 120 x 18 takes 223 instead of 208 ms, so it pays only where plain V-cycles are slow; not measured on CUDA)."""
 
     def __post_init__(self):
         _require(int(self.num_theta) == self.num_theta and self.num_theta >= 1,
@@ -602,6 +608,8 @@ class PoissonConfig:
                  f"PoissonConfig.dhdt_time_constant must be None or >= 0 s, got {self.dhdt_time_constant!r}")
         _require(self.solver in POISSON_SOLVERS,
                  f"PoissonConfig.solver must be one of {POISSON_SOLVERS}, got {self.solver!r}")
+        _require(self.acceleration in POISSON_ACCELERATIONS,
+                 f"PoissonConfig.acceleration must be one of {POISSON_ACCELERATIONS}, got {self.acceleration!r}")
         _require(math.isfinite(self.min_fraction) and 0 < self.min_fraction < 0.5,
                  f"PoissonConfig.min_fraction must lie in (0, 0.5), got {self.min_fraction!r}")
         _require(math.isfinite(self.clamp_cells) and self.clamp_cells >= 2,
