@@ -115,36 +115,14 @@ def row_interval(edges: wp.array2d(dtype=wp.vec3), verts: wp.array2d(dtype=wp.ve
     return lo, hi
 
 
-@wp.kernel
-def scatter_boundary(
-    # In:
-    resolution: float,
-    clamp_value: float,
-    num_vertices: int,
-    radius: float,
-    kind: int,
-    inner_offset: float,
-    outer_offset: float,
-    verts: wp.array2d(dtype=wp.vec2),
-    edges: wp.array2d(dtype=wp.vec3),
-    bbox: wp.array(dtype=wp.vec4),
-    count: wp.array(dtype=int),
-    cells: wp.array2d(dtype=wp.vec2i),
-    split_rows: int,
-    # Out:
-    phi_out: wp.array4d(dtype=float),
-):
-    """phi_k(c) = min(phi_k(c), clamp(sd_F(R^T (p - c)) - res/sqrt(2), -clamp, clamp)) over the cells c near
-    the rotated footprint around boundary cell p. ``bbox[k]`` = (xmin, xmax, ymin, ymax) of R(theta_k) F grown
-    by the clamp reach. For convex footprints (``kind`` 1 polygon, 2 disc), each row is cut to the interval
-    where the value can be below the clamp (``outer_offset``), and cells deeper inside than the clamp
-    (``inner_offset``) get -clamp without evaluating sd_F; ``kind`` 0 evaluates the whole box.
-    Launch over [w, k, capacity, rows]; threads past ``count[w]`` return. ``split_rows`` 1: thread r does row
-    y0 + r of the box only (rows >= the box height in cells; the GPU form: many short threads); 0: every row
-    (rows = 1; the CPU form). The minimum does not depend on the split."""
-    w, k, i, r = wp.tid()
-    if i >= count[w]:
-        return
+@wp.func
+def sweep_boundary_cell(resolution: float, clamp_value: float, num_vertices: int, radius: float, kind: int,
+                        inner_offset: float, outer_offset: float, verts: wp.array2d(dtype=wp.vec2),
+                        edges: wp.array2d(dtype=wp.vec3), bbox: wp.array(dtype=wp.vec4),
+                        cells: wp.array2d(dtype=wp.vec2i), split_rows: int, w: int, k: int, i: int, r: int,
+                        phi_out: wp.array4d(dtype=float)):
+    """``scatter_boundary``'s work for boundary cell i of world w in slice k (row r of its box only when
+    ``split_rows`` is 1)."""
     ny = phi_out.shape[2]
     nx = phi_out.shape[3]
     cell = cells[w, i]
@@ -184,6 +162,43 @@ def scatter_boundary(
                 v = wp.max(sd_polygon(verts, k, num_vertices, q) - radius - disc, -clamp_value)
             if v < clamp_value:
                 wp.atomic_min(phi_out, w, k, cy, cx, v)
+
+
+
+
+@wp.kernel
+def scatter_boundary(
+    # In:
+    resolution: float,
+    clamp_value: float,
+    num_vertices: int,
+    radius: float,
+    kind: int,
+    inner_offset: float,
+    outer_offset: float,
+    verts: wp.array2d(dtype=wp.vec2),
+    edges: wp.array2d(dtype=wp.vec3),
+    bbox: wp.array(dtype=wp.vec4),
+    count: wp.array(dtype=int),
+    cells: wp.array2d(dtype=wp.vec2i),
+    split_rows: int,
+    lanes: int,
+    # Out:
+    phi_out: wp.array4d(dtype=float),
+):
+    """phi_k(c) = min(phi_k(c), clamp(sd_F(R^T (p - c)) - res/sqrt(2), -clamp, clamp)) over the cells c near
+    the rotated footprint around boundary cell p. ``bbox[k]`` = (xmin, xmax, ymin, ymax) of R(theta_k) F grown
+    by the clamp reach. For convex footprints (``kind`` 1 polygon, 2 disc), each row is cut to the interval
+    where the value can be below the clamp (``outer_offset``), and cells deeper inside than the clamp
+    (``inner_offset``) get -clamp without evaluating sd_F; ``kind`` 0 evaluates the whole box.
+    Launch over [w, k, lanes, rows]: lane i takes boundary cells i, i + lanes, ... below ``count[w]`` (so a
+    launch sized on the host serves any count; ``lanes`` is the launch's third dimension). ``split_rows`` 1: thread r does row y0 + r of each box only
+    (rows >= the box height in cells; the GPU form: many short threads); 0: every row (rows = 1; the CPU form).
+    The minimum does not depend on the split."""
+    w, k, lane, r = wp.tid()
+    for i in range(lane, count[w], lanes):
+        sweep_boundary_cell(resolution, clamp_value, num_vertices, radius, kind, inner_offset, outer_offset, verts,
+                            edges, bbox, cells, split_rows, w, k, i, r, phi_out)
 
 
 @wp.kernel

@@ -666,11 +666,14 @@ def test_multigrid_with_the_tile_smoother_on_every_device(device, monkeypatch):
 @pytest.mark.parametrize("fp", [ls.Footprint.box(0.20, 0.10), ls.Footprint.circle(0.07),
                                 ls.Footprint.polygon([(0.1, 0.0), (-0.1, 0.08), (-0.05, 0.0), (-0.1, -0.08)])])
 def test_boundary_sweep_split_by_rows_gives_the_same_clearance(device, fp):
-    """The GPU form of the boundary sweep (one thread per row of each box) = one thread per boundary cell."""
+    """The GPU form of the boundary sweep (one thread per row of each box, a few lanes striding over the boundary
+    cells) = one thread per boundary cell."""
     occ = random_map(np.random.default_rng(9), 40, blobs=5)
     phis = []
-    for split in (False, True):
+    for split, lanes in ((False, None), (True, None), (True, 7), (False, 3)):  # lanes < cells: strided
         psf = make(40, 5, fp, device, theta_period=2 * math.pi)
-        psf._split_rows = split
+        psf._split_rows, psf._scatter_lanes = split, lanes
         phis.append(psf.solve(occ, (0.0, 0.0)).clearance.numpy().copy())
-    assert np.array_equal(phis[0], phis[1])
+    assert psf._boundary_count.numpy()[0] > 7
+    for phi in phis[1:]:
+        assert np.array_equal(phis[0], phi)

@@ -133,6 +133,9 @@ _BLOCK_CELLS = 1024
 block V-cycle (``kernels.poisson.block_vcycle_kernel``: every such level in shared memory, one launch)."""
 _BLOCK_DIM = 256
 """Threads per block of the block V-cycle and of the reductions on CUDA."""
+_SCATTER_LANES = 2048
+"""On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
+cells (their count is known on the device only)."""
 _TILE = 16
 """Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps)^2 region)."""
 _TILE_BLOCK_DIM = 256
@@ -236,6 +239,7 @@ class PoissonSafetyFunction:
         # On CUDA the boundary sweep runs one thread per (boundary cell, slice, row of its box): enough threads
         # for the GPU, and fewer atomics in a row per thread. Rows: the tallest box in cells, plus rounding.
         self._split_rows = dev.is_cuda
+        self._scatter_lanes = None  # lanes of the boundary sweep (None: see _launch; tests set a few)
         self._scatter_rows = int(math.ceil(float(np.max(bbox[:, 3] - bbox[:, 2])) / res)) + 2
 
         # Per-frame inputs.
@@ -601,13 +605,20 @@ class PoissonSafetyFunction:
             self._boundary_count.zero_()
             wp.launch(klift.compact_boundary, dim=(n, ny, nx), device=dev, inputs=[self._occ],
                       outputs=[self._boundary_count, self._boundary_cells])
-            count = nx * ny if dev.is_cuda else int(self._boundary_count.numpy().max(initial=0))
+            # CUDA: the count stays on the device, so a fixed number of lanes strides over the boundary cells;
+            # the CPU reads it and runs one thread per boundary cell.
+            if self._scatter_lanes:
+                count = self._scatter_lanes
+            elif dev.is_cuda:
+                count = min(nx * ny, _SCATTER_LANES)
+            else:
+                count = int(self._boundary_count.numpy().max(initial=0))
             if count > 0:
                 rows = self._scatter_rows if self._split_rows else 1
                 wp.launch(klift.scatter_boundary, dim=(n, K, count, rows), device=dev,
                           inputs=[res, self.clamp_value, self._num_vertices, self.footprint.radius, self._kind,
                                   self._inner_offset, self._outer_offset, self._verts, self._edges, self._bbox,
-                                  self._boundary_count, self._boundary_cells, int(self._split_rows)],
+                                  self._boundary_count, self._boundary_cells, int(self._split_rows), count],
                           outputs=[self._phi])
         elif source == "discs":
             wp.launch(klift.lift_discs, dim=grid, device=dev,
