@@ -2,11 +2,12 @@
 
 Variants of the committed code, switched at run time through module knobs (no file edits):
   default    as committed: per-cell sweep launches on the large levels, the coarse end as one block V-cycle
-  b512       512 threads a block of the block V-cycle (1024 needs more registers than a block has)
   percell    per-cell launches on every level (no block V-cycle)
   s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
-  tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles
+  tile_t512  ... with 512 threads a block (the most its 128 registers a thread allow); tile_s3: with 3 + 3
+             sweeps; tile_t32: 32 x 32 tiles (512 threads; ~51 KB of shared memory, above the 48 KB gate:
+             falls back to per-cell sweeps unless poisson._TILE_SHARED_BYTES is raised)
 and, with ``AB_BASE=DIR`` (a directory holding an older ``layered_safety`` package with its ``kernels`` inside;
 cuda_check.sh makes one from BASE), the same loop run on that code in a subprocess ("base").
 
@@ -26,7 +27,7 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING
 
 TILE = {"_TILE_SMOOTHER": "cuda"}
-VARIANTS = {"default": {}, "b512": {"_BLOCK_DIM": 512},
+VARIANTS = {"default": {},
             "percell": {"_BLOCK_CELLS": 0},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},

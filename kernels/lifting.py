@@ -164,8 +164,6 @@ def sweep_boundary_cell(resolution: float, clamp_value: float, num_vertices: int
                 wp.atomic_min(phi_out, w, k, cy, cx, v)
 
 
-
-
 @wp.kernel
 def scatter_boundary(
     # In:

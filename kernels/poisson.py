@@ -235,7 +235,7 @@ def residual_norms_cells(
     b2_out: wp.array(dtype=wp.float64),
 ):
     """``residual_norms`` with one thread per cell and one atomic per block (the CUDA form). Launch with
-    ``wp.launch_tiled`` over [w, ceil(K ny nx / block)]."""
+    ``wp.launch_tiled`` over [w, ceil(K ny nx / block)], block = the block size in effect (Warp's CPU runs 1)."""
     w, blk, lane = wp.tid()
     K = phi.shape[1]
     ny = phi.shape[2]
@@ -549,7 +549,8 @@ def measure_regions_cells(
     stats_out: wp.array(dtype=float),
 ):
     """``measure_regions`` with one thread per cell and one atomic per block and statistic (the CUDA form), into
-    the flat view of the (world, K, 6) statistics. Launch with ``wp.launch_tiled`` over [w, k, ceil(ny nx / block)]."""
+    the flat view of the (world, K, 6) statistics. Launch with ``wp.launch_tiled`` over [w, k, ceil(ny nx / block)],
+    block = the block size in effect (Warp's CPU runs 1)."""
     w, k, blk, lane = wp.tid()
     ny = phi.shape[2]
     nx = phi.shape[3]
@@ -913,6 +914,7 @@ def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
         coarse_sweeps: int,
         smooth_omega: wp.float64,
         coarse_omega: wp.float64,
+        correction_scale: wp.float64,
         s_min: wp.float64,
         phi: wp.array4d(dtype=float),
         rhs: wp.array4d(dtype=wp.float64),
@@ -996,7 +998,8 @@ def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
                             iy = c // lnx
                             ix = c - iy * lnx
                             slot = loff + c
-                            v = U[slot] + tile_prolonged(U, loff + cells, lnx >> 1, lny >> 1, iy, ix, gs)
+                            v = U[slot] + correction_scale * tile_prolonged(U, loff + cells, lnx >> 1, lny >> 1,
+                                                                            iy, ix, gs)
                         U[slot] = v
                 sweeps = pre_smooth
                 om = smooth_omega

@@ -174,7 +174,7 @@ def test_worlds_stop_separately_and_converged_worlds_are_untouched(device, accel
     """World 0 (crowded) and world 1 (one box) need different iteration counts: each world's answer equals its own
     single-world solve, i.e. the world that met the tolerance first was left alone from then on. In the second frame world 0 sees
     the same map again (its warm start is already converged: not one iteration may touch it) and world 1 a
-    changed map. ``tiles``: through the tile smoother (the CUDA default) also on the CPU."""
+    changed map. ``tiles``: through the tile smoother (opt-in on CUDA) on the CPU."""
     import layered_safety.poisson as P
 
     if tiles:
@@ -626,23 +626,133 @@ def test_tile_smoother_leaves_inactive_worlds_unchanged(device):
     assert np.array_equal(u_out.numpy(), u0)
 
 
-def test_block_vcycle_matches_the_per_level_vcycle(device):
-    """The block V-cycle (every level from 32 x 32 down in shared memory, coarse clearances computed there) gives
-    the V-cycle of the per-level kernels."""
-    psf = _solved(device, n=(64, 64), K=2, seed=4)
-    assert psf._block_level == 1 and psf.num_levels == 5
+def _batch(device, n, K=2, nworld=1, seed=4, **cfg):
+    """A solver for ``nworld`` random maps of n = (nx, ny) cells, after one solve (a real phi on every level)."""
+    nx, ny = n
+    mc = ls.MapConfig(size_cells=(nx, ny), resolution=RES)
+    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=K, **cfg),
+                                   device=device, nworld=nworld)
+    rng = np.random.default_rng(seed)
+    maps = np.stack([random_map(rng, max(nx, ny))[:ny, :nx] for _ in range(nworld)]).astype(np.float32)
+    psf.update_batch(maps, np.zeros((nworld, 2)), 0.0)
+    return psf
+
+
+@pytest.mark.parametrize("border,pre,post,scale", [("dirichlet", 2, 2, 1.0), ("neumann", 2, 2, 1.0),
+                                                   ("dirichlet", 0, 3, 1.0), ("neumann", 3, 0, 1.0),
+                                                   ("dirichlet", 2, 2, 0.5)])
+def test_block_vcycle_matches_the_per_level_vcycle(device, border, pre, post, scale):
+    """The block V-cycle (every level from 32 x 32 down to 1 x 1 in shared memory, coarse clearances computed
+    there) = the V-cycle of the per-level kernels, from a nonzero guess, with an inactive world left alone."""
+    psf = _batch(device, (64, 64), nworld=2, border=border, pre_smooth=pre, post_smooth=post, min_coarse_cells=1)
+    assert psf._block_level == 1 and psf.num_levels == 7
+    psf._correction_scale = scale
+    psf._active.assign(np.array([1, 0], dtype=np.int32))
     lev = psf._levels[1]
-    rhs = np.random.default_rng(5).normal(size=lev.rhs.shape)
+    rng = np.random.default_rng(5)
+    rhs, u0 = rng.normal(size=lev.rhs.shape), rng.normal(size=lev.u.shape)
     results = []
     for block in (1, None):  # the reference: per-level sweeps, restriction and prolongation launches
         psf._block_level, psf._tile_smoother = block, False
         lev.rhs.assign(rhs)
-        lev.u.zero_()
+        lev.u.assign(u0)
         psf._vcycle(1)
         results.append(lev.u.numpy().copy())
     psf._block_level = 1
-    assert np.max(np.abs(results[0])) > 0
+    assert np.max(np.abs(results[0][0] - u0[0])) > 1e-3  # world 0 changed ...
+    assert np.array_equal(results[0][1], u0[1])  # ... world 1 (inactive) did not
     assert np.max(np.abs(results[0] - results[1])) <= 1e-12 * np.max(np.abs(results[1]))
+
+
+def _solve_both(device, monkeypatch, n, nworld=1, **cfg):
+    """The same two frames through the per-level launches and through the tile smoother: same cycles and sweeps,
+    the same h."""
+    import layered_safety.poisson as P
+
+    runs = []
+    for mode in ("never", "always"):
+        monkeypatch.setattr(P, "_TILE_SMOOTHER", mode)
+        nx, ny = n
+        mc = ls.MapConfig(size_cells=(nx, ny), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
+                                       device=device, nworld=nworld)
+        assert psf._tile_smoother == (mode == "always")
+        rng = np.random.default_rng(7)
+        maps = np.stack([random_map(rng, max(nx, ny), blobs=4 + 4 * w)[:ny, :nx]
+                         for w in range(nworld)]).astype(np.float32)
+        frames = []
+        for t in range(2):
+            if t:
+                maps[0, 5:9, 5:12] = 1.0
+            fields = psf.update_batch(maps, np.zeros((nworld, 2)), 0.1 * t)
+            frames.append([(f.values.numpy().copy(), f.diagnostics.cycles, f.diagnostics.sweeps, f.converged)
+                           for f in fields])
+        runs.append((psf, frames))
+    for fa, fb in zip(runs[0][1], runs[1][1]):
+        for a, b in zip(fa, fb):
+            assert a[1:] == b[1:] and a[3]
+            assert np.max(np.abs(a[0] - b[0])) <= 1e-10 * np.max(np.abs(a[0]))
+    return runs
+
+
+@pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"pre_smooth": 0, "post_smooth": 2},
+                                 {"pre_smooth": 3, "post_smooth": 0}, {"solver": "sor"}, {"acceleration": "gcr"}])
+def test_tile_smoother_solve_is_the_per_level_solve(device, monkeypatch, cfg):
+    _solve_both(device, monkeypatch, (64, 48), nworld=2, **cfg)
+
+
+def test_grid_without_a_block_level(device, monkeypatch):
+    """132 x 132: levels 132, 66, 33 (33^2 > 1024 cells and odd): no block V-cycle; both smoothers, vs spsolve."""
+    runs = _solve_both(device, monkeypatch, (132, 132))
+    psf, h = runs[1][0], runs[1][1][1][0][0]
+    assert psf._block_level is None and psf.num_levels == 3
+    phi = psf._phi.numpy()[0]
+    A, b = reference_system(phi[0], *reference_flux_forcing(phi[0])[:2])
+    ref = spla.spsolve(A.tocsc(), b).reshape(phi[0].shape)
+    assert np.linalg.norm(h[0] - ref) / np.linalg.norm(ref) <= 1e-4
+
+
+def test_whole_grid_in_the_block_v_cycle_with_gcr(device, monkeypatch):
+    runs = _solve_both(device, monkeypatch, (32, 32), nworld=2, acceleration="gcr")
+    assert runs[1][0]._block_level == 0
+
+
+def test_too_many_sweeps_for_the_tile_smoother_fall_back_to_per_cell_sweeps(monkeypatch):
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_TILE_SMOOTHER", "always")
+    assert make(64, 2, pre_smooth=2, post_smooth=2)._tile_smoother
+    assert not make(64, 2, pre_smooth=2, post_smooth=8)._tile_smoother  # (16 + 34)^2 x 20 B > 48 KB
+
+
+def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(device):
+    """residual_norms_cells / measure_regions_cells (one thread per cell, block reductions) = the row kernels."""
+    import warp as wp
+    from layered_safety.kernels import poisson as kp
+
+    psf = _batch(device, (76, 52), K=3, nworld=2)
+    top, n, K = psf._levels[0], 2, 3
+    top.u.assign(np.random.default_rng(2).normal(size=top.u.shape))
+    s_min = wp.float64(psf.config.min_fraction)
+    bd = 256 if wp.get_device(device).is_cuda else 1  # Warp runs blocks of one thread on the CPU
+    out = {}
+    for form in ("rows", "cells"):
+        r2, b2 = wp.zeros(n, dtype=wp.float64, device=device), wp.zeros(n, dtype=wp.float64, device=device)
+        stats = wp.zeros((n, K, 6), dtype=float, device=device)
+        if form == "rows":
+            wp.launch(kp.mark_regular, dim=top.phi.shape, device=device, inputs=[top.phi], outputs=[top.regular])
+            wp.launch(kp.residual_norms, dim=(n, K, top.ny), device=device,
+                      inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, top.regular], outputs=[r2, b2])
+            wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])
+        else:
+            wp.launch_tiled(kp.residual_norms_cells, dim=(n, -(-K * top.ny * top.nx // bd)), block_dim=bd,
+                            device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet], outputs=[r2, b2])
+            wp.launch_tiled(kp.measure_regions_cells, dim=(n, K, -(-top.ny * top.nx // bd)), block_dim=bd,
+                            device=device, inputs=[RES, top.phi], outputs=[stats.flatten()])
+        out[form] = (r2.numpy(), b2.numpy(), stats.numpy())
+    assert np.allclose(out["rows"][0], out["cells"][0], rtol=1e-10) and np.all(out["rows"][0] > 0)
+    assert np.allclose(out["rows"][1], out["cells"][1], rtol=1e-10) and np.all(out["rows"][1] > 0)
+    assert np.allclose(out["rows"][2], out["cells"][2], rtol=1e-4, atol=1e-6) and np.all(out["rows"][2][..., 5] > 0)
 
 
 def test_multigrid_with_the_tile_smoother_on_every_device(device, monkeypatch):
@@ -677,3 +787,20 @@ def test_boundary_sweep_split_by_rows_gives_the_same_clearance(device, fp):
     assert psf._boundary_count.numpy()[0] > 7
     for phi in phis[1:]:
         assert np.array_equal(phis[0], phi)
+
+
+def test_boundary_sweep_lanes_with_worlds_of_different_boundary_counts(device):
+    mc = ls.MapConfig(size_cells=(40, 40), resolution=RES)
+    rng = np.random.default_rng(3)
+    maps = np.stack([random_map(rng, 40, blobs=2), random_map(rng, 40, blobs=8)]).astype(np.float32)
+    phis = []
+    for split, lanes in ((False, None), (True, 5), (True, 2048)):
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3), device=device,
+                                       nworld=2)
+        psf._split_rows, psf._scatter_lanes = split, lanes
+        psf.update_batch(maps, np.zeros((2, 2)), 0.0)
+        phis.append(psf._phi.numpy().copy())
+    counts = psf._boundary_count.numpy()
+    assert counts[0] != counts[1] and min(counts) > 5
+    for phi in phis[1:]:
+        assert np.array_equal(phi, phis[0])

@@ -132,14 +132,18 @@ _BLOCK_CELLS = 1024
 """The coarse end of the hierarchy, from the first level of at most this many cells per slice down, runs as one
 block V-cycle (``kernels.poisson.block_vcycle_kernel``: every such level in shared memory, one launch)."""
 _BLOCK_DIM = 256
-"""Threads per block of the block V-cycle and of the reductions on CUDA."""
+"""Threads per block of the block V-cycle and of the reductions on CUDA (the block V-cycle needs ~176 registers a
+thread, so 256 is the most a block of 65536 registers holds)."""
 _SCATTER_LANES = 2048
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
 cells (their count is known on the device only)."""
 _TILE = 16
-"""Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps)^2 region)."""
+"""Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps + 2)^2 region)."""
 _TILE_BLOCK_DIM = 256
-"""Threads per block of the tile smoother (0: one per cell of its region, e.g. 576 for 2 sweeps)."""
+"""Threads per block of the tile smoother (0: one per cell of its (tile + 4 sweeps + 2)^2 region, at most 512:
+the kernel needs 128 registers a thread, and a block has 65536)."""
+_TILE_SHARED_BYTES = 48 * 1024
+"""The tile smoother is used only where its shared memory (20 B per region cell + 8 B per tile cell) fits this."""
 _TILE_SMOOTHER = "never"
 """Where the levels above the block level are smoothed by ``kernels.poisson.tile_smoother_kernel`` (see
 ``_vcycle``): "cuda" (CUDA devices), "always" (also the CPU: tests) or "never". Off by default: on an H100
@@ -294,6 +298,12 @@ class PoissonSafetyFunction:
         # slice) or, on CUDA, by the tile smoother (kernels.poisson.tile_smoother_kernel: the same sweeps in one
         # launch per smoothing step, the prolongation fused into the post-smoothing one).
         self._tile_smoother = _TILE_SMOOTHER == "always" or (_TILE_SMOOTHER == "cuda" and dev.is_cuda)
+        sweeps = max(cfg.pre_smooth, cfg.post_smooth)
+        if 20 * (_TILE + 4 * sweeps + 2) ** 2 + 8 * (_TILE * _TILE + 1) > _TILE_SHARED_BYTES:
+            self._tile_smoother = False  # too many sweeps for one block's shared memory: per-cell sweeps
+        if self._tile_smoother:  # the kernels exist from here on (they load at their first, uncaptured launch)
+            kpois.tile_smoother_kernel(cfg.pre_smooth, _TILE)
+            kpois.tile_smoother_kernel(cfg.post_smooth, _TILE)
         last_smoothed = len(self._levels) - 1 if self._block_level is None else self._block_level
         if self._tile_smoother:
             for lev in self._levels[:last_smoothed]:
@@ -323,6 +333,7 @@ class PoissonSafetyFunction:
         if cfg.solver == "multigrid" and cfg.acceleration == "gcr":
             self._init_gcr()
             self._fused_norms = False  # a GCR step ends with its own iterate: the norms are a launch of their own
+        self._unused4 = wp.zeros((1, 1, 1, 1), dtype=wp.float64, device=dev)  # for outputs a launch does not write
         self._graph_failed = False
         self._query_cache = _QueryCache(dev)
 
@@ -685,8 +696,10 @@ class PoissonSafetyFunction:
                   inputs=[res, self.period / K, cfg.gradient_stencil, self._u, self._dhdt], outputs=[self._field])
 
     def _full_multigrid(self) -> None:
-        """Initial guess of a cold solve: b restricted to every level, the coarsest solved, then on each finer
-        level the prolonged coarser solution improved by one V-cycle."""
+        """Initial guess of a cold solve: b restricted down to the block level (or the coarsest), one V-cycle
+        there from zero (the block V-cycle: its own coarser levels get no nested start, measured to cost at most one
+        more V-cycle on cold frames), then on each finer level the prolonged coarser solution improved by one
+        V-cycle."""
         bottom = len(self._levels) - 1 if self._block_level is None else self._block_level
         for fine, coarse in zip(self._levels[:bottom], self._levels[1:bottom + 1]):
             fine.u.zero_()  # with u = 0 the restricted residual is the restricted right-hand side
@@ -808,7 +821,7 @@ class PoissonSafetyFunction:
         residual norms (as ``_norms``)."""
         n, K, cfg = self.nworld, self.config.num_theta, self.config
         tiles = -(-lev.ny // _TILE) * -(-lev.nx // _TILE)
-        block = _TILE_BLOCK_DIM or min(1024, -(-(_TILE + 4 * sweeps + 2) ** 2 // 32) * 32)
+        block = _TILE_BLOCK_DIM or min(512, -(-(_TILE + 4 * sweeps + 2) ** 2 // 32) * 32)
         mode = 1 if coarse is not None else (2 if norms else 0)
         wp.launch_tiled(kpois.tile_smoother_kernel(sweeps, _TILE), dim=(n, K, tiles), block_dim=block,
                         device=self.device,
@@ -816,7 +829,8 @@ class PoissonSafetyFunction:
                                 int(correction is not None), wp.float64(self._correction_scale), lev.phi, lev.rhs,
                                 self._dirichlet, self._active, u_in if correction is None else correction, u_in,
                                 mode],
-                        outputs=[u_out, (coarse or lev).rhs, (coarse or lev).u, self._r2, self._b2])
+                        outputs=[u_out, self._unused4 if coarse is None else coarse.rhs,
+                                 self._unused4 if coarse is None else coarse.u, self._r2, self._b2])
 
     def _block_vcycle(self, li: int) -> None:
         """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``)."""
@@ -824,7 +838,7 @@ class PoissonSafetyFunction:
         wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_BLOCK_DIM, device=self.device,
                         inputs=[1, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
                                 wp.float64(self._smooth_omega), wp.float64(last.omega),
-                                wp.float64(cfg.min_fraction), lev.phi, lev.rhs, self._dirichlet, self._active],
+                                wp.float64(self._correction_scale), wp.float64(cfg.min_fraction), lev.phi, lev.rhs, self._dirichlet, self._active],
                         outputs=[lev.u])
 
     # ------------------------------------------------------------------ GCR acceleration
