@@ -722,7 +722,7 @@ def test_too_many_sweeps_for_the_tile_smoother_fall_back_to_per_cell_sweeps(monk
 
     monkeypatch.setattr(P, "_TILE_SMOOTHER", "always")
     assert make(64, 2, pre_smooth=2, post_smooth=2)._tile_smoother
-    assert not make(64, 2, pre_smooth=2, post_smooth=8)._tile_smoother  # (16 + 34)^2 x 20 B > 48 KB
+    assert not make(64, 2, pre_smooth=2, post_smooth=8)._tile_smoother  # ~(16 + 34)^2 x 20 B > 48 KB
 
 
 def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(device):

@@ -143,7 +143,7 @@ _TILE_BLOCK_DIM = 256
 """Threads per block of the tile smoother (0: one per cell of its (tile + 4 sweeps + 2)^2 region, at most 512:
 the kernel needs 128 registers a thread, and a block has 65536)."""
 _TILE_SHARED_BYTES = 48 * 1024
-"""The tile smoother is used only where its shared memory (20 B per region cell + 8 B per tile cell) fits this."""
+"""The tile smoother is used only where its shared memory (``tile_shared_bytes``) fits this."""
 _TILE_SMOOTHER = "never"
 """Where the levels above the block level are smoothed by ``kernels.poisson.tile_smoother_kernel`` (see
 ``_vcycle``): "cuda" (CUDA devices), "always" (also the CPU: tests) or "never". Off by default: on an H100
@@ -171,6 +171,13 @@ class _Level:
     omega: float
     regular: wp.array = None
     u2: wp.array = None  # the tile smoother's second buffer (levels above the block level, when it is used)
+
+
+def tile_shared_bytes(sweeps: int, tile: int) -> int:
+    """Shared memory of one block of the tile smoother, bytes (an upper bound of what Warp allocates: u, b
+    (float64) and phi (float32) over the (tile + 4 sweeps + 2)^2 region plus a slot, the tile's residuals,
+    alignment)."""
+    return 20 * ((tile + 4 * sweeps + 2) ** 2 + 1) + 8 * (tile * tile + 1) + 128
 
 
 def _is_convex(v: np.ndarray) -> bool:
@@ -298,8 +305,7 @@ class PoissonSafetyFunction:
         # slice) or, on CUDA, by the tile smoother (kernels.poisson.tile_smoother_kernel: the same sweeps in one
         # launch per smoothing step, the prolongation fused into the post-smoothing one).
         self._tile_smoother = _TILE_SMOOTHER == "always" or (_TILE_SMOOTHER == "cuda" and dev.is_cuda)
-        sweeps = max(cfg.pre_smooth, cfg.post_smooth)
-        if 20 * (_TILE + 4 * sweeps + 2) ** 2 + 8 * (_TILE * _TILE + 1) > _TILE_SHARED_BYTES:
+        if tile_shared_bytes(max(cfg.pre_smooth, cfg.post_smooth), _TILE) > _TILE_SHARED_BYTES:
             self._tile_smoother = False  # too many sweeps for one block's shared memory: per-cell sweeps
         if self._tile_smoother:  # the kernels exist from here on (they load at their first, uncaptured launch)
             kpois.tile_smoother_kernel(cfg.pre_smooth, _TILE)

@@ -1,0 +1,89 @@
+"""Launch resources of the block-cooperative CUDA kernels, checked without a GPU: Warp compiles them for sm_90
+with NVRTC here; the cubin says how many registers a thread needs, Warp's .meta file how much (dynamic) shared
+memory a block asks for. A block size whose registers do not fit an SM's 65536, or shared memory above the 48 KB a block gets
+without opting in, would fail only at launch on the device ("too many resources requested for launch")."""
+
+import json
+import struct
+
+import pytest
+import warp as wp
+
+import layered_safety.poisson as P
+from layered_safety.kernels import poisson as kp
+
+REGISTERS_PER_SM = 65536
+STATIC_SHARED = 48 * 1024
+
+
+def cubin_resources(path):
+    """{kernel symbol: {"registers": n, "shared": bytes}} from an ELF cubin (.nv.info REGCOUNT, .nv.shared.*)."""
+    data = open(path, "rb").read()
+    shoff = struct.unpack_from("<Q", data, 0x28)[0]
+    entsize, count, strndx = struct.unpack_from("<HHH", data, 0x3A)
+    secs = [struct.unpack_from("<IIQQQQIIQQ", data, shoff + i * entsize) for i in range(count)]
+
+    def name_at(base, off):
+        return data[base + off:data.index(b"\0", base + off)].decode()
+
+    names = [name_at(secs[strndx][4], s[0]) for s in secs]
+    symtab = secs[names.index(".symtab")]
+    symbols = [name_at(secs[symtab[6]][4], struct.unpack_from("<I", data, symtab[4] + 24 * i)[0])
+               for i in range(symtab[5] // 24)]
+    out = {}
+    for sec, name in zip(secs, names):
+        if name.startswith(".nv.shared."):
+            out.setdefault(name[len(".nv.shared."):], {})["shared"] = sec[5]
+        if not name.startswith(".nv.info"):
+            continue
+        off, end = sec[4], sec[4] + sec[5]
+        while off < end:
+            fmt, attr = data[off], data[off + 1]
+            if fmt == 0x04:  # attribute with a payload
+                size = struct.unpack_from("<H", data, off + 2)[0]
+                if attr == 0x2F and size == 8:  # EIATTR_REGCOUNT: (function symbol, registers)
+                    sym, regs = struct.unpack_from("<II", data, off + 4)
+                    out.setdefault(symbols[sym], {})["registers"] = regs
+                off += 4 + size
+            elif fmt in (0x02, 0x03):
+                off += 4
+            else:
+                off += 2
+    return out
+
+
+def forward_resources(kernel, tmp_path):
+    try:
+        paths = wp.compile_aot_module(kernel.module, arch=90, module_dir=str(tmp_path), use_ptx=False)
+    except Exception as exc:  # no NVRTC in this Warp build
+        pytest.skip(f"cannot compile for sm_90 here: {type(exc).__name__}: {exc}")
+    res, smem = {}, {}
+    for p in map(str, paths):
+        if p.endswith(".cubin"):
+            res.update(cubin_resources(p))
+            with open(p[:-len(".sm90.cubin")] + ".meta") as fh:  # written beside the cubin
+                smem.update(json.load(fh))
+    short = kernel.key.split("__locals__")[-1]
+    fwd = {k: v for k, v in res.items() if "forward" in k and short in k}
+    assert len(fwd) == 1, list(res)
+    (symbol, r), = fwd.items()
+    r["shared"] = max(r.get("shared", 0), smem.get(symbol + "_smem_bytes", 0))
+    assert r["shared"] > 0 and r["registers"] > 0, (symbol, r, smem)
+    return r
+
+
+@pytest.mark.parametrize("nx,ny,levels", [(30, 30, 2), (32, 32, 4), (32, 32, 6)])
+def test_block_vcycle_fits_its_block(tmp_path, nx, ny, levels):
+    """The block V-cycle at the hierarchy's largest block levels (<= 1024 cells a slice, down to 1 x 1)."""
+    r = forward_resources(kp.block_vcycle_kernel(nx, ny, levels), tmp_path)
+    assert r["registers"] * P._BLOCK_DIM <= REGISTERS_PER_SM, r
+    assert r["shared"] <= STATIC_SHARED, r
+
+
+@pytest.mark.parametrize("sweeps", [1, 2, 3])
+def test_tile_smoother_fits_its_block(tmp_path, sweeps):
+    r = forward_resources(kp.tile_smoother_kernel(sweeps, P._TILE), tmp_path)
+    for block in (P._TILE_BLOCK_DIM, 512):  # the default and the cap of _TILE_BLOCK_DIM = 0
+        assert r["registers"] * block <= REGISTERS_PER_SM, (block, r)
+    bound = P.tile_shared_bytes(sweeps, P._TILE)  # what the solver's shared-memory gate assumes
+    assert r["shared"] <= bound <= P._TILE_SHARED_BYTES, (bound, r)
