@@ -804,3 +804,46 @@ def test_boundary_sweep_lanes_with_worlds_of_different_boundary_counts(device):
     assert counts[0] != counts[1] and min(counts) > 5
     for phi in phis[1:]:
         assert np.array_equal(phi, phis[0])
+
+
+@pytest.mark.parametrize("cfg", [{}, {"solver": "sor"}, {"border": "neumann", "pre_smooth": 1, "post_smooth": 3}])
+def test_cpu_threads_give_the_same_solves(cfg, monkeypatch):
+    """cpu_threads > 1 (each thread on its own slices) = one thread: the same cycles and the same h, for two worlds
+    over cold and warm frames, also through the tile smoother (serialised on the CPU) and with uneven shards."""
+    import layered_safety.poisson as P
+
+    results = []
+    for threads, tiles in ((1, "never"), (2, "never"), (3, "always")):
+        monkeypatch.setattr(P, "_TILE_SMOOTHER", tiles)
+        mc = ls.MapConfig(size_cells=(64, 48), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=5, **cfg),
+                                       device="cpu", nworld=2, cpu_threads=threads)
+        assert (psf._shards is None) == (threads == 1)
+        rng = np.random.default_rng(11)
+        maps = np.stack([random_map(rng, 64, blobs=b)[:48] for b in (4, 9)]).astype(np.float32)
+        frames = []
+        for t in range(3):
+            maps[0, 10 + t:14 + t, 20:26] = 1.0
+            fields = psf.update_batch(maps, np.zeros((2, 2)), 0.1 * t)
+            frames.append([(f.values.numpy().copy(), None, f.diagnostics.cycles, f.diagnostics.sweeps, f.converged)
+                           for f in fields])
+        results.append(frames)
+    for other in results[1:]:
+        for fa, fb in zip(results[0], other):
+            for a, b in zip(fa, fb):
+                assert a[2:] == b[2:] and a[4]
+                assert np.max(np.abs(a[0] - b[0])) <= 1e-12 * np.max(np.abs(a[0]))
+
+
+def test_cpu_threads_validation_and_gcr():
+    def build(threads, **cfg):
+        mc = ls.MapConfig(size_cells=(32, 32), resolution=RES)
+        return ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.0), ls.PoissonConfig(num_theta=4, **cfg),
+                                        device="cpu", cpu_threads=threads)
+
+    for bad in (0, -1, "many", 1.5, True):
+        with pytest.raises(ConfigError):
+            build(bad)
+    assert len(build(8)._shards) == 4  # at most one thread per slice
+    assert build("auto") is not None
+    assert build(2, acceleration="gcr")._shards is None  # GCR's dot products span slices: one thread

@@ -55,11 +55,13 @@ class PerceptionPipeline:
         device: Warp device of every buffer and launch (None: Warp's current device).
         nworld: worlds per launch (1 for one robot; :meth:`update_batch` serves more).
         use_graph: run each frame as one captured CUDA graph (None: on CUDA devices only).
+        cpu_threads: CPU device only: threads of the Poisson solve, each on its own slices (1, the default, or
+            "auto": one per core; see :class:`~layered_safety.PoissonSafetyFunction`).
     """
 
     def __init__(self, map_config: MapConfig | None = None, footprint: Footprint | None = None,
                  poisson_config: PoissonConfig | None = None, device=None, nworld: int = 1,
-                 use_graph: bool | None = None):
+                 use_graph: bool | None = None, cpu_threads: int | str = 1):
         self.device = resolve_device(device)
         self.map_config = map_config if map_config is not None else MapConfig()
         self.footprint = footprint if footprint is not None else Footprint.go2()
@@ -69,7 +71,7 @@ class PerceptionPipeline:
         self.mapper = OccupancyMapper(self.map_config, device=self.device, nworld=nworld, use_graph=False)
         self.mapper._captured_by_owner = self.use_graph
         self.poisson = _PipelinePoisson(self.map_config, self.footprint, self.poisson_config, device=self.device,
-                                        nworld=nworld, use_graph=False)
+                                        nworld=nworld, use_graph=False, cpu_threads=cpu_threads)
         self.nworld = self.mapper.nworld
         self._graphs = {}
         """Captured frames by (mapper buffer parity, solver cold start): the host-side choices the launch

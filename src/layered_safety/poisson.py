@@ -107,8 +107,13 @@ frame's cell lattice resets the warm start and dh/dt (``lattice_reset`` in the d
 
 from __future__ import annotations
 
+import contextlib
+import copy
 import math
+import os
+import threading
 import time
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
 import numpy as np
@@ -137,6 +142,10 @@ thread, so 256 is the most a block of 65536 registers holds)."""
 _SCATTER_LANES = 2048
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
 cells (their count is known on the device only)."""
+_NO_LOCK = contextlib.nullcontext()
+_CPU_TILE_LOCK = threading.Lock()
+"""Warp's CPU backend keeps a tile kernel's shared memory in process-wide storage: tile kernels (block V-cycle,
+tile smoother) never run on two CPU threads at once (``cpu_threads``)."""
 _TILE = 16
 """Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps + 2)^2 region)."""
 _TILE_BLOCK_DIM = 256
@@ -197,10 +206,16 @@ class PoissonSafetyFunction:
         device: Warp device of every buffer and launch (None: Warp's current device).
         nworld: worlds per launch (1 for one robot; :meth:`update_batch` serves more).
         use_graph: capture the launch sequence as a CUDA graph (None: on CUDA devices only).
+        cpu_threads: on the CPU device, run the solve (V-cycles, SOR sweeps, norms, the cold start) on this many
+            threads, each on its own range of slices (slices are independent; Warp's CPU kernels run one thread
+            each and release the GIL): 1 (default) runs everything on the calling thread, "auto" one per core.
+            The sweeps are the same; the residual norms are summed per thread (so they may differ in the last bits,
+            and a solve at the edge of the tolerance may stop a cycle apart). GCR acceleration runs on one thread
+            (its dot products span slices).
     """
 
     def __init__(self, map_config: MapConfig | None, footprint: Footprint, config: PoissonConfig | None = None,
-                 device=None, nworld: int = 1, use_graph: bool | None = None):
+                 device=None, nworld: int = 1, use_graph: bool | None = None, cpu_threads: int | str = 1):
         self.map_config = map_config if map_config is not None else MapConfig()
         if not isinstance(footprint, Footprint):
             raise ConfigError(f"footprint must be a layered_safety.Footprint, got {type(footprint).__name__}")
@@ -340,6 +355,7 @@ class PoissonSafetyFunction:
             self._init_gcr()
             self._fused_norms = False  # a GCR step ends with its own iterate: the norms are a launch of their own
         self._unused4 = wp.zeros((1, 1, 1, 1), dtype=wp.float64, device=dev)  # for outputs a launch does not write
+        self._shards, self._pool = self._make_shards(cpu_threads)
         self._graph_failed = False
         self._query_cache = _QueryCache(dev)
 
@@ -350,6 +366,48 @@ class PoissonSafetyFunction:
         self._lattice_reset = np.zeros(n, dtype=bool)
         self._generation = 0
         self._last_seconds = 0.0
+
+    # ------------------------------------------------------------------ CPU threads
+    def _make_shards(self, cpu_threads):
+        """Views of this solver on disjoint slice ranges, one per CPU thread (None on CUDA, with one thread or
+        with GCR). A shard shares every buffer with its parent through array views of its slices, except the
+        residual accumulators (per shard, summed by ``_norms``)."""
+        if cpu_threads == "auto":
+            cpu_threads = os.cpu_count() or 1
+        if isinstance(cpu_threads, bool) or not isinstance(cpu_threads, (int, np.integer)) or cpu_threads < 1:
+            raise ConfigError(f"cpu_threads must be a positive integer or 'auto', got {cpu_threads!r}")
+        K = self.config.num_theta
+        threads = min(int(cpu_threads), K)
+        if self.device.is_cuda or threads == 1 or self._gcr is not None:
+            return None, None
+        self._fused_norms = False  # the norms are summed over the shards by _norms, after the V-cycle
+        bounds = np.linspace(0, K, threads + 1).round().astype(int)
+        shards = []
+        for k0, k1 in zip(bounds[:-1], bounds[1:]):
+            sh = copy.copy(self)
+            sh.config = self.config.replace(num_theta=int(k1 - k0))
+            sh._levels = [_Level(lev.nx, lev.ny, lev.resolution, lev.phi[:, k0:k1], lev.u[:, k0:k1],
+                                 lev.rhs[:, k0:k1], None if lev.r is None else lev.r[:, k0:k1], lev.omega,
+                                 lev.regular[:, k0:k1], None if lev.u2 is None else lev.u2[:, k0:k1])
+                          for lev in self._levels]
+            sh._dirichlet = self._dirichlet[:, k0:k1]
+            sh._r2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
+            sh._b2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
+            sh._shards = None
+            shards.append(sh)
+        # Load every module the threads launch from now, on this thread (loading is not for concurrent callers).
+        wp.load_module(kpois, device=self.device)
+        if self._block_kernel is not None:
+            wp.load_module(self._block_kernel.module, device=self.device)
+        if self._tile_smoother:
+            for sweeps in {self.config.pre_smooth, self.config.post_smooth}:
+                wp.load_module(kpois.tile_smoother_kernel(sweeps, _TILE).module, device=self.device)
+        return shards, ThreadPoolExecutor(max_workers=len(shards), thread_name_prefix="poisson-slices")
+
+    def _on_shards(self, method: str, *args) -> None:
+        """Run ``method(*args)`` of every shard, one per thread, and wait (an exception is raised here)."""
+        for f in [self._pool.submit(getattr(sh, method), *args) for sh in self._shards]:
+            f.result()
 
     # ------------------------------------------------------------------ public API
     @property
@@ -706,6 +764,9 @@ class PoissonSafetyFunction:
         there from zero (the block V-cycle: its own coarser levels get no nested start, measured to cost at most one
         more V-cycle on cold frames), then on each finer level the prolonged coarser solution improved by one
         V-cycle."""
+        if self._shards:
+            self._on_shards("_full_multigrid")
+            return
         bottom = len(self._levels) - 1 if self._block_level is None else self._block_level
         for fine, coarse in zip(self._levels[:bottom], self._levels[1:bottom + 1]):
             fine.u.zero_()  # with u = 0 the restricted residual is the restricted right-hand side
@@ -756,6 +817,14 @@ class PoissonSafetyFunction:
     def _norms(self) -> None:
         """Accumulate ||b - A u||^2 and ||b||^2 per world into ``_r2``/``_b2``, which ``start_solve`` and
         ``check_convergence`` read and zero again."""
+        if self._shards:
+            for sh in self._shards:
+                sh._r2.zero_()
+                sh._b2.zero_()
+            self._on_shards("_norms")
+            self._r2.assign(self._r2.numpy() + sum(sh._r2.numpy() for sh in self._shards))
+            self._b2.assign(self._b2.numpy() + sum(sh._b2.numpy() for sh in self._shards))
+            return
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         if dev.is_cuda:
@@ -767,7 +836,9 @@ class PoissonSafetyFunction:
                       inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular],
                       outputs=[self._r2, self._b2])
 
-    def _relax(self, level: _Level, sweeps: int, omega: float) -> None:
+    def _relax(self, level: _Level | None, sweeps: int, omega: float) -> None:
+        """``sweeps`` red-black SOR sweeps of ``level`` (None: the finest) with relaxation ``omega``."""
+        level = self._levels[0] if level is None else level
         n, K, dev = self.nworld, self.config.num_theta, self.device
         dim = (n, K, level.ny, (level.nx + 1) // 2)
         s_min = wp.float64(self.config.min_fraction)
@@ -789,11 +860,17 @@ class PoissonSafetyFunction:
 
     def _sor_chunk(self) -> None:
         top = self._levels[0]
+        if self._shards:
+            self._on_shards("_relax", None, self.config.check_every, top.omega)
+            return
         self._relax(top, self.config.check_every, top.omega)
         if self._fused_norms:  # the V-cycle branch accumulates them itself
             self._norms()
 
     def _vcycle_top(self) -> None:
+        if self._shards:
+            self._on_shards("_vcycle", 0)
+            return
         self._vcycle(0, norms=self._fused_norms)
 
     def _vcycle(self, li: int, norms: bool = False) -> None:
@@ -829,6 +906,11 @@ class PoissonSafetyFunction:
         tiles = -(-lev.ny // _TILE) * -(-lev.nx // _TILE)
         block = _TILE_BLOCK_DIM or min(512, -(-(_TILE + 4 * sweeps + 2) ** 2 // 32) * 32)
         mode = 1 if coarse is not None else (2 if norms else 0)
+        with _CPU_TILE_LOCK if not self.device.is_cuda else _NO_LOCK:
+            self._launch_tile_smoother(sweeps, u_in, u_out, correction, coarse, lev, tiles, block, mode)
+
+    def _launch_tile_smoother(self, sweeps, u_in, u_out, correction, coarse, lev, tiles, block, mode) -> None:
+        n, K, cfg = self.nworld, self.config.num_theta, self.config
         wp.launch_tiled(kpois.tile_smoother_kernel(sweeps, _TILE), dim=(n, K, tiles), block_dim=block,
                         device=self.device,
                         inputs=[wp.float64(self._smooth_omega), wp.float64(cfg.min_fraction),
@@ -841,6 +923,10 @@ class PoissonSafetyFunction:
     def _block_vcycle(self, li: int) -> None:
         """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``)."""
         cfg, lev, last = self.config, self._levels[li], self._levels[-1]
+        with _CPU_TILE_LOCK if not self.device.is_cuda else _NO_LOCK:
+            self._launch_block_vcycle(cfg, lev, last)
+
+    def _launch_block_vcycle(self, cfg, lev, last) -> None:
         wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_BLOCK_DIM, device=self.device,
                         inputs=[1, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
                                 wp.float64(self._smooth_omega), wp.float64(last.omega),
