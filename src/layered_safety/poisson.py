@@ -144,8 +144,9 @@ _SCATTER_LANES = 2048
 cells (their count is known on the device only)."""
 _NO_LOCK = contextlib.nullcontext()
 _CPU_TILE_LOCK = threading.Lock()
-"""Warp's CPU backend keeps a tile kernel's shared memory in process-wide storage: tile kernels (block V-cycle,
-tile smoother) never run on two CPU threads at once (``cpu_threads``)."""
+"""Tile kernels (block V-cycle, tile smoother) never run on two CPU threads at once (``cpu_threads``): two at once
+crashed the process here (a segmentation fault inside the block V-cycle; Warp's CPU tile storage is apparently not
+per thread)."""
 _TILE = 16
 """Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps + 2)^2 region)."""
 _TILE_BLOCK_DIM = 256
@@ -391,6 +392,7 @@ class PoissonSafetyFunction:
                                  lev.regular[:, k0:k1], None if lev.u2 is None else lev.u2[:, k0:k1])
                           for lev in self._levels]
             sh._dirichlet = self._dirichlet[:, k0:k1]
+            sh._verts, sh._edges, sh._bbox = self._verts[k0:k1], self._edges[k0:k1], self._bbox[k0:k1]
             sh._r2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
             sh._b2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
             sh._shards = None
@@ -689,12 +691,10 @@ class PoissonSafetyFunction:
             else:
                 count = int(self._boundary_count.numpy().max(initial=0))
             if count > 0:
-                rows = self._scatter_rows if self._split_rows else 1
-                wp.launch(klift.scatter_boundary, dim=(n, K, count, rows), device=dev,
-                          inputs=[res, self.clamp_value, self._num_vertices, self.footprint.radius, self._kind,
-                                  self._inner_offset, self._outer_offset, self._verts, self._edges, self._bbox,
-                                  self._boundary_count, self._boundary_cells, int(self._split_rows), count],
-                          outputs=[self._phi])
+                if self._shards:  # CPU threads: each sweeps its own slices (their rotated footprints and boxes)
+                    self._on_shards("_scatter", count)
+                else:
+                    self._scatter(count)
         elif source == "discs":
             wp.launch(klift.lift_discs, dim=grid, device=dev,
                       inputs=[res, self._num_vertices, self.footprint.radius, self._verts, self._disc_count,
@@ -758,6 +758,16 @@ class PoissonSafetyFunction:
                   outputs=[self._dhdt])
         wp.launch(kfield.derivatives, dim=grid, device=dev,
                   inputs=[res, self.period / K, cfg.gradient_stencil, self._u, self._dhdt], outputs=[self._field])
+
+    def _scatter(self, count: int) -> None:
+        """The lifting's boundary sweep (``kernels.lifting.scatter_boundary``) over ``count`` lanes."""
+        n, K = self.nworld, self.config.num_theta
+        rows = self._scatter_rows if self._split_rows else 1
+        wp.launch(klift.scatter_boundary, dim=(n, K, count, rows), device=self.device,
+                  inputs=[self.map_config.resolution, self.clamp_value, self._num_vertices, self.footprint.radius,
+                          self._kind, self._inner_offset, self._outer_offset, self._verts, self._edges, self._bbox,
+                          self._boundary_count, self._boundary_cells, int(self._split_rows), count],
+                  outputs=[self._levels[0].phi])
 
     def _full_multigrid(self) -> None:
         """Initial guess of a cold solve: b restricted down to the block level (or the coarsest), one V-cycle
