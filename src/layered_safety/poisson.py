@@ -113,6 +113,7 @@ import math
 import os
 import threading
 import time
+import weakref
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 
@@ -404,7 +405,9 @@ class PoissonSafetyFunction:
         if self._tile_smoother:
             for sweeps in {self.config.pre_smooth, self.config.post_smooth}:
                 wp.load_module(kpois.tile_smoother_kernel(sweeps, _TILE).module, device=self.device)
-        return shards, ThreadPoolExecutor(max_workers=len(shards), thread_name_prefix="poisson-slices")
+        pool = ThreadPoolExecutor(max_workers=len(shards), thread_name_prefix="poisson-slices")
+        weakref.finalize(self, pool.shutdown, False)  # the threads go with the solver
+        return shards, pool
 
     def _on_shards(self, method: str, *args) -> None:
         """Run ``method(*args)`` of every shard, one per thread, and wait (an exception is raised here)."""
