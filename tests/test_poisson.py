@@ -808,8 +808,9 @@ def test_boundary_sweep_lanes_with_worlds_of_different_boundary_counts(device):
 
 @pytest.mark.parametrize("cfg", [{}, {"solver": "sor"}, {"border": "neumann", "pre_smooth": 1, "post_smooth": 3}])
 def test_cpu_threads_give_the_same_solves(cfg, monkeypatch):
-    """cpu_threads > 1 (each thread on its own slices) = one thread: the same cycles and the same h, for two worlds
-    over cold and warm frames, also through the tile smoother (serialised on the CPU) and with uneven shards."""
+    """cpu_threads > 1 (each thread on its own slices) = one thread: the same cycles, h, dh/dt, clearance and packed
+    derivatives, for two worlds over cold and warm frames, also through the tile smoother (serialised on the CPU)
+    and with uneven shards."""
     import layered_safety.poisson as P
 
     results = []
@@ -827,7 +828,10 @@ def test_cpu_threads_give_the_same_solves(cfg, monkeypatch):
             fields = psf.update_batch(maps, np.zeros((2, 2)), 0.1 * t)
             frames.append([(f.values.numpy().copy(), None, f.diagnostics.cycles, f.diagnostics.sweeps, f.converged)
                            for f in fields])
+            frames.append([(psf._dhdt.numpy().copy(), None, 0, 0, True), (psf._phi.numpy().copy(), None, 0, 0, True),
+                           (psf._field.numpy().copy(), None, 0, 0, True)])
         results.append(frames)
+    assert np.any(results[0][-1][0][0])  # dh/dt of the last frame is not all zero: the comparison has teeth
     for other in results[1:]:
         for fa, fb in zip(results[0], other):
             for a, b in zip(fa, fb):

@@ -394,6 +394,9 @@ class PoissonSafetyFunction:
                           for lev in self._levels]
             sh._dirichlet = self._dirichlet[:, k0:k1]
             sh._verts, sh._edges, sh._bbox = self._verts[k0:k1], self._edges[k0:k1], self._bbox[k0:k1]
+            sh._phi, sh._u = sh._levels[0].phi, sh._levels[0].u
+            for name in ("_stats", "_forcing", "_forcing_prev", "_u_prev", "_dhdt", "_dhdt_prev"):
+                setattr(sh, name, getattr(self, name)[:, k0:k1])
             sh._r2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
             sh._b2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
             sh._shards = None
@@ -677,11 +680,10 @@ class PoissonSafetyFunction:
         cfg, mc, dev, n = self.config, self.map_config, self.device, self.nworld
         K, nx, ny, res = cfg.num_theta, mc.nx, mc.ny, mc.resolution
         grid = (n, K, ny, nx)
+        count = 0
         if source == "occupancy":
             if self._occ_src is not None:
                 wp.copy(self._occ, self._occ_src)
-            wp.launch(klift.init_clearance, dim=grid, device=dev, inputs=[res, self.clamp_value, self._occ],
-                      outputs=[self._phi])
             self._boundary_count.zero_()
             wp.launch(klift.compact_boundary, dim=(n, ny, nx), device=dev, inputs=[self._occ],
                       outputs=[self._boundary_count, self._boundary_cells])
@@ -693,48 +695,22 @@ class PoissonSafetyFunction:
                 count = min(nx * ny, _SCATTER_LANES)
             else:
                 count = int(self._boundary_count.numpy().max(initial=0))
-            if count > 0:
-                if self._shards:  # CPU threads: each sweeps its own slices (their rotated footprints and boxes)
-                    self._on_shards("_scatter", count)
-                else:
-                    self._scatter(count)
         elif source == "discs":
             wp.launch(klift.lift_discs, dim=grid, device=dev,
                       inputs=[res, self._num_vertices, self.footprint.radius, self._verts, self._disc_count,
                               self._discs, self._disc_radii], outputs=[self._phi])
-        for fine, coarse in zip(self._levels[:-1], self._levels[1:]):
-            wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
-                      outputs=[coarse.phi])
 
-        if not dev.is_cuda:
-            for lev in self._levels:  # plain-cell masks (read by the CPU row and slice kernels)
-                wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev, inputs=[lev.phi],
-                          outputs=[lev.regular])
-
-        # Forcing and right-hand side.
+        # Lifting (per slice), forcing and right-hand side.
         self._stats.zero_()
         wp.copy(self._forcing_prev, self._forcing)
-        if dev.is_cuda:
-            wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, -(-nx * ny // _BLOCK_DIM)), block_dim=_BLOCK_DIM,
-                            device=dev, inputs=[res, self._phi], outputs=[self._stats.flatten()])
-        else:
-            wp.launch(kpois.measure_regions, dim=(n, K, ny), device=dev, inputs=[res, self._phi],
-                      outputs=[self._stats])
+        self._per_slices("_lift_slices", source, count)
         wp.launch(kpois.compute_forcing, dim=(n, K), device=dev,
                   inputs=[int(cfg.forcing == "flux"), cfg.dh0, cfg.forcing_value, int(cfg.border == "dirichlet"),
                           self._stats], outputs=[self._forcing, self._dirichlet])
-        top = self._levels[0]
-        top.r.zero_()
-        wp.launch(kpois.assemble_rhs, dim=grid, device=dev,
-                  inputs=[res, wp.float64(cfg.min_fraction), self._phi, self._forcing, self._dirichlet],
-                  outputs=[top.rhs, top.r])
-
         # Initial guess: the previous solution on the same world cells.
         wp.copy(self._u_prev, self._u)
         wp.copy(self._dhdt_prev, self._dhdt)
-        wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
-                  inputs=[self._u_prev, self._phi, self._forcing, self._forcing_prev, self._shift, self._warm],
-                  outputs=[self._u])
+        self._per_slices("_rhs_slices")
 
         # Solve: a cold multigrid solve starts with one full-multigrid pass (coarsest solve, then a V-cycle on
         # each finer level from the prolonged coarser solution).
@@ -755,12 +731,60 @@ class PoissonSafetyFunction:
             self._krylov_start()
         wp.capture_while(self._state[:1], self._solve_chunk)  # the condition must be one int (state[0])
 
-        # dh/dt and the packed derivatives.
-        wp.launch(kpois.time_derivative, dim=grid, device=dev,
-                  inputs=[self._u, self._u_prev, self._dhdt_prev, self._shift, self._has_prev, self._dt, self._alpha],
-                  outputs=[self._dhdt])
+        # dh/dt and the packed derivatives (these read neighbouring slices: all slices at once).
+        self._per_slices("_dhdt_slices")
         wp.launch(kfield.derivatives, dim=grid, device=dev,
                   inputs=[res, self.period / K, cfg.gradient_stencil, self._u, self._dhdt], outputs=[self._field])
+
+    # The per-slice parts of a frame (run by each CPU thread on its own slices with ``cpu_threads``).
+    def _per_slices(self, method: str, *args) -> None:
+        if self._shards:
+            self._on_shards(method, *args)
+        else:
+            getattr(self, method)(*args)
+
+    def _lift_slices(self, source: str, count: int) -> None:
+        """Clearance (occupancy: initial value and the boundary sweep over ``count`` lanes), coarse clearances,
+        plain-cell masks (CPU) and the region statistics."""
+        cfg, mc, dev, n = self.config, self.map_config, self.device, self.nworld
+        K, nx, ny, res = cfg.num_theta, mc.nx, mc.ny, mc.resolution
+        phi = self._levels[0].phi
+        if source == "occupancy":
+            wp.launch(klift.init_clearance, dim=(n, K, ny, nx), device=dev, inputs=[res, self.clamp_value, self._occ],
+                      outputs=[phi])
+            if count > 0:
+                self._scatter(count)
+        for fine, coarse in zip(self._levels[:-1], self._levels[1:]):
+            wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
+                      outputs=[coarse.phi])
+        if not dev.is_cuda:
+            for lev in self._levels:  # plain-cell masks (read by the CPU row and slice kernels)
+                wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev, inputs=[lev.phi],
+                          outputs=[lev.regular])
+        if dev.is_cuda:
+            wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, -(-nx * ny // _BLOCK_DIM)), block_dim=_BLOCK_DIM,
+                            device=dev, inputs=[res, phi], outputs=[self._stats.flatten()])
+        else:
+            wp.launch(kpois.measure_regions, dim=(n, K, ny), device=dev, inputs=[res, phi], outputs=[self._stats])
+
+    def _rhs_slices(self) -> None:
+        """Right-hand side and the initial guess (the previous solution shifted, rescaled per region)."""
+        cfg, dev, n = self.config, self.device, self.nworld
+        top = self._levels[0]
+        grid = (n, cfg.num_theta, top.ny, top.nx)
+        top.r.zero_()
+        wp.launch(kpois.assemble_rhs, dim=grid, device=dev,
+                  inputs=[self.map_config.resolution, wp.float64(cfg.min_fraction), top.phi, self._forcing,
+                          self._dirichlet], outputs=[top.rhs, top.r])
+        wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
+                  inputs=[self._u_prev, top.phi, self._forcing, self._forcing_prev, self._shift, self._warm],
+                  outputs=[top.u])
+
+    def _dhdt_slices(self) -> None:
+        top = self._levels[0]
+        wp.launch(kpois.time_derivative, dim=(self.nworld, self.config.num_theta, top.ny, top.nx), device=self.device,
+                  inputs=[top.u, self._u_prev, self._dhdt_prev, self._shift, self._has_prev, self._dt, self._alpha],
+                  outputs=[self._dhdt])
 
     def _scatter(self, count: int) -> None:
         """The lifting's boundary sweep (``kernels.lifting.scatter_boundary``) over ``count`` lanes."""
