@@ -171,6 +171,13 @@ def test_bench_cli_on_a_small_grid_and_its_poisson_reference(tmp_path):
     assert 0 < pipe["wall"]["median_ms"] <= pipe["wall"]["p99_ms"]
     assert data["records"][2]["spsolve_vs_ours_rel"] < 1e-4
     assert data["runs"][0]["device"].startswith("CPU")
+    assert pipe["cpu_threads"] == 1
+    assert main(["bench", "--device", "cpu", "--sizes", "48x40x2", "--points", "3000", "--frames", "10",
+                 "--no-baselines", "--cpu-threads", "2", "--json", str(out)]) == 0
+    threaded = json.loads(out.read_text())["records"][1]
+    assert threaded["cpu_threads"] == 2 and threaded["converged_all"]
+    with pytest.raises(SystemExit):
+        main(["bench", "--device", "cpu", "--cpu-threads", "0"])
 
 
 def test_held_frames_keep_the_field_and_its_age():

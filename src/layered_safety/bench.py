@@ -254,7 +254,8 @@ def poisson_bytes(nx: int, ny: int, num_theta: int, sweeps: int, cycles: int) ->
 
 
 def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, frames: int = 50, warmup: int = 3,
-                   clouds: list | None = None, bandwidth: float | None = None, solver: str = "multigrid") -> dict:
+                   clouds: list | None = None, bandwidth: float | None = None, solver: str = "multigrid",
+                   cpu_threads: int | str = 1) -> dict:
     """End-to-end latency of :class:`~layered_safety.pipeline.PerceptionPipeline` and its stages.
 
     ``wall``: host wall time of ``update`` (validation, upload, the graph, wait for the device).
@@ -269,7 +270,8 @@ def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, fr
     device = wp.get_device(device)
     clouds = clouds if clouds is not None else bench_clouds(num_points, 4)
     pipe = PerceptionPipeline(MapConfig(size_cells=(nx, ny)), Footprint.go2(),
-                              PoissonConfig(num_theta=num_theta, solver=solver), device=device)
+                              PoissonConfig(num_theta=num_theta, solver=solver), device=device,
+                              cpu_threads=cpu_threads)
     src = _Frames(clouds)
     t0 = time.perf_counter()
     for _ in range(warmup):
@@ -299,6 +301,7 @@ def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, fr
         cd = f.diagnostics
     rec = {"stage": "pipeline", "device": device_name(device), "device_alias": str(device), "nx": nx, "ny": ny,
            "num_theta": num_theta, "num_points": num_points, "solver": solver, "warmup_s": warm_s,
+           "cpu_threads": len(pipe.poisson._shards) if pipe.poisson._shards else 1,
            "wall": stats_ms(lat), "cold_wall": stats_ms(cold), "converged_all": bool(all(conv)),
            "sweeps_median": float(np.median(sweeps)), "cycles_median": float(np.median(cycles)),
            "cold_sweeps": cd.sweeps, "cold_cycles": cd.cycles, "cold_converged": cd.converged,
@@ -427,7 +430,7 @@ def _assemble(phi: np.ndarray, dirichlet: int, s_min: float):
 
 # ------------------------------------------------------------------------------------------- driver
 def run_all(devices=None, sizes=SIZES, points=POINT_COUNTS, frames: int = 50, baselines: bool = True,
-            solvers=("multigrid",), mapping: bool = True, log=print) -> dict:
+            solvers=("multigrid",), mapping: bool = True, log=print, cpu_threads: int | str = 1) -> dict:
     """Every benchmark of ``layered-safety bench``: mapping, pipeline (per solver), Poisson baselines (CPU).
 
     Returns ``{"runs": [header per device], "records": [...]}``; ``log`` gets one table row per record.
@@ -458,7 +461,7 @@ def run_all(devices=None, sizes=SIZES, points=POINT_COUNTS, frames: int = 50, ba
                     # SOR's work grows like cells^1.5: a few frames suffice where one takes a second.
                     few = solver == "sor" and nx * ny * k > 256 * 256 * 32
                     emit(bench_pipeline(d, nx, ny, k, n, frames=3 if few else nframes, warmup=1 if few else 3,
-                                        clouds=clouds[n], bandwidth=bw, solver=solver))
+                                        clouds=clouds[n], bandwidth=bw, solver=solver, cpu_threads=cpu_threads))
         if d.is_cuda:
             for nx, ny, k in sizes:
                 emit(profile_stages(d, nx, ny, k, points[0], clouds=clouds[points[0]], bandwidth=bw))

@@ -98,6 +98,18 @@ def _cmd_eval(args: argparse.Namespace) -> int:
     return 0
 
 
+def _cpu_threads(value: str):
+    if value == "auto":
+        return value
+    try:
+        n = int(value)
+    except ValueError:
+        n = 0
+    if n < 1:
+        raise argparse.ArgumentTypeError(f'expected a positive integer or "auto", got {value!r}')
+    return n
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from . import bench
 
@@ -105,7 +117,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     points = [int(v) for v in args.points.split(",")]
     result = bench.run_all(devices=args.device, sizes=sizes, points=points, frames=args.frames,
                            baselines=not args.no_baselines, solvers=args.solver.split(","),
-                           log=lambda line: print(line, flush=True))
+                           log=lambda line: print(line, flush=True),
+                           cpu_threads=args.cpu_threads)
     print()
     print("\n".join(f"# {r['device']}: warp {r['warp']}, {r['date']}" for r in result["runs"]))
     print(bench.format_table(result["records"]))
@@ -186,6 +199,8 @@ def build_parser() -> argparse.ArgumentParser:
     bench.add_argument("--frames", type=int, default=50, help="timed frames per case on CUDA (CPU: a tenth)")
     bench.add_argument("--solver", default="multigrid", help='comma-separated Poisson solvers: "multigrid", "sor"')
     bench.add_argument("--no-baselines", action="store_true", help="skip the scipy/pyamg Poisson baselines")
+    bench.add_argument("--cpu-threads", default=1, type=_cpu_threads, metavar="N",
+                       help='CPU device: threads of the Poisson solve (a number or "auto"; default 1)')
     bench.add_argument("--json", default=None, metavar="FILE", help="also write every record to this JSON file")
     bench.add_argument("--plot", default=None, metavar="PNG",
                        help="also draw the latency-vs-size chart (like docs/latency.png) into this file")
