@@ -15,6 +15,7 @@ cuda_check.sh makes one from BASE), the same loop run on that code in a subproce
 
 Prints a table; writes ``$OUT/ab.json`` (or ``/tmp/ab.json``).
 """
+import contextlib
 import json
 import os
 import subprocess
@@ -35,6 +36,24 @@ VARIANTS = {"default": {},
             "tile_t32": {**TILE, "_TILE": 32, "_TILE_BLOCK_DIM": 512}}
 
 
+@contextlib.contextmanager
+def apply_variant(label):
+    """Inside the block the solver module's knobs are those of variant ``label``; yields the PoissonConfig fields
+    the variant sets (pass them on to the config)."""
+    import layered_safety.poisson as P
+
+    knobs = dict(VARIANTS[label])
+    config = knobs.pop("config", {})
+    saved = {name: getattr(P, name) for name in knobs if hasattr(P, name)}
+    for name, value in knobs.items():
+        setattr(P, name, value)
+    try:
+        yield config
+    finally:
+        for name, value in saved.items():
+            setattr(P, name, value)
+
+
 def run(label, size, K, frames, device):
     import layered_safety.poisson as P
     from layered_safety import MapConfig, PoissonConfig
@@ -42,12 +61,7 @@ def run(label, size, K, frames, device):
     from layered_safety.footprint import Footprint
     from layered_safety.pipeline import PerceptionPipeline
 
-    knobs = dict(VARIANTS.get(label, {}))
-    config = knobs.pop("config", {})
-    saved = {name: getattr(P, name) for name in knobs if hasattr(P, name)}
-    for name, value in knobs.items():
-        setattr(P, name, value)
-    try:
+    with apply_variant("default" if label == "base" else label) as config:  # "base": an older tree, as it is
         cl = bench_clouds(20000, 4)
         p = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(), PoissonConfig(num_theta=K, **config),
                                device=device)
@@ -63,9 +77,6 @@ def run(label, size, K, frames, device):
         return dict(grid=f"{size}x{size}x{K}", variant=label, device=device_name(wp.get_device(device)),
                     wall=stats_ms(lat), cycles_median=float(np.median(cyc)), converged=d.converged,
                     residual=d.residual, source=P.__file__)
-    finally:
-        for name, value in saved.items():
-            setattr(P, name, value)
 
 
 def main():

@@ -10,17 +10,13 @@ sys.path.insert(0, os.path.dirname(__file__))
 
 
 def main():
-    import layered_safety.poisson as P
-    from ab_poisson_cuda import VARIANTS
+    from ab_poisson_cuda import apply_variant
     from layered_safety.cli import main as cli_main
 
-    knobs = dict(VARIANTS[sys.argv[1]])
-    config = knobs.pop("config", {})
-    for name, value in knobs.items():
-        setattr(P, name, value)
-    if config:
-        raise SystemExit(f"variant {sys.argv[1]!r} changes PoissonConfig fields ({config}); not supported here")
-    return cli_main(["bench"] + sys.argv[2:])
+    with apply_variant(sys.argv[1]) as config:
+        if config:
+            raise SystemExit(f"variant {sys.argv[1]!r} changes PoissonConfig fields ({config}); not supported here")
+        return cli_main(["bench"] + sys.argv[2:])
 
 
 if __name__ == "__main__":

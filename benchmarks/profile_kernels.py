@@ -5,17 +5,15 @@
 import sys
 import time
 
-import numpy as np
 import warp as wp
 
 wp.config.log_level = wp.LOG_WARNING
 
 
 def main():
-    import layered_safety.poisson as P
-    from ab_poisson_cuda import VARIANTS
+    from ab_poisson_cuda import apply_variant
     from layered_safety import MapConfig, PoissonConfig
-    from layered_safety.bench import bench_clouds, frame_pose
+    from layered_safety.bench import bench_clouds, frame_pose, timed_launches
     from layered_safety.footprint import Footprint
     from layered_safety.pipeline import PerceptionPipeline
 
@@ -24,43 +22,17 @@ def main():
     device = wp.get_device("cuda:0")
     cl = bench_clouds(20000, 4)
     for label in labels:
-        knobs = dict(VARIANTS[label])
-        config = knobs.pop("config", {})
-        saved = {n: getattr(P, n) for n in knobs}
-        for n, v in knobs.items():
-            setattr(P, n, v)
-        pipe = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(),
-                                  PoissonConfig(num_theta=K, **config), device=device, use_graph=False)
-        for k in range(4):
-            pipe.update(cl[k % 4], frame_pose(k), 0.05 * (k + 1))
-        wp.synchronize_device(device)
-        e0, e1 = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
-        acc, cnt = {}, {}
-        originals = {"launch": wp.launch, "launch_tiled": wp.launch_tiled}
-
-        def timer(orig):
-            def timed(kernel, *a, **kw):
-                device.stream.record_event(e0)
-                out = orig(kernel, *a, **kw)
-                device.stream.record_event(e1)
-                wp.synchronize_event(e1)
-                key = kernel.key.split("__locals__")[-1] + str(kw.get("dim", ""))
-                acc[key] = acc.get(key, 0.0) + wp.get_event_elapsed_time(e0, e1)
-                cnt[key] = cnt.get(key, 0) + 1
-                return out
-            return timed
-
-        for n, f in originals.items():
-            setattr(wp, n, timer(f))
-        try:
-            s = time.perf_counter()
-            _, field = pipe.update(cl[0], frame_pose(4), 0.25)
-            wall = time.perf_counter() - s
-        finally:
-            for n, f in originals.items():
-                setattr(wp, n, f)
-            for n, v in saved.items():
-                setattr(P, n, v)
+        with apply_variant(label) as config:
+            pipe = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(),
+                                      PoissonConfig(num_theta=K, **config), device=device, use_graph=False)
+            for k in range(4):
+                pipe.update(cl[k % 4], frame_pose(k), 0.05 * (k + 1))
+            wp.synchronize_device(device)
+            by_kernel = lambda kernel, kwargs: kernel.key.split("__locals__")[-1] + str(kwargs.get("dim", ""))  # noqa: E731
+            with timed_launches(device, by_kernel) as (acc, cnt):
+                s = time.perf_counter()
+                _, field = pipe.update(cl[0], frame_pose(4), 0.25)
+                wall = time.perf_counter() - s
         print(f"== {size}x{size}x{K} {label}: {sum(acc.values()):.3f} ms device in {sum(cnt.values())} launches, "
               f"cycles {field.diagnostics.cycles}, wall {wall * 1e3:.1f} ms")
         for key, ms in sorted(acc.items(), key=lambda x: -x[1])[:12]:

@@ -18,6 +18,7 @@ Results are printed as a table and written as JSON; every record names the devic
 
 from __future__ import annotations
 
+import contextlib
 import datetime
 import json
 import math
@@ -538,6 +539,44 @@ def stage_bytes(nx: int, ny: int, num_theta: int, num_points: int, sweeps: int, 
             "forcing": 12 * ck, "solve": int(solve), "derivatives": (8 * 4 + 8 * 2 + 64) * ck}
 
 
+@contextlib.contextmanager
+def timed_launches(device, key_of):
+    """Inside the block every ``wp.launch`` / ``wp.launch_tiled`` on ``device`` is timed and waited for (CUDA
+    events around it on CUDA; CPU launches are synchronous): yields ``(ms, count)``, dicts summing milliseconds
+    and launches per ``key_of(kernel, launch_kwargs)``. Launch gaps are excluded; a graph removes most of them."""
+    device = wp.get_device(device)
+    if device.is_cuda:
+        e0, e1 = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
+    ms, count = {}, {}
+    originals = {"launch": wp.launch, "launch_tiled": wp.launch_tiled}
+
+    def timer(orig):
+        def timed(kernel, *args, **kwargs):
+            if not device.is_cuda:
+                start = time.perf_counter()
+                out = orig(kernel, *args, **kwargs)
+                t = (time.perf_counter() - start) * 1e3
+            else:
+                device.stream.record_event(e0)
+                out = orig(kernel, *args, **kwargs)
+                device.stream.record_event(e1)
+                wp.synchronize_event(e1)
+                t = wp.get_event_elapsed_time(e0, e1)
+            key = key_of(kernel, kwargs)
+            ms[key] = ms.get(key, 0.0) + t
+            count[key] = count.get(key, 0) + 1
+            return out
+        return timed
+
+    for name, orig in originals.items():
+        setattr(wp, name, timer(orig))
+    try:
+        yield ms, count
+    finally:
+        for name, orig in originals.items():
+            setattr(wp, name, orig)
+
+
 def profile_stages(device, nx: int, ny: int, num_theta: int, num_points: int, frames: int = 3,
                    clouds: list | None = None, bandwidth: float | None = None) -> dict:
     """Device time per stage of a perception frame on CUDA: every launch of an uncaptured frame bracketed by
@@ -555,40 +594,12 @@ def profile_stages(device, nx: int, ny: int, num_theta: int, num_points: int, fr
     for _ in range(3):
         pipe.update(*src.next())
     wp.synchronize_device(device)
-    if device.is_cuda:
-        e0, e1 = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
     per_frame = []
-    launches = {}
-    originals = {"launch": wp.launch, "launch_tiled": wp.launch_tiled}
-
-    def timer(orig):
-        def timed(kernel, *args, **kwargs):
-            if not device.is_cuda:  # CPU launches are synchronous
-                start = time.perf_counter()
-                out = orig(kernel, *args, **kwargs)
-                ms = (time.perf_counter() - start) * 1e3
-            else:
-                device.stream.record_event(e0)
-                out = orig(kernel, *args, **kwargs)
-                device.stream.record_event(e1)
-                wp.synchronize_event(e1)
-                ms = wp.get_event_elapsed_time(e0, e1)
-            stage = _stage_of(kernel.key)
-            acc[stage] = acc.get(stage, 0.0) + ms
-            launches[stage] = launches.get(stage, 0) + 1
-            return out
-        return timed
-
-    for name, orig in originals.items():
-        setattr(wp, name, timer(orig))
-    try:
+    with timed_launches(device, lambda kernel, kwargs: _stage_of(kernel.key)) as (ms, launches):
         for _ in range(frames):
-            acc = {}
             m, f = pipe.update(*src.next())
-            per_frame.append(acc)
-    finally:
-        for name, orig in originals.items():
-            setattr(wp, name, orig)
+            per_frame.append(dict(ms))
+            ms.clear()
     d = f.diagnostics
     stages = {s: float(np.median([fr.get(s, 0.0) for fr in per_frame])) for s in
               ("mapping", "lifting", "forcing", "solve", "derivatives")}
