@@ -943,32 +943,31 @@ class PoissonSafetyFunction:
         tiles = -(-lev.ny // _TILE) * -(-lev.nx // _TILE)
         block = _TILE_BLOCK_DIM or min(512, -(-(_TILE + 4 * sweeps + 2) ** 2 // 32) * 32)
         mode = 1 if coarse is not None else (2 if norms else 0)
-        with _CPU_TILE_LOCK if not self.device.is_cuda else _NO_LOCK:
-            self._launch_tile_smoother(sweeps, u_in, u_out, correction, coarse, lev, tiles, block, mode)
-
-    def _launch_tile_smoother(self, sweeps, u_in, u_out, correction, coarse, lev, tiles, block, mode) -> None:
-        n, K, cfg = self.nworld, self.config.num_theta, self.config
-        wp.launch_tiled(kpois.tile_smoother_kernel(sweeps, _TILE), dim=(n, K, tiles), block_dim=block,
-                        device=self.device,
-                        inputs=[wp.float64(self._smooth_omega), wp.float64(cfg.min_fraction),
-                                int(correction is not None), wp.float64(self._correction_scale), lev.phi, lev.rhs,
-                                self._dirichlet, self._active, u_in if correction is None else correction, u_in,
-                                mode],
-                        outputs=[u_out, self._unused4 if coarse is None else coarse.rhs,
-                                 self._unused4 if coarse is None else coarse.u, self._r2, self._b2])
+        with self._tile_launch_guard():
+            wp.launch_tiled(kpois.tile_smoother_kernel(sweeps, _TILE), dim=(n, K, tiles), block_dim=block,
+                            device=self.device,
+                            inputs=[wp.float64(self._smooth_omega), wp.float64(cfg.min_fraction),
+                                    int(correction is not None), wp.float64(self._correction_scale), lev.phi,
+                                    lev.rhs, self._dirichlet, self._active,
+                                    u_in if correction is None else correction, u_in, mode],
+                            outputs=[u_out, self._unused4 if coarse is None else coarse.rhs,
+                                     self._unused4 if coarse is None else coarse.u, self._r2, self._b2])
 
     def _block_vcycle(self, li: int) -> None:
         """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``)."""
         cfg, lev, last = self.config, self._levels[li], self._levels[-1]
-        with _CPU_TILE_LOCK if not self.device.is_cuda else _NO_LOCK:
-            self._launch_block_vcycle(cfg, lev, last)
+        with self._tile_launch_guard():
+            wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_BLOCK_DIM,
+                            device=self.device,
+                            inputs=[1, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
+                                    wp.float64(self._smooth_omega), wp.float64(last.omega),
+                                    wp.float64(self._correction_scale), wp.float64(cfg.min_fraction), lev.phi,
+                                    lev.rhs, self._dirichlet, self._active],
+                            outputs=[lev.u])
 
-    def _launch_block_vcycle(self, cfg, lev, last) -> None:
-        wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_BLOCK_DIM, device=self.device,
-                        inputs=[1, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
-                                wp.float64(self._smooth_omega), wp.float64(last.omega),
-                                wp.float64(self._correction_scale), wp.float64(cfg.min_fraction), lev.phi, lev.rhs, self._dirichlet, self._active],
-                        outputs=[lev.u])
+    def _tile_launch_guard(self):
+        """Around a tile kernel's launch: the CPU tile lock (see ``_CPU_TILE_LOCK``), nothing on CUDA."""
+        return _NO_LOCK if self.device.is_cuda else _CPU_TILE_LOCK
 
     # ------------------------------------------------------------------ GCR acceleration
     def _init_gcr(self) -> None:
