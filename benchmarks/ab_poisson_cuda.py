@@ -3,6 +3,10 @@
 Variants of the committed code, switched at run time through module knobs (no file edits):
   default    as committed: per-cell sweep launches on the large levels, the coarse end as one block V-cycle
   percell    per-cell launches on every level (no block V-cycle)
+  global     the block V-cycle's levels in global scratch (slice_vcycle_kernel) instead of shared memory
+  g4k, g16k  the block V-cycle (global scratch) from the first level of <= 4096 / 16384 cells a slice
+  gall       every level in the block V-cycle: one launch per V-cycle; gall512 / gall1024: 512 / 1024 threads
+             a block; g16k1024: g16k with 1024
   s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block (the most its 128 registers a thread allow); tile_s3: with 3 + 3
@@ -11,7 +15,7 @@ Variants of the committed code, switched at run time through module knobs (no fi
 and, with ``AB_BASE=DIR`` (a directory holding an older ``layered_safety`` package with its ``kernels`` inside;
 cuda_check.sh makes one from BASE), the same loop run on that code in a subprocess ("base").
 
-    python benchmarks/ab_poisson_cuda.py            # AB_SIZES=120 for 120 x 120 x 18 only, AB_VARIANTS=a,b
+    python benchmarks/ab_poisson_cuda.py            # AB_SIZES=120,256,512 (default 120,256), AB_VARIANTS=a,b
 
 Prints a table; writes ``$OUT/ab.json`` (or ``/tmp/ab.json``).
 """
@@ -29,7 +33,14 @@ wp.config.log_level = wp.LOG_WARNING
 
 TILE = {"_TILE_SMOOTHER": "cuda"}
 VARIANTS = {"default": {},
-            "percell": {"_BLOCK_CELLS": 0},
+            "percell": {"_BLOCK_CELLS": {"cuda": 0, "cpu": 0}},
+            "global": {"_BLOCK_STORAGE": "global"},
+            "g4k": {"_BLOCK_CELLS": {"cuda": 4096, "cpu": 4096}},
+            "g16k": {"_BLOCK_CELLS": {"cuda": 16384, "cpu": 16384}},
+            "gall": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}},
+            "gall512": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 512},
+            "gall1024": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 1024},
+            "g16k1024": {"_BLOCK_CELLS": {"cuda": 16384, "cpu": 16384}, "_SLICE_BLOCK_DIM": 1024},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},
             "tile_s3": {**TILE, "config": {"pre_smooth": 3, "post_smooth": 3}},
@@ -65,7 +76,18 @@ def run(label, size, K, frames, device):
         cl = bench_clouds(20000, 4)
         p = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(), PoissonConfig(num_theta=K, **config),
                                device=device)
-        lat, cyc = [], []
+        lat, cyc, gpu = [], [], []
+        events = None
+        if wp.get_device(device).is_cuda:  # device time of the frame's graph: events around its replay
+            events = [wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)]
+            replay = p._replay
+
+            def timed_replay():
+                wp.record_event(events[0])
+                replay()
+                wp.record_event(events[1])
+
+            p._replay = timed_replay
         for k in range(frames):
             s = time.perf_counter()
             _, f = p.update(cl[k % 4], frame_pose(k), 0.05 * (k + 1))
@@ -73,9 +95,11 @@ def run(label, size, K, frames, device):
             if k >= min(5, frames // 2):
                 lat.append(time.perf_counter() - s)
                 cyc.append(f.diagnostics.cycles)
+                if events is not None:
+                    gpu.append(wp.get_event_elapsed_time(events[0], events[1]) / 1e3)
         d = f.diagnostics
         return dict(grid=f"{size}x{size}x{K}", variant=label, device=device_name(wp.get_device(device)),
-                    wall=stats_ms(lat), cycles_median=float(np.median(cyc)), converged=d.converged,
+                    wall=stats_ms(lat), graph=stats_ms(gpu) if gpu else None, cycles_median=float(np.median(cyc)), converged=d.converged,
                     residual=d.residual, source=P.__file__)
 
 
@@ -86,7 +110,9 @@ def main():
         return
     device = os.environ.get("AB_DEVICE", "cuda:0")
     frames = int(os.environ.get("AB_FRAMES", "25"))
-    sizes = ((120, 18),) if os.environ.get("AB_SIZES") == "120" else ((120, 18), (256, 32))
+    known = {"120": (120, 18), "256": (256, 32), "512": (512, 64)}
+    chosen_sizes = os.environ.get("AB_SIZES", "120,256")
+    sizes = tuple(known[s] for s in ("120,256" if chosen_sizes == "all" else chosen_sizes).split(","))
     base = os.environ.get("AB_BASE")
     out = []
     for size, K in sizes:
@@ -105,8 +131,9 @@ def main():
                 else:
                     rec = run(label, size, K, frames, device)
                 out.append(rec)
+                graph = f"graph {rec['graph']['median_ms']:8.3f} ms  " if rec.get("graph") else ""
                 print(f"{rec['grid']:12s} {label:10s} median {rec['wall']['median_ms']:8.3f} ms  p99 "
-                      f"{rec['wall']['p99_ms']:8.3f} ms  cycles {rec['cycles_median']:4.1f}  converged "
+                      f"{rec['wall']['p99_ms']:8.3f} ms  {graph}cycles {rec['cycles_median']:4.1f}  converged "
                       f"{rec['converged']}  residual {rec['residual']:.1e}", flush=True)
             except Exception as exc:  # a variant that fails reports and the rest go on
                 print(f"{size} {label} failed: {type(exc).__name__}: {str(exc)[:300]}", flush=True)

@@ -1058,6 +1058,166 @@ def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
     return block_vcycle
 
 
+
+_SLICE_VCYCLE_KERNELS = {}
+
+
+def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
+    """``block_vcycle_kernel`` with every level in global scratch arrays instead of shared memory, so the block
+    level can be any level, the finest included: then one launch is a whole V-cycle of a slice, with no limit
+    on its size but the scratch (``q_s``/``u_s``/``b_s``: [w, k, cells of all levels], row-major level after
+    level). One thread block per (world, slice); the passes are separated by block barriers (a write to a
+    one-element shared tile), so no two threads ever race: a colour's cells only read the other colour, the
+    restriction and the prolongation only read the level they do not write. With ``norms`` = 1 the launch also
+    accumulates ||b - A u||^2 and ||b||^2 of its finest level into ``r2_out``/``b2_out`` (one atomic a block).
+    Launch with ``wp.launch_tiled`` over [w, k] and ``block_dim`` threads a block (CUDA: the kernel's launch bound,
+    so the compiler keeps to 65536 / block_dim registers a thread). Cached per (shape, block_dim)."""
+    key = (int(nx0), int(ny0), int(levels), int(block_dim))
+    if key in _SLICE_VCYCLE_KERNELS:
+        return _SLICE_VCYCLE_KERNELS[key]
+    NX0, NY0, LEVELS, _ = key
+
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=key[3])
+    def slice_vcycle(
+        # In:
+        cycles: int,
+        pre_smooth: int,
+        post_smooth: int,
+        coarse_sweeps: int,
+        smooth_omega: wp.float64,
+        coarse_omega: wp.float64,
+        correction_scale: wp.float64,
+        s_min: wp.float64,
+        norms: int,
+        phi: wp.array4d(dtype=float),
+        rhs: wp.array4d(dtype=wp.float64),
+        dirichlet: wp.array2d(dtype=int),
+        active: wp.array(dtype=int),
+        q_s: wp.array3d(dtype=float),
+        u_s: wp.array3d(dtype=wp.float64),
+        b_s: wp.array3d(dtype=wp.float64),
+        # Out:
+        u_out: wp.array4d(dtype=wp.float64),
+        r2_out: wp.array(dtype=wp.float64),
+        b2_out: wp.array(dtype=wp.float64),
+    ):
+        w, k, lane = wp.tid()
+        if active[w] == 0:
+            return
+        bd = wp.block_dim()
+        d = dirichlet[w, k]
+        gs = ghost_sign(d)
+        zero = wp.float64(0.0)
+        barrier = wp.tile_zeros(shape=1, dtype=int, storage="shared")  # writing it syncs the block
+        Q = q_s[w, k]
+        U = u_s[w, k]
+        B = b_s[w, k]
+        n0 = NX0 * NY0
+        for c in range(lane, n0, bd):
+            iy = c // NX0
+            ix = c - iy * NX0
+            U[c] = u_out[w, k, iy, ix]
+            B[c] = rhs[w, k, iy, ix]
+            Q[c] = phi[w, k, iy, ix]
+        barrier[0] = 0
+        # Coarse clearances (``coarsen_clearance``), level after level.
+        off = int(0)
+        for lev in range(1, LEVELS):
+            fnx = NX0 >> (lev - 1)
+            fny = NY0 >> (lev - 1)
+            cnx = NX0 >> lev
+            ncell = cnx * (NY0 >> lev)
+            coff = off + fnx * fny
+            for c in range(lane, ncell, bd):
+                cy = c // cnx
+                cx = c - cy * cnx
+                f = off + 2 * cy * fnx + 2 * cx
+                a = Q[f]
+                b = Q[f + 1]
+                e = Q[f + fnx]
+                g = Q[f + fnx + 1]
+                vc = 0.25 * (a + b + e + g)
+                lo = wp.min(wp.min(a, b), wp.min(e, g))
+                hi = wp.max(wp.max(a, b), wp.max(e, g))
+                if (lo <= 0.0 and hi > 0.0) or a == 0.0 or b == 0.0 or e == 0.0 or g == 0.0:
+                    vc = 0.0
+                Q[coff + c] = vc
+            off = coff
+            barrier[0] = 0
+        for _cycle in range(cycles):
+            loff = int(0)
+            for step in range(2 * LEVELS - 1):
+                lev = step
+                if step >= LEVELS:
+                    lev = 2 * (LEVELS - 1) - step
+                lnx = NX0 >> lev
+                lny = NY0 >> lev
+                cells = lnx * lny
+                if step >= LEVELS:  # back up one level; u += prolonged correction of the level below
+                    loff -= cells
+                    for c in range(lane, cells, bd):
+                        iy = c // lnx
+                        ix = c - iy * lnx
+                        U[loff + c] = U[loff + c] + correction_scale * tile_prolonged(U, loff + cells, lnx >> 1,
+                                                                                      lny >> 1, iy, ix, gs)
+                    barrier[0] = 0
+                sweeps = pre_smooth
+                om = smooth_omega
+                if step == LEVELS - 1:
+                    sweeps = coarse_sweeps
+                    om = coarse_omega
+                if step >= LEVELS:
+                    sweeps = post_smooth
+                hx = (lnx + 1) // 2
+                half = hx * lny
+                for _s in range(sweeps):
+                    for color in range(2):
+                        for h in range(lane, half, bd):
+                            iy = h // hx
+                            ix = 2 * (h - iy * hx) + (iy + color) % 2
+                            if ix < lnx:
+                                slot = loff + iy * lnx + ix
+                                W, S, pinned = tile_cut_cell(Q, U, slot, lnx, lny, iy, ix, d, s_min)
+                                v = zero
+                                if pinned == 0:
+                                    v = U[slot]
+                                    v = v + om * ((S - B[slot]) / W - v)
+                                U[slot] = v
+                        barrier[0] = 0
+                if step < LEVELS - 1:  # restrict the residual; the coarse correction starts at 0
+                    cnx = lnx >> 1
+                    ncell = cnx * (lny >> 1)
+                    coff = loff + cells
+                    for c in range(lane, ncell, bd):
+                        cy = c // cnx
+                        cx = c - cy * cnx
+                        fy = 2 * cy
+                        fx = 2 * cx
+                        f = loff + fy * lnx + fx
+                        B[coff + c] = (tile_residual(Q, U, B, f, lnx, lny, fy, fx, d, s_min)
+                                       + tile_residual(Q, U, B, f + 1, lnx, lny, fy, fx + 1, d, s_min)
+                                       + tile_residual(Q, U, B, f + lnx, lnx, lny, fy + 1, fx, d, s_min)
+                                       + tile_residual(Q, U, B, f + lnx + 1, lnx, lny, fy + 1, fx + 1, d, s_min))
+                        U[coff + c] = zero
+                    barrier[0] = 0
+                    loff = coff
+        r2 = zero
+        b2 = zero
+        for c in range(lane, n0, bd):
+            iy = c // NX0
+            ix = c - iy * NX0
+            u_out[w, k, iy, ix] = U[c]
+            if norms == 1:
+                r = tile_residual(Q, U, B, c, NX0, NY0, iy, ix, d, s_min)
+                r2 += r * r
+                b2 += B[c] * B[c]
+        if norms == 1:
+            wp.tile_atomic_add(r2_out, wp.tile_sum(wp.tile(r2)), offset=w)
+            wp.tile_atomic_add(b2_out, wp.tile_sum(wp.tile(b2)), offset=w)
+
+    _SLICE_VCYCLE_KERNELS[key] = slice_vcycle
+    return slice_vcycle
+
 # ---------------------------------------------------------------------------------------------------------------
 # Tile smoother: all the red-black Gauss-Seidel sweeps of one smoothing step in one launch. Each block owns a
 # tile x tile tile and relaxes it together with a halo of 2 x sweeps + 1 cells in shared memory: every half sweep

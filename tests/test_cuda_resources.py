@@ -87,3 +87,12 @@ def test_tile_smoother_fits_its_block(tmp_path, sweeps):
         assert r["registers"] * block <= REGISTERS_PER_SM, (block, r)
     bound = P.tile_shared_bytes(sweeps, P._TILE)  # what the solver's shared-memory gate assumes
     assert r["shared"] <= bound <= P._TILE_SHARED_BYTES, (bound, r)
+
+
+@pytest.mark.parametrize("block", [P._SLICE_BLOCK_DIM, 512, 1024])
+def test_slice_vcycle_fits_its_block(tmp_path, block):
+    """The global-storage block V-cycle at 120 x 120 (4 levels) with each block size it may launch with (its launch
+    bound makes the compiler keep to them)."""
+    r = forward_resources(kp.slice_vcycle_kernel(120, 120, 4, block), tmp_path)
+    assert r["registers"] * block <= REGISTERS_PER_SM, (block, r)
+    assert r["shared"] <= STATIC_SHARED, r

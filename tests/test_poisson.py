@@ -664,6 +664,83 @@ def test_block_vcycle_matches_the_per_level_vcycle(device, border, pre, post, sc
     assert np.max(np.abs(results[0] - results[1])) <= 1e-12 * np.max(np.abs(results[1]))
 
 
+def _global_blocks(monkeypatch, cells=1 << 30):
+    """Block V-cycles in global scratch memory from the first level of at most ``cells`` cells a slice."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": cells, "cpu": cells})
+    monkeypatch.setattr(P, "_BLOCK_STORAGE", "global")
+
+
+@pytest.mark.parametrize("n,border,pre,post,scale", [((64, 48), "dirichlet", 2, 2, 1.0),
+                                                     ((64, 48), "neumann", 2, 2, 1.0),
+                                                     ((64, 48), "dirichlet", 0, 3, 0.5),
+                                                     ((66, 66), "neumann", 3, 1, 1.0)])
+def test_slice_vcycle_matches_the_per_level_vcycle(device, monkeypatch, n, border, pre, post, scale):
+    """The slice V-cycle (``slice_vcycle_kernel``: every level from the finest down in global scratch, one launch,
+    its residual norms fused) = the per-level kernels' V-cycle followed by ``_norms``, from a nonzero guess, with
+    an inactive world left alone. 66 x 66 coarsens to an odd 33 x 33."""
+    _global_blocks(monkeypatch)
+    psf = _batch(device, n, nworld=2, border=border, pre_smooth=pre, post_smooth=post)
+    assert psf._block_level == 0 and psf._fused_norms and psf.num_levels >= 2
+    psf._correction_scale = scale
+    psf._active.assign(np.array([1, 0], dtype=np.int32))
+    lev = psf._levels[0]
+    rng = np.random.default_rng(8)
+    rhs, u0 = rng.normal(size=lev.rhs.shape), rng.normal(size=lev.u.shape)
+    results = []
+    for block in (0, None):
+        psf._block_level = block
+        lev.rhs.assign(rhs)
+        lev.u.assign(u0)
+        psf._r2.zero_()
+        psf._b2.zero_()
+        psf._vcycle(0, norms=block == 0)
+        if block is None:
+            psf._norms()
+        results.append((lev.u.numpy().copy(), psf._r2.numpy().copy(), psf._b2.numpy().copy()))
+    psf._block_level = 0
+    (u_b, r2_b, b2_b), (u_l, r2_l, b2_l) = results
+    assert np.max(np.abs(u_b[0] - u0[0])) > 1e-3 and np.array_equal(u_b[1], u0[1])
+    assert np.max(np.abs(u_b - u_l)) <= 1e-12 * np.max(np.abs(u_l))
+    assert r2_b[1] == 0.0 and b2_b[1] == 0.0  # an inactive world accumulates nothing
+    np.testing.assert_allclose(r2_b[0], r2_l[0], rtol=1e-9)
+    np.testing.assert_allclose(b2_b[0], b2_l[0], rtol=1e-12)
+
+
+def test_slice_vcycle_in_global_memory_is_the_shared_memory_block_vcycle(device, monkeypatch):
+    """At the same block level (32 x 32 of 64 x 64) the global-scratch kernel gives the shared-memory one's h."""
+    import layered_safety.poisson as P
+
+    outs = []
+    for storage in ("shared", "global"):
+        monkeypatch.setattr(P, "_BLOCK_STORAGE", storage)
+        psf = _batch(device, (64, 64), nworld=2)
+        assert psf._block_level == 1 and (psf._block_scratch is not None) == (storage == "global")
+        outs.append(psf._u.numpy().copy())
+    assert np.max(np.abs(outs[0] - outs[1])) <= 1e-12 * np.max(np.abs(outs[0]))
+
+
+@pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}])
+def test_solve_with_every_level_in_the_slice_vcycle(device, monkeypatch, cfg):
+    """Whole solves with one launch per V-cycle: converged, and h = spsolve's on the same system."""
+    _global_blocks(monkeypatch)
+    psf = _batch(device, (66, 66), nworld=2, **cfg)
+    assert psf._block_level == 0
+    rng = np.random.default_rng(11)
+    maps = np.stack([random_map(rng, 66, blobs=3 + 3 * w) for w in range(2)]).astype(np.float32)
+    fields = psf.update_batch(maps, np.zeros((2, 2)), 0.1)
+    phi = psf._phi.numpy()
+    for w, f in enumerate(fields):
+        assert f.converged and f.diagnostics.cycles >= 1
+        h = f.values.numpy()
+        for k in range(2):
+            dirichlet = cfg.get("border", "dirichlet") == "dirichlet"
+            A, b = reference_system(phi[w, k], *reference_flux_forcing(phi[w, k], dirichlet)[:2], dirichlet)
+            ref = spla.spsolve(A.tocsc(), b).reshape(phi[w, k].shape)
+            assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-4
+
+
 def _solve_both(device, monkeypatch, n, nworld=1, **cfg):
     """The same two frames through the per-level launches and through the tile smoother: same cycles and sweeps,
     the same h."""

@@ -134,9 +134,18 @@ _SLOW_RATIO = 0.7
 """A V-cycle that shrinks the residual by less than this factor counts as slow ..."""
 _SLOW_LIMIT = 2
 """... and this many slow cycles in a row switch the solve to SOR."""
-_BLOCK_CELLS = 1024
-"""The coarse end of the hierarchy, from the first level of at most this many cells per slice down, runs as one
-block V-cycle (``kernels.poisson.block_vcycle_kernel``: every such level in shared memory, one launch)."""
+_BLOCK_CELLS = {"cuda": 1024, "cpu": 1024}
+"""By device kind: the coarse end of the hierarchy, from the first level of at most this many cells per slice
+down, runs as one block V-cycle per launch, one thread block per (world, slice). A value at least the finest
+level's cells makes every V-cycle one launch."""
+_BLOCK_STORAGE = "auto"
+"""Where the block V-cycle keeps its levels: "shared" (``kernels.poisson.block_vcycle_kernel``, shared memory),
+"global" (``kernels.poisson.slice_vcycle_kernel``, scratch arrays in global memory, any size) or "auto": shared
+where the levels fit ``_BLOCK_SHARED_BYTES``, else global."""
+_BLOCK_SHARED_BYTES = 48 * 1024
+_SLICE_BLOCK_DIM = 256
+"""Threads per block of the global-storage block V-cycle (its launch bound: 256 leaves the compiler its ~176
+registers a thread; 512 and 1024 make it keep to 128 and 64)."""
 _BLOCK_DIM = 256
 """Threads per block of the block V-cycle and of the reductions on CUDA (the block V-cycle needs ~176 registers a
 thread, so 256 is the most a block of 65536 registers holds)."""
@@ -317,7 +326,8 @@ class PoissonSafetyFunction:
             self._coarsest_sweeps = min(self._coarsest_sweeps, _COARSEST_SWEEPS_MAX)
         # The block V-cycle serves the levels from the first one small enough for shared memory down (None: the
         # coarsest level is larger and is relaxed by the per-level kernels).
-        self._block_level = next((i for i, lev in enumerate(self._levels) if lev.nx * lev.ny <= _BLOCK_CELLS), None)
+        limit = _BLOCK_CELLS["cuda" if dev.is_cuda else "cpu"]
+        self._block_level = next((i for i, lev in enumerate(self._levels) if lev.nx * lev.ny <= limit), None)
         # Levels above the block level are smoothed by per-cell launches (two per sweep; the CPU: one thread per
         # slice) or, on CUDA, by the tile smoother (kernels.poisson.tile_smoother_kernel: the same sweeps in one
         # launch per smoothing step, the prolongation fused into the post-smoothing one).
@@ -334,9 +344,23 @@ class PoissonSafetyFunction:
         # The finest level's post-smoothing launch accumulates the residual norms of a V-cycle too.
         self._fused_norms = self._tile_smoother and last_smoothed > 0
         self._block_kernel = None
+        self._block_scratch = None
         if self._block_level is not None:
             b = self._levels[self._block_level]
-            self._block_kernel = kpois.block_vcycle_kernel(b.nx, b.ny, len(self._levels) - self._block_level)
+            nlev = len(self._levels) - self._block_level
+            cells = sum(lev.nx * lev.ny for lev in self._levels[self._block_level:])
+            storage = _BLOCK_STORAGE
+            if storage == "auto":
+                storage = "shared" if 20 * (cells + 1) + 64 <= _BLOCK_SHARED_BYTES else "global"
+            if storage == "shared":
+                self._block_kernel = kpois.block_vcycle_kernel(b.nx, b.ny, nlev)
+            else:
+                self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, _SLICE_BLOCK_DIM)
+                self._block_scratch = (wp.zeros((n, K, cells), dtype=float, device=dev),
+                                       wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
+                                       wp.zeros((n, K, cells), dtype=wp.float64, device=dev))
+                # A block level that is the finest: each V-cycle is one launch, which accumulates the norms too.
+                self._fused_norms = self._fused_norms or self._block_level == 0
         shape = (n, K, ny, nx)
         self._u_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._dhdt = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -393,6 +417,8 @@ class PoissonSafetyFunction:
                                  lev.regular[:, k0:k1], None if lev.u2 is None else lev.u2[:, k0:k1])
                           for lev in self._levels]
             sh._dirichlet = self._dirichlet[:, k0:k1]
+            if self._block_scratch is not None:
+                sh._block_scratch = tuple(a[:, k0:k1] for a in self._block_scratch)
             sh._verts, sh._edges, sh._bbox = self._verts[k0:k1], self._edges[k0:k1], self._bbox[k0:k1]
             sh._phi, sh._u = sh._levels[0].phi, sh._levels[0].u
             for name in ("_stats", "_forcing", "_forcing_prev", "_u_prev", "_dhdt", "_dhdt_prev"):
@@ -810,7 +836,7 @@ class PoissonSafetyFunction:
             self._restrict(fine, coarse)
         if bottom == 0:
             self._levels[0].u.zero_()
-        self._vcycle(bottom)
+        self._vcycle(bottom, norms=bottom == 0 and self._fused_norms)
         for li in range(bottom - 1, -1, -1):
             self._prolong(li)
             self._vcycle(li, norms=li == 0 and self._fused_norms)
@@ -916,7 +942,7 @@ class PoissonSafetyFunction:
         cfg = self.config
         lev = self._levels[li]
         if li == self._block_level:
-            self._block_vcycle(li)
+            self._block_vcycle(li, norms)
             return
         if li == len(self._levels) - 1:
             self._relax(lev, self._coarsest_sweeps, lev.omega)
@@ -953,9 +979,22 @@ class PoissonSafetyFunction:
                             outputs=[u_out, self._unused4 if coarse is None else coarse.rhs,
                                      self._unused4 if coarse is None else coarse.u, self._r2, self._b2])
 
-    def _block_vcycle(self, li: int) -> None:
-        """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``)."""
+    def _block_vcycle(self, li: int, norms: bool = False) -> None:
+        """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``);
+        with ``norms`` (global storage only) the launch also accumulates the residual norms of level ``li``."""
         cfg, lev, last = self.config, self._levels[li], self._levels[-1]
+        if self._block_scratch is not None:
+            with self._tile_launch_guard():
+                wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_SLICE_BLOCK_DIM,
+                                device=self.device,
+                                inputs=[1, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
+                                        wp.float64(self._smooth_omega), wp.float64(last.omega),
+                                        wp.float64(self._correction_scale), wp.float64(cfg.min_fraction),
+                                        int(norms), lev.phi, lev.rhs, self._dirichlet, self._active,
+                                        *self._block_scratch],
+                                outputs=[lev.u, self._r2, self._b2])
+            return
+        assert not norms
         with self._tile_launch_guard():
             wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_BLOCK_DIM,
                             device=self.device,
