@@ -38,7 +38,7 @@ timeout ${TESTS_TIMEOUT:-400} python3 -m pytest -q -p no:cacheprovider --continu
 grep -E "passed|failed" "$OUT/tests_cuda.txt" | tail -1
 grep -E "^(FAILED|ERROR)" "$OUT/tests_cuda.txt" | cut -c1-160 | head -20
 AB_BASE=$ab_base AB_SIZES=${AB_SIZES:-all} timeout ${AB_TIMEOUT:-240} python3 benchmarks/ab_poisson_cuda.py 2>&1 | tail -10
-timeout ${PROFILE_TIMEOUT:-120} python3 benchmarks/profile_kernels.py 120 18 default tile > "$OUT/profile.txt" 2>&1; grep -v Module "$OUT/profile.txt" | tail -28
+timeout ${PROFILE_TIMEOUT:-120} python3 benchmarks/profile_kernels.py ${PROFILE_ARGS:-120 18 default tile} > "$OUT/profile.txt" 2>&1; grep -v Module "$OUT/profile.txt" | tail -28
 if [ "$QUICK" = 1 ]; then sizes="120x120x18,256x256x32"; else sizes="120x120x18,256x256x32,512x512x64"; fi
 sizes=${SIZES:-$sizes}
 timeout ${BENCH_TIMEOUT:-300} python3 -m layered_safety.cli bench --device cuda:0 --sizes $sizes --frames ${BENCH_FRAMES:-20} --points ${BENCH_POINTS:-20000,200000} --no-baselines \
