@@ -9,6 +9,8 @@ import pytest
 import layered_safety as ls
 from layered_safety.errors import InputShapeError
 
+from conftest import TEST_DEVICE
+
 RES = 1.0 / 30.0
 N = 40
 
@@ -26,7 +28,7 @@ def random_map(rng, n, blobs=5):
 def field(request):
     occ = random_map(np.random.default_rng(request.param), N)
     psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(N, N), resolution=RES), ls.Footprint.box(0.3, 0.12),
-                                   ls.PoissonConfig(num_theta=8, theta_period=2 * math.pi), device="cpu")
+                                   ls.PoissonConfig(num_theta=8, theta_period=2 * math.pi), device=TEST_DEVICE)
     f = psf.solve(occ, (-0.4, 0.2), t=0.0)
     occ2 = np.roll(occ, 1, axis=1)
     f = psf.solve(occ2, (-0.4, 0.2), t=0.1)  # a second frame, so dh/dt is non-zero

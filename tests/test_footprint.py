@@ -8,6 +8,8 @@ import pytest
 import layered_safety as ls
 from layered_safety.errors import ConfigError
 
+from conftest import TEST_DEVICE
+
 
 def box_sd(q, a, b):
     """Exact signed distance to the box |x| <= a, |y| <= b (the textbook formula)."""
@@ -46,7 +48,7 @@ def test_polygon_orientation_and_symmetry():
     assert ls.Footprint.g1().symmetric_half_turn
     tri = ls.Footprint.polygon([(0.3, 0.0), (-0.1, 0.15), (-0.1, -0.15)])
     assert not tri.symmetric_half_turn
-    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(8, 8)), tri, ls.PoissonConfig(num_theta=4), device="cpu")
+    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(8, 8)), tri, ls.PoissonConfig(num_theta=4), device=TEST_DEVICE)
     assert psf.period == pytest.approx(2 * math.pi)
 
 

@@ -13,6 +13,8 @@ from layered_safety import (ConfigError, Footprint, InputShapeError, LayeredConf
                             VelocityLimits)
 from layered_safety.synthetic import Cylinder, ScanPattern, Scene, scan
 
+from conftest import TEST_DEVICE
+
 # A small grid keeps perception fast on the CPU (3.2 m window at 5 cm, 8 orientation slices).
 SMALL_MAP = MapConfig(size_cells=(64, 64), resolution=0.05)
 SMALL_POISSON = PoissonConfig(num_theta=8)
@@ -76,7 +78,7 @@ def test_presets_load_with_their_numbers(tmp_path):
 @pytest.mark.parametrize("preset", ["go2", "g1"])
 @pytest.mark.parametrize("mode", MODES)
 def test_before_perception_is_safe_and_uncertified(mode, preset):
-    f = LayeredSafetyFilter(small_config(preset), mode=mode, device="cpu")
+    f = LayeredSafetyFilter(small_config(preset), mode=mode, device=TEST_DEVICE)
     sc = f.command((0.0, 0.0, 0.0), (1.0, 0.2, 0.3), 0.0)
     assert not sc.certified and sc.reason
     if mode == "none":
@@ -93,7 +95,7 @@ def test_modes_on_an_oracle_field(preset):
     oracle = DiscField((1.2, 0.6), 0.4)
     out = {}
     for mode in MODES:
-        f = LayeredSafetyFilter(small_config(preset), mode=mode, device="cpu")
+        f = LayeredSafetyFilter(small_config(preset), mode=mode, device=TEST_DEVICE)
         f.set_field(oracle)
         out[mode] = f.command(pose, mu_d, 0.0)
     assert not out["none"].certified
@@ -112,14 +114,14 @@ def test_modes_on_an_oracle_field(preset):
     assert sc.predictive_result is not None and sc.plan is not None
     # The state-constrained baseline and the DCBF layer solve different problems.
     assert np.abs(sc.predictive - pr.predictive).max() > 1e-4
-    baseline = LayeredSafetyFilter(small_config(), mode="state_constrained_mpc", device="cpu")
+    baseline = LayeredSafetyFilter(small_config(), mode="state_constrained_mpc", device=TEST_DEVICE)
     assert baseline.predictive_filter.constraint == "state"
     # Expected value of h at the pose from the oracle.
     assert ms.h == pytest.approx(math.hypot(1.2, 0.6) - 0.4)
 
 
 def test_predictive_layer_runs_at_its_rate_and_holds_in_world_frame():
-    f = LayeredSafetyFilter(small_config(), mode="multistage", device="cpu")
+    f = LayeredSafetyFilter(small_config(), mode="multistage", device=TEST_DEVICE)
     f.set_field(DiscField((1.0, 0.3), 0.35))
     fresh, held = [], []
     for k in range(11):  # 100 Hz control for 0.1 s, predictive at 20 Hz
@@ -134,7 +136,7 @@ def test_predictive_layer_runs_at_its_rate_and_holds_in_world_frame():
 
 
 def test_timestamps_shapes_and_stale_fields():
-    f = LayeredSafetyFilter(small_config(), mode="realtime", device="cpu")
+    f = LayeredSafetyFilter(small_config(), mode="realtime", device=TEST_DEVICE)
     f.set_field(DiscField((2.0, 0.0), 0.4), t=0.0)
     assert f.command((0, 0, 0), (0.5, 0, 0), 0.1).certified
     with pytest.raises(TimestampError):
@@ -155,7 +157,7 @@ def test_infeasible_real_time_layer_is_reported():
     """An obstacle rushing at the robot faster than the limits allow: the command is the best one in the box and
     the result is not certified."""
     cfg = small_config().replace(limits=VelocityLimits(vx=(-0.3, 0.3), vy=(-0.3, 0.3), wz=(-0.5, 0.5)))
-    f = LayeredSafetyFilter(cfg, mode="realtime", device="cpu")
+    f = LayeredSafetyFilter(cfg, mode="realtime", device=TEST_DEVICE)
     f.set_field(DiscField((0.6, 0.0), 0.4, velocity=(-3.0, 0.0)), t=0.0)
     sc = f.command((0.0, 0.0, 0.0), (0.0, 0.0, 0.0), 0.0)
     assert sc.realtime.status == "infeasible" and not sc.certified and "infeasible" in sc.reason
@@ -196,7 +198,7 @@ def test_closed_loop_invariance_on_a_solved_psf(alpha, eps):
     """A point-like robot (circle footprint) driven straight at a disc obstacle through the real-time filter on a
     solved Poisson safety function never reaches h < 0 beyond the Euler discretisation."""
     res = SMALL_MAP.resolution
-    psf = PoissonSafetyFunction(SMALL_MAP, Footprint.circle(0.2), SMALL_POISSON, device="cpu")
+    psf = PoissonSafetyFunction(SMALL_MAP, Footprint.circle(0.2), SMALL_POISSON, device=TEST_DEVICE)
     origin = np.array([-1.6, -1.6])
     xs = origin[0] + (np.arange(64) + 0.5) * res
     gx, gy = np.meshgrid(xs, origin[1] + (np.arange(64) + 0.5) * res)
@@ -223,7 +225,7 @@ def test_closed_loop_invariance_on_a_solved_psf(alpha, eps):
 def test_unconverged_poisson_solve_is_not_certified():
     """A field whose solve stopped short of its tolerance is used (it is the best estimate) but never certified."""
     cfg = small_config().replace(poisson=PoissonConfig(num_theta=8, max_cycles=1, max_sweeps=2, tolerance=1e-12))
-    f = LayeredSafetyFilter(cfg, mode="multistage", device="cpu")
+    f = LayeredSafetyFilter(cfg, mode="multistage", device=TEST_DEVICE)
     pts = scan(Scene(cylinders=(Cylinder((1.0, 0.0), 0.15, 1.0),)), (0.0, 0.0, 0.3), 0.0,
                ScanPattern(num_azimuth=200, num_elevation=16), np.random.default_rng(0))
     fld = f.update_perception(pts, (0.0, 0.0, 0.3, 0.0), 0.0)
@@ -248,7 +250,7 @@ def test_unconverged_fields_are_never_certified_by_any_layer():
     plan = PredictiveSafetyFilter(horizon=10).plan(fld, (0.0, 0.0, 0.0), (0.1, 0.0, 0.0), 0.0)
     assert plan.max_violation <= plan.violation_tolerance and not plan.ok
     for mode in ("predictive", "realtime", "multistage"):
-        f = LayeredSafetyFilter(small_config(), mode=mode, device="cpu")
+        f = LayeredSafetyFilter(small_config(), mode=mode, device=TEST_DEVICE)
         f.set_field(fld, 0.0)
         sc = f.command((0.0, 0.0, 0.0), (0.1, 0.0, 0.0), 0.0)
         assert not sc.certified and "converge" in sc.reason
@@ -256,7 +258,7 @@ def test_unconverged_fields_are_never_certified_by_any_layer():
 
 def test_a_new_field_triggers_a_new_plan():
     """A held plan is only certified against the field it was computed on: a new field re-plans at once."""
-    f = LayeredSafetyFilter(small_config(), mode="predictive", device="cpu")
+    f = LayeredSafetyFilter(small_config(), mode="predictive", device=TEST_DEVICE)
     f.set_field(DiscField((1.0, 0.3), 0.35), 0.0)
     assert f.command((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), 0.0).predictive_fresh
     assert not f.command((0.0, 0.0, 0.0), (0.5, 0.0, 0.0), 0.01).predictive_fresh
@@ -271,7 +273,7 @@ def test_a_failed_call_does_not_advance_the_clock():
         def evaluate(self, states, t=None):
             raise RuntimeError("field backend failed")
 
-    f = LayeredSafetyFilter(small_config(), mode="realtime", device="cpu")
+    f = LayeredSafetyFilter(small_config(), mode="realtime", device=TEST_DEVICE)
     f.set_field(Broken((1.0, 0.0), 0.3), 0.0)
     with pytest.raises(RuntimeError):
         f.command((0.0, 0.0, 0.0), (0.1, 0.0, 0.0), 5.0)
@@ -281,7 +283,7 @@ def test_a_failed_call_does_not_advance_the_clock():
 
 def test_sensor_dropout_makes_the_field_stale():
     """Empty clouds for longer than max_field_age end the certification, whatever the layers say."""
-    f = LayeredSafetyFilter(small_config(), mode="multistage", device="cpu")
+    f = LayeredSafetyFilter(small_config(), mode="multistage", device=TEST_DEVICE)
     rng = np.random.default_rng(21)
     pts = scan(Scene(cylinders=(Cylinder((1.0, 0.4), 0.1, 1.0),)), (0, 0, 0.3), 0.0, rng=rng)
     for k in range(3):

@@ -10,6 +10,8 @@ from layered_safety import MapConfig, OccupancyMapper, PointCloudError, Timestam
 from layered_safety.kernels import mapping as kmap
 from layered_safety.synthetic import Cylinder, Scene, ScanPattern, Sphere, occupied_cells_truth, scan
 
+from conftest import TEST_DEVICE
+
 SEEDS = [0, 1, 2]
 
 
@@ -337,7 +339,7 @@ def _run_static(method, frames, seed):
     scene = Scene(cylinders=(Cylinder((1.2, 0.5), 0.12, 1.0), Cylinder((-0.8, -1.0), 0.2, 1.0),
                              Cylinder((0.3, -1.4), 0.05, 1.0)))
     pattern = ScanPattern(range_noise=0.02, dropout=0.2)
-    mapper = OccupancyMapper(cfg, device="cpu")
+    mapper = OccupancyMapper(cfg, device=TEST_DEVICE)
     maps = []
     for k in range(frames):
         m = mapper.update(scan(scene, (0, 0, 0.3), 0.0, pattern, rng), (0, 0, 0.3, 0.0), 0.1 * (k + 1))
@@ -362,7 +364,7 @@ def _ball_coverage(method, lateral, speed, seed=12, frames=16):
     cfg = MapConfig(method=method)
     rng = np.random.default_rng(seed)
     pattern = ScanPattern(range_noise=0.01, dropout=0.05)
-    mapper = OccupancyMapper(cfg, device="cpu")
+    mapper = OccupancyMapper(cfg, device=TEST_DEVICE)
     covered = total = 0
     for k in range(frames):
         t = 0.1 * (k + 1)

@@ -16,6 +16,8 @@ from layered_safety.errors import PointCloudError
 from layered_safety.pipeline import PerceptionPipeline
 from layered_safety.synthetic import Cylinder, ScanPattern, Scene, Sphere, scan
 
+from conftest import TEST_DEVICE
+
 # A small grid keeps the CPU solves quick; 0.1 m cells make a 4.8 m window like the default map's.
 MAP = MapConfig(size_cells=(48, 40), resolution=0.1)
 PSF = PoissonConfig(num_theta=4, tolerance=1e-8)
@@ -153,6 +155,7 @@ def test_bench_clouds_have_exactly_the_requested_size():
         assert not np.array_equal(clouds[0], clouds[1])  # a fresh scan every frame
 
 
+@pytest.mark.cpu_only("the bench's Poisson baselines solve on the CPU device; --cpu-threads is a CPU feature")
 def test_bench_cli_on_a_small_grid_and_its_poisson_reference(tmp_path):
     """``layered-safety bench`` end to end on the CPU; the scipy reference it times must be the solver's own
     discrete system, so spsolve's solution has to agree with the solver's to well within its tolerance."""
@@ -183,7 +186,7 @@ def test_bench_cli_on_a_small_grid_and_its_poisson_reference(tmp_path):
 def test_held_frames_keep_the_field_and_its_age():
     """Empty clouds (a sensor drop-out) neither refresh the field's time nor re-solve it."""
     pipe = PerceptionPipeline(MapConfig(size_cells=(40, 40), resolution=0.05), Footprint.circle(0.1),
-                              PoissonConfig(num_theta=4), device="cpu")
+                              PoissonConfig(num_theta=4), device=TEST_DEVICE)
     rng = np.random.default_rng(3)
     pts = scan(Scene(cylinders=(Cylinder((0.5, 0.2), 0.1, 1.0),)), (0, 0, 0.3), 0.0, rng=rng)
     for k in range(3):
@@ -220,14 +223,14 @@ def test_a_frame_rejected_after_the_mapper_ran_leaves_no_trace(device):
     np.testing.assert_array_equal(b.occupancy.numpy(), a.occupancy.numpy())
 
 
-def _cross_device_check(device_under_test: str):
-    """The pipeline on ``device_under_test`` against the stages on the CPU: the map within a few cells (float32
-    transforms may put a point on the other side of a cell edge), and the field, solved again on the CPU from
-    the pipeline's own map, to well within the solver's tolerance."""
+def _cross_device_check(device_under_test: str, reference: str = "cpu"):
+    """The pipeline on ``device_under_test`` against the stages on ``reference``: the map within a few cells
+    (float32 transforms may put a point on the other side of a cell edge), and the field, solved again on
+    ``reference`` from the pipeline's own map, to well within the solver's tolerance."""
     frames = _frames(11, 4)
     pipe = PerceptionPipeline(MAP, FOOT, PSF, device=device_under_test)
-    mapper = OccupancyMapper(MAP, device="cpu")
-    psf = PoissonSafetyFunction(MAP, FOOT, PSF, device="cpu")
+    mapper = OccupancyMapper(MAP, device=reference)
+    psf = PoissonSafetyFunction(MAP, FOOT, PSF, device=reference)
     for pts, pose, t in frames:
         m, f = pipe.update(pts, pose, t)
         m_ref = mapper.update(pts, pose, t)
@@ -239,15 +242,16 @@ def _cross_device_check(device_under_test: str):
         np.testing.assert_allclose(h, h_ref, rtol=0, atol=1e-5 * np.abs(h_ref).max())
 
 
+@pytest.mark.cpu_only("compares CUDA with the CPU device")
 @pytest.mark.skipif(not (wp.is_cuda_available() and wp.is_cpu_available()),
                     reason="needs CUDA and Warp's CPU backend in the same process")
 def test_cuda_pipeline_matches_the_cpu_stages():
     _cross_device_check("cuda:0")
 
 
-def test_cross_device_check_itself_on_the_cpu():
-    # The same comparison with the CPU on both sides, so that the check is exercised wherever the tests run.
-    _cross_device_check("cpu")
+def test_cross_device_check_itself_on_one_device():
+    # The same comparison with the test device on both sides, so that the check is exercised wherever the tests run.
+    _cross_device_check(TEST_DEVICE, reference=TEST_DEVICE)
 
 
 @pytest.mark.parametrize("seed", SEEDS[:2])

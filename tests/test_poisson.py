@@ -11,6 +11,8 @@ import scipy.sparse.linalg as spla
 import layered_safety as ls
 from layered_safety.errors import ConfigError, InputShapeError, SolverError, TimestampError
 
+from conftest import TEST_DEVICE
+
 RES = 1.0 / 30.0
 
 
@@ -100,7 +102,7 @@ def random_map(rng, n, blobs=6):
     return occ
 
 
-def make(n=32, K=4, footprint=None, device="cpu", **cfg):
+def make(n=32, K=4, footprint=None, device=TEST_DEVICE, **cfg):
     mc = ls.MapConfig(size_cells=(n, n), resolution=RES)
     return ls.PoissonSafetyFunction(mc, footprint or ls.Footprint.circle(0.0), ls.PoissonConfig(num_theta=K, **cfg),
                                     device=device)
@@ -174,7 +176,7 @@ def test_worlds_stop_separately_and_converged_worlds_are_untouched(device, accel
     """World 0 (crowded) and world 1 (one box) need different iteration counts: each world's answer equals its own
     single-world solve, i.e. the world that met the tolerance first was left alone from then on. In the second frame world 0 sees
     the same map again (its warm start is already converged: not one iteration may touch it) and world 1 a
-    changed map. ``tiles``: through the tile smoother (opt-in on CUDA) on the CPU."""
+    changed map. ``tiles``: through the tile smoother (opt-in on CUDA), forced on whatever the device."""
     import layered_safety.poisson as P
 
     if tiles:
@@ -429,10 +431,10 @@ def test_batched_worlds_match_single_world_solves():
     maps = np.stack([random_map(rng, 32) for _ in range(3)]).astype(np.float32)
     mc = ls.MapConfig(size_cells=(32, 32), resolution=RES)
     cfg = ls.PoissonConfig(num_theta=2)
-    batch = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), cfg, device="cpu", nworld=3)
+    batch = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), cfg, device=TEST_DEVICE, nworld=3)
     fields = batch.update_batch(maps, [[0, 0], [5, 5], [-3, 2]], 0.0)
     for w in range(3):
-        single = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), cfg, device="cpu")
+        single = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), cfg, device=TEST_DEVICE)
         ref = single.solve(maps[w] > 0.5, (0.0, 0.0))
         np.testing.assert_allclose(fields[w].values.numpy().copy(), ref.values.numpy().copy(), rtol=1e-4, atol=1e-6)
         assert fields[w].converged
@@ -441,8 +443,8 @@ def test_batched_worlds_match_single_world_solves():
 def test_update_from_the_occupancy_mapper():
     from layered_safety.synthetic import Cylinder, Scene, scan
     mc = ls.MapConfig(size_cells=(40, 40))
-    mapper = ls.OccupancyMapper(mc, device="cpu")
-    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), ls.PoissonConfig(num_theta=4), device="cpu")
+    mapper = ls.OccupancyMapper(mc, device=TEST_DEVICE)
+    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), ls.PoissonConfig(num_theta=4), device=TEST_DEVICE)
     rng = np.random.default_rng(0)
     scene = Scene(cylinders=(Cylinder((0.4, 0.2), 0.08, 1.0),))
     for k in range(3):
@@ -491,10 +493,10 @@ def test_bad_input():
     f.value([[0.5, 0.5, 0.0]])  # the rejected frame left the state untouched
     assert psf.solve(good, (0.0, 0.0), t=1.5).converged
     with pytest.raises(InputShapeError):
-        ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(32, 32)), ls.Footprint.go2(), device="cpu",
+        ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(32, 32)), ls.Footprint.go2(), device=TEST_DEVICE,
                                  nworld=2).solve(good, (0, 0))
     with pytest.raises(ConfigError):
-        ls.PoissonSafetyFunction(ls.MapConfig(), "box", device="cpu")
+        ls.PoissonSafetyFunction(ls.MapConfig(), "box", device=TEST_DEVICE)
 
 
 @pytest.mark.parametrize("bad", [dict(num_theta=0), dict(theta_period=1.0), dict(forcing="x"), dict(dh0=0),
@@ -529,7 +531,7 @@ def test_nan_occupancy_in_a_warp_array_counts_as_occupied():
     import warp as wp
     occ = np.zeros((32, 32), dtype=np.float32)
     occ[10, 12] = np.nan
-    field = make(32, 2).solve(wp.array(occ, dtype=float, device="cpu"), (0.0, 0.0))
+    field = make(32, 2).solve(wp.array(occ, dtype=float, device=TEST_DEVICE), (0.0, 0.0))
     assert np.all(field.values.numpy()[:, 10, 12] <= 0)
     assert np.all(field.values.numpy()[:, 20, 20] > 0)
 
@@ -540,7 +542,7 @@ def test_uneven_and_odd_grids(size):
     nx, ny = size
     occ = random_map(np.random.default_rng(15), max(nx, ny))[:ny, :nx]
     mc = ls.MapConfig(size_cells=(nx, ny), resolution=RES)
-    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.05), ls.PoissonConfig(num_theta=2), device="cpu")
+    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.05), ls.PoissonConfig(num_theta=2), device=TEST_DEVICE)
     field = psf.solve(occ, (0.0, 0.0))
     assert field.converged and field.values.shape == (2, ny, nx)
     assert psf.num_levels == (2 if nx % 2 == 0 and ny % 2 == 0 else 1)
@@ -806,6 +808,7 @@ def test_boundary_sweep_lanes_with_worlds_of_different_boundary_counts(device):
         assert np.array_equal(phi, phis[0])
 
 
+@pytest.mark.cpu_only("cpu_threads is a CPU feature (one thread per group of slices); CUDA ignores it")
 @pytest.mark.parametrize("cfg", [{}, {"solver": "sor"}, {"border": "neumann", "pre_smooth": 1, "post_smooth": 3}])
 def test_cpu_threads_give_the_same_solves(cfg, monkeypatch):
     """cpu_threads > 1 (each thread on its own slices) = one thread: the same cycles, h, dh/dt, clearance and packed
@@ -839,6 +842,7 @@ def test_cpu_threads_give_the_same_solves(cfg, monkeypatch):
                 assert np.max(np.abs(a[0] - b[0])) <= 1e-12 * np.max(np.abs(a[0]))
 
 
+@pytest.mark.cpu_only("cpu_threads is a CPU feature: on CUDA no shards are made, whatever the count")
 def test_cpu_threads_validation_and_gcr():
     def build(threads, **cfg):
         mc = ls.MapConfig(size_cells=(32, 32), resolution=RES)

@@ -12,6 +12,8 @@ from layered_safety.sim import evaluate as ev
 from layered_safety.sim.scenario import load_scenario, load_sim_config, scenario_names
 from layered_safety.sim.trial import Trial
 
+from conftest import TEST_DEVICE
+
 
 class NominalFilter:
     def __init__(self):
@@ -57,7 +59,7 @@ def test_each_scenario_runs_briefly(name):
 
 def test_layered_filter_in_the_loop_briefly():
     sc = load_scenario("one-ball-slow")
-    trial = Trial(sc, "multistage", seed=0, trial_index=0, device="cpu")
+    trial = Trial(sc, "multistage", seed=0, trial_index=0, device=TEST_DEVICE)
     snaps = [trial.step() for _ in range(25)]  # 0.25 s: three LiDAR frames
     assert sum(s.new_scan for s in snaps) == 3
     assert all(np.isfinite(s.safe.h) for s in snaps)
@@ -106,7 +108,7 @@ def test_eval_cli_and_determinism(tmp_path):
     for k in range(2):
         out = tmp_path / f"out{k}"
         assert main(["eval", "--scenario-file", str(scen), "--modes", "realtime", "--trials", "2", "--seed", "3",
-                     "--out", str(out), "--device", "cpu"]) == 0
+                     "--out", str(out), "--device", TEST_DEVICE]) == 0
         outs.append(json.loads((out / "results.json").read_text()))
     assert outs[0] == outs[1]
     res = outs[0]

@@ -19,6 +19,8 @@ from layered_safety.sim.groundtruth import ClearanceGroundTruth, PsfGroundTruth
 from layered_safety.sim.scenario import Scenario
 from layered_safety.sim.trial import Trial
 
+from conftest import TEST_DEVICE
+
 SIM = SimConfig()
 
 
@@ -93,13 +95,13 @@ def test_ground_truth_psf_minimum_at_closest_approach():
     sc = _scenario(dist, duration=2.0)
     trial = Trial(sc, "none", safety_filter=NominalFilter(), sim_config=SIM)
     log = trial.run()
-    gt = PsfGroundTruth(MapConfig(), Footprint.go2(), device="cpu")
+    gt = PsfGroundTruth(MapConfig(), Footprint.go2(), device=TEST_DEVICE)
     # Only the samples around the closest approach (t = 1.5 s) to keep the test fast.
     sel = slice(13, 18)
     h0 = gt.h0(log.gt_pose[sel], log.gt_obstacles[sel], log.obstacle_radii, log.gt_t[sel])
     assert int(np.argmin(h0)) == 2
     # Reference: a fresh solve with the ball exactly at its closest point (dist, 0) and the robot at the origin.
-    ref_gt = PsfGroundTruth(MapConfig(), Footprint.go2(), device="cpu")
+    ref_gt = PsfGroundTruth(MapConfig(), Footprint.go2(), device=TEST_DEVICE)
     ref = ref_gt.h0(np.zeros((1, 3)), np.array([[[dist, 0.0]]]), np.array([0.105]), np.array([1.5]))[0]
     assert h0.min() == pytest.approx(ref, abs=0.01)
     assert 0.0 < ref < 1.0

@@ -15,6 +15,8 @@ from layered_safety.viewer import (Frame, Obstacle, Replay, ReplaySource, Replay
 from layered_safety.viewer.colors import CONFIDENCE_STOPS, HEIGHT_STOPS, NAN_RGB, SAFETY_STOPS, apply_stops
 from layered_safety.viewer.sources import kinematic_obstacles, world_points
 
+from conftest import TEST_DEVICE
+
 SEEDS = [0, 1, 2]
 SMALL_PATTERN = ScanPattern(num_azimuth=180, num_elevation=16)
 
@@ -696,7 +698,7 @@ def test_view_record_writes_a_full_replay(tmp_path, capsys, kinematic):
     scenario = tmp_path / "short-ball.toml"
     scenario.write_text(SHORT_SCENARIO)
     out = tmp_path / "rec" / "trial.npz"
-    argv = ["view", "--record", str(out), "--scenario", str(scenario), "--mode", "realtime", "--device", "cpu"]
+    argv = ["view", "--record", str(out), "--scenario", str(scenario), "--mode", "realtime", "--device", TEST_DEVICE]
     assert cli.main(argv + (["--kinematic"] if kinematic else [])) == 0
     assert "--replay" in capsys.readouterr().out
     rep = Replay(out)
@@ -718,12 +720,12 @@ def test_view_record_writes_a_full_replay(tmp_path, capsys, kinematic):
     assert last.h is not None and last.h.shape == (1, 120, 120) and last.points is not None and len(last.points) > 0
     assert last.occupancy is not None and last.certified is not None and last.margin is not None
     # A scenario given as a file can be chosen again by its name after switching away.
-    src = SyntheticSource(str(scenario), device="cpu", fields=False, pattern=SMALL_PATTERN, loop=False)
+    src = SyntheticSource(str(scenario), device=TEST_DEVICE, fields=False, pattern=SMALL_PATTERN, loop=False)
     assert src.scenario == "short-ball" and "short-ball" in src.scenarios
     src.reset(scenario="walk")
     assert src.reset(scenario="short-ball").t == 0.0 and src.scenario == "short-ball"
     with pytest.raises(ConfigError):
         from layered_safety.viewer import record_trial
 
-        record_trial(SyntheticSource(str(scenario), device="cpu", fields=False, pattern=SMALL_PATTERN, loop=True),
+        record_trial(SyntheticSource(str(scenario), device=TEST_DEVICE, fields=False, pattern=SMALL_PATTERN, loop=True),
                      tmp_path / "never.npz")
