@@ -1,9 +1,12 @@
 """The viewer in a real browser: headless Debian Chromium driven by Playwright.
 
-Not skipped anywhere: ``make test`` installs Chromium first (``make browser``) and the dev extras bring Playwright.
 Two viewers are checked: ``layered-safety view --replay FILE`` as a subprocess (a recorded trial with an analytic
 safety function, so the test knows which colours the heat map must put on screen), and a live synthetic trial
 in-process (a MuJoCo trial: the GUI's Step button must advance it).
+
+Not skipped in a normal run: ``make test`` installs Chromium first (``make browser``) and the dev extras bring
+Playwright, so a missing browser fails. Only a run pinned to one device by ``LAYERED_SAFETY_TEST_DEVICE`` (e.g. on a
+GPU machine that has neither) skips these tests when Chromium or Playwright is missing.
 """
 
 import math
@@ -17,6 +20,8 @@ import numpy as np
 import pytest
 
 from layered_safety.viewer import LAYERS, Frame, Obstacle, ReplayWriter, heatmap_rgba
+
+from conftest import CHOSEN_BY_ENV, TEST_DEVICE
 
 CHROMIUM = "/usr/bin/chromium"
 CHROMIUM_ARGS = ["--headless", "--no-sandbox", "--disable-gpu", "--disable-quic", "--no-first-run",
@@ -105,7 +110,11 @@ def save(name: str, png: bytes, tmp_path) -> None:
 
 @pytest.fixture(scope="module")
 def browser():
+    if CHOSEN_BY_ENV and not os.path.exists(CHROMIUM):
+        pytest.skip(f"{CHROMIUM} is missing (a run pinned by LAYERED_SAFETY_TEST_DEVICE={TEST_DEVICE})")
     assert os.path.exists(CHROMIUM), f"{CHROMIUM} is missing: run `make browser` (apt-get install chromium)"
+    if CHOSEN_BY_ENV:
+        pytest.importorskip("playwright", reason=f"no Playwright (LAYERED_SAFETY_TEST_DEVICE={TEST_DEVICE})")
     from playwright.sync_api import sync_playwright
 
     with sync_playwright() as p:
@@ -186,7 +195,7 @@ def test_replay_viewer_in_chromium(browser, tmp_path):
 def test_live_viewer_in_chromium(browser, tmp_path):
     from layered_safety.viewer import TrialSource, Viewer
 
-    src = TrialSource("one-ball-slow", "multistage", device="cpu")  # what `layered-safety view` serves
+    src = TrialSource("one-ball-slow", "multistage", device=TEST_DEVICE)  # what `layered-safety view` serves
     viewer = Viewer(src, port=free_port(), playing=False)
     try:
         page = browser.new_page(viewport=VIEWPORT)
