@@ -4,10 +4,14 @@
 # On the device machine (../shared/gpu/README.md), right after staging part a of the bundle:
 #   run(command="bash .gpu/b/stage.sh && bash benchmarks/cuda_check.sh", carry=[".gpu/b"])
 # or, on a machine that is still warm and staged:
-#   run(command="bash benchmarks/cuda_check.sh")
+#   run(command="bash benchmarks/cuda_check.sh")      (FULL_TESTS=1 bash benchmarks/cuda_check.sh: the whole suite)
 # QUICK=1 (default): the Poisson, field, pipeline and mapping tests, the A/B and the bench at 120x120x18 and
 # 256x256x32; QUICK=0: every test file and every size. BASE=DIR: a copy of an older tree (src/, kernels/, e.g.
 # `git archive <commit> src kernels | tar -x -C DIR`) for the A/B's "base" row.
+# FULL_TESTS=1: only the whole test suite, every file and no -k, on cuda:0 (LAYERED_SAFETY_TEST_DEVICE=cuda:0, so
+# nothing runs on the CPU device; the cpu_only tests skip), into $OUT/tests_cuda_full.txt; no A/B and no bench
+# (the suite alone takes a good part of a call's 10 minutes). FULL_TESTS_TIMEOUT (default 540 s) bounds it; the
+# summary line and the first 30 FAILED/ERROR lines are printed.
 # Results go to $OUT (what comes back from the device); the last lines of each step are printed.
 set -u
 export PYTHONUNBUFFERED=1
@@ -25,8 +29,18 @@ if [ -n "${BASE:-}" ] && [ -d "$BASE/src/layered_safety" ]; then
   rm -rf /tmp/ab_base && mkdir -p /tmp/ab_base && cp -r "$BASE/src/layered_safety" /tmp/ab_base/ \
     && cp -r "$BASE/kernels" /tmp/ab_base/layered_safety/kernels && ab_base=/tmp/ab_base
 fi
+if [ "${FULL_TESTS:-0}" = 1 ]; then
+  # SIGINT at the time limit: pytest stops and still writes the summary of what ran.
+  LAYERED_SAFETY_TEST_DEVICE=cuda:0 timeout -s INT -k 30 ${FULL_TESTS_TIMEOUT:-540} \
+    python3 -m pytest -q -p no:cacheprovider --continue-on-collection-errors tests > "$OUT/tests_cuda_full.txt" 2>&1
+  echo "pytest exit status $?"
+  grep -E "passed|failed|error" "$OUT/tests_cuda_full.txt" | tail -1
+  grep -E "^(FAILED|ERROR)" "$OUT/tests_cuda_full.txt" | cut -c1-200 | head -30
+  exit 0
+fi
 # The device's Warp has no CPU compiler: the [cpu] cases are deselected, and tests that run kernels on the
 # CPU device fail there with "'NoneType' object has no attribute 'wp_compile_cpp'" (not a CUDA failure).
+# FULL_TESTS=1 above avoids both: LAYERED_SAFETY_TEST_DEVICE puts every test on cuda:0.
 if [ "$QUICK" = 1 ]; then
   files="tests/test_poisson.py tests/test_field.py tests/test_pipeline.py tests/test_mapping.py"
 else
