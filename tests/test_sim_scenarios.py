@@ -9,7 +9,7 @@ import numpy as np
 import pytest
 
 from layered_safety.sim import evaluate as ev
-from layered_safety.sim.scenario import load_scenario, load_sim_config, scenario_names
+from layered_safety.sim.scenario import load_scenario, load_sim_config
 from layered_safety.sim.trial import Trial
 
 from conftest import TEST_DEVICE

@@ -14,7 +14,6 @@ import pytest
 from layered_safety.config import MapConfig, SimConfig
 from layered_safety.realtime import RealTimeSafetyFilter
 from layered_safety.sim import metrics
-from layered_safety.sim.evaluate import trial_metrics
 from layered_safety.sim.groundtruth import ClearanceGroundTruth, PsfGroundTruth
 from layered_safety.sim.scenario import Scenario
 from layered_safety.sim.trial import Trial

@@ -7,8 +7,6 @@ physics step. With mu = 4 beta (lambda - alpha) / epsilon (the bound eq. "thm1_b
 B = h - V / mu must stay >= 0 along the trajectory, starting from B(0) >= 0 with a large initial tracking error.
 """
 
-import math
-
 import numpy as np
 import pytest
 
