@@ -38,16 +38,16 @@ if [ "${FULL_TESTS:-0}" = 1 ]; then
   grep -E "^(FAILED|ERROR)" "$OUT/tests_cuda_full.txt" | cut -c1-200 | head -30
   exit 0
 fi
-# The device's Warp has no CPU compiler: the [cpu] cases are deselected, and tests that run kernels on the
-# CPU device fail there with "'NoneType' object has no attribute 'wp_compile_cpp'" (not a CUDA failure).
-# FULL_TESTS=1 above avoids both: LAYERED_SAFETY_TEST_DEVICE puts every test on cuda:0.
+# The device's Warp has no CPU compiler: LAYERED_SAFETY_TEST_DEVICE=cuda:0 puts every test on cuda:0 (a test run
+# on the CPU device would fail there with "'NoneType' object has no attribute 'wp_compile_cpp'", which is not a
+# CUDA failure); the cpu_only tests skip. -k "not cpu" stays the default (no [cpu] cases are left to deselect).
 if [ "$QUICK" = 1 ]; then
   files="tests/test_poisson.py tests/test_field.py tests/test_pipeline.py tests/test_mapping.py"
 else
   files="tests/"
 fi
 files=${FILES:-$files}
-timeout ${TESTS_TIMEOUT:-400} python3 -m pytest -q -p no:cacheprovider --continue-on-collection-errors -k "${TESTS_K:-not cpu}" $files \
+LAYERED_SAFETY_TEST_DEVICE=cuda:0 timeout ${TESTS_TIMEOUT:-400} python3 -m pytest -q -p no:cacheprovider --continue-on-collection-errors -k "${TESTS_K:-not cpu}" $files \
   > "$OUT/tests_cuda.txt" 2>&1
 grep -E "passed|failed" "$OUT/tests_cuda.txt" | tail -1
 grep -E "^(FAILED|ERROR)" "$OUT/tests_cuda.txt" | cut -c1-160 | head -20
