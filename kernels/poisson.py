@@ -1059,6 +1059,69 @@ def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
 
 
 
+@wp.func
+def block_barrier(flag: Any):
+    """Wait for every thread of the block (writing an element of a shared tile syncs the block, see
+    ``tile_element_assign``); global memory written before it is visible to the whole block after it."""
+    flag[0] = 0
+
+
+@wp.func
+def slice_smooth(Q: wp.array(dtype=float), U: wp.array(dtype=wp.float64), B: wp.array(dtype=wp.float64), loff: int,
+                 lnx: int, lny: int, sweeps: int, om: wp.float64, d: int, s_min: wp.float64, lane: int, bd: int,
+                 flag: Any):
+    """``sweeps`` red-black SOR sweeps of the level at ``loff`` (``sweep``'s arithmetic and colours)."""
+    hx = (lnx + 1) // 2
+    half = hx * lny
+    for _s in range(sweeps):
+        for color in range(2):
+            for h in range(lane, half, bd):
+                iy = h // hx
+                ix = 2 * (h - iy * hx) + (iy + color) % 2
+                if ix < lnx:
+                    slot = loff + iy * lnx + ix
+                    W, S, pinned = tile_cut_cell(Q, U, slot, lnx, lny, iy, ix, d, s_min)
+                    v = wp.float64(0.0)
+                    if pinned == 0:
+                        v = U[slot]
+                        v = v + om * ((S - B[slot]) / W - v)
+                    U[slot] = v
+            block_barrier(flag)
+
+
+@wp.func
+def slice_restrict(Q: wp.array(dtype=float), U: wp.array(dtype=wp.float64), B: wp.array(dtype=wp.float64), loff: int,
+                   lnx: int, lny: int, d: int, s_min: wp.float64, lane: int, bd: int, flag: Any):
+    """The residual of the level at ``loff`` restricted to the next (``restrict_residual``), whose u becomes 0."""
+    cnx = lnx >> 1
+    ncell = cnx * (lny >> 1)
+    coff = loff + lnx * lny
+    for c in range(lane, ncell, bd):
+        cy = c // cnx
+        cx = c - cy * cnx
+        fy = 2 * cy
+        fx = 2 * cx
+        f = loff + fy * lnx + fx
+        B[coff + c] = (tile_residual(Q, U, B, f, lnx, lny, fy, fx, d, s_min)
+                       + tile_residual(Q, U, B, f + 1, lnx, lny, fy, fx + 1, d, s_min)
+                       + tile_residual(Q, U, B, f + lnx, lnx, lny, fy + 1, fx, d, s_min)
+                       + tile_residual(Q, U, B, f + lnx + 1, lnx, lny, fy + 1, fx + 1, d, s_min))
+        U[coff + c] = wp.float64(0.0)
+    block_barrier(flag)
+
+
+@wp.func
+def slice_prolong(U: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, scale: wp.float64, gs: wp.float64,
+                  lane: int, bd: int, flag: Any):
+    """u of the level at ``loff`` += ``scale`` x the bilinear prolongation of the next level's (``prolong_add``)."""
+    cells = lnx * lny
+    for c in range(lane, cells, bd):
+        iy = c // lnx
+        ix = c - iy * lnx
+        U[loff + c] = U[loff + c] + scale * tile_prolonged(U, loff + cells, lnx >> 1, lny >> 1, iy, ix, gs)
+    block_barrier(flag)
+
+
 _SLICE_VCYCLE_KERNELS = {}
 
 
@@ -1066,12 +1129,14 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
     """``block_vcycle_kernel`` with every level in global scratch arrays instead of shared memory, so the block
     level can be any level, the finest included: then one launch is a whole V-cycle of a slice, with no limit
     on its size but the scratch (``q_s``/``u_s``/``b_s``: [w, k, cells of all levels], row-major level after
-    level). One thread block per (world, slice); the passes are separated by block barriers (a write to a
-    one-element shared tile), so no two threads ever race: a colour's cells only read the other colour, the
-    restriction and the prolongation only read the level they do not write. With ``norms`` = 1 the launch also
-    accumulates ||b - A u||^2 and ||b||^2 of its finest level into ``r2_out``/``b2_out`` (one atomic a block).
-    Launch with ``wp.launch_tiled`` over [w, k] and ``block_dim`` threads a block (CUDA: the kernel's launch bound,
-    so the compiler keeps to 65536 / block_dim registers a thread). Cached per (shape, block_dim)."""
+    level). One thread block per (world, slice); the passes are separated by block barriers, so no two threads
+    ever race: a colour's cells only read the other colour, the restriction and the prolongation only read the
+    level they do not write. ``fmg`` = 1: instead of ``cycles`` V-cycles from the guess, the full-multigrid start
+    of ``_full_multigrid`` from u = 0 (b restricted to the coarsest level, then on each finer level the prolonged
+    coarser solution improved by one V-cycle). With ``norms`` = 1 the launch also accumulates ||b - A u||^2 and
+    ||b||^2 of its finest level into ``r2_out``/``b2_out`` (one atomic a block). Launch with
+    ``wp.launch_tiled`` over [w, k] and ``block_dim`` threads a block (CUDA: the kernel's launch bound, so the
+    compiler keeps to 65536 / block_dim registers a thread). Cached per (shape, block_dim)."""
     key = (int(nx0), int(ny0), int(levels), int(block_dim))
     if key in _SLICE_VCYCLE_KERNELS:
         return _SLICE_VCYCLE_KERNELS[key]
@@ -1081,6 +1146,7 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
     def slice_vcycle(
         # In:
         cycles: int,
+        fmg: int,
         pre_smooth: int,
         post_smooth: int,
         coarse_sweeps: int,
@@ -1108,7 +1174,7 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
         d = dirichlet[w, k]
         gs = ghost_sign(d)
         zero = wp.float64(0.0)
-        barrier = wp.tile_zeros(shape=1, dtype=int, storage="shared")  # writing it syncs the block
+        flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
         Q = q_s[w, k]
         U = u_s[w, k]
         B = b_s[w, k]
@@ -1116,10 +1182,13 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
         for c in range(lane, n0, bd):
             iy = c // NX0
             ix = c - iy * NX0
-            U[c] = u_out[w, k, iy, ix]
+            u0 = zero
+            if fmg == 0:
+                u0 = u_out[w, k, iy, ix]
+            U[c] = u0
             B[c] = rhs[w, k, iy, ix]
             Q[c] = phi[w, k, iy, ix]
-        barrier[0] = 0
+        block_barrier(flag)
         # Coarse clearances (``coarsen_clearance``), level after level.
         off = int(0)
         for lev in range(1, LEVELS):
@@ -1142,65 +1211,42 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
                 if (lo <= 0.0 and hi > 0.0) or a == 0.0 or b == 0.0 or e == 0.0 or g == 0.0:
                     vc = 0.0
                 Q[coff + c] = vc
+            block_barrier(flag)
             off = coff
-            barrier[0] = 0
-        for _cycle in range(cycles):
-            loff = int(0)
-            for step in range(2 * LEVELS - 1):
-                lev = step
-                if step >= LEVELS:
-                    lev = 2 * (LEVELS - 1) - step
+        passes = cycles
+        if fmg == 1:  # b (u = 0: the residual) restricted down to the coarsest level, then one V-cycle a level
+            passes = LEVELS
+            off = int(0)
+            for lev in range(LEVELS - 1):
+                slice_restrict(Q, U, B, off, NX0 >> lev, NY0 >> lev, d, s_min, lane, bd, flag)
+                off += (NX0 >> lev) * (NY0 >> lev)
+        for p in range(passes):
+            top = int(0)
+            toff = int(0)
+            if fmg == 1:
+                top = LEVELS - 1 - p
+                for m in range(top):
+                    toff += (NX0 >> m) * (NY0 >> m)
+                if top < LEVELS - 1:  # the coarser level's solution, prolonged (this level's u is 0)
+                    slice_prolong(U, toff, NX0 >> top, NY0 >> top, wp.float64(1.0), gs, lane, bd, flag)
+            depth = LEVELS - top
+            loff = toff
+            for step in range(2 * depth - 1):
+                lev = top + step
+                if step >= depth:
+                    lev = top + 2 * (depth - 1) - step
                 lnx = NX0 >> lev
                 lny = NY0 >> lev
-                cells = lnx * lny
-                if step >= LEVELS:  # back up one level; u += prolonged correction of the level below
-                    loff -= cells
-                    for c in range(lane, cells, bd):
-                        iy = c // lnx
-                        ix = c - iy * lnx
-                        U[loff + c] = U[loff + c] + correction_scale * tile_prolonged(U, loff + cells, lnx >> 1,
-                                                                                      lny >> 1, iy, ix, gs)
-                    barrier[0] = 0
-                sweeps = pre_smooth
-                om = smooth_omega
-                if step == LEVELS - 1:
-                    sweeps = coarse_sweeps
-                    om = coarse_omega
-                if step >= LEVELS:
-                    sweeps = post_smooth
-                hx = (lnx + 1) // 2
-                half = hx * lny
-                for _s in range(sweeps):
-                    for color in range(2):
-                        for h in range(lane, half, bd):
-                            iy = h // hx
-                            ix = 2 * (h - iy * hx) + (iy + color) % 2
-                            if ix < lnx:
-                                slot = loff + iy * lnx + ix
-                                W, S, pinned = tile_cut_cell(Q, U, slot, lnx, lny, iy, ix, d, s_min)
-                                v = zero
-                                if pinned == 0:
-                                    v = U[slot]
-                                    v = v + om * ((S - B[slot]) / W - v)
-                                U[slot] = v
-                        barrier[0] = 0
-                if step < LEVELS - 1:  # restrict the residual; the coarse correction starts at 0
-                    cnx = lnx >> 1
-                    ncell = cnx * (lny >> 1)
-                    coff = loff + cells
-                    for c in range(lane, ncell, bd):
-                        cy = c // cnx
-                        cx = c - cy * cnx
-                        fy = 2 * cy
-                        fx = 2 * cx
-                        f = loff + fy * lnx + fx
-                        B[coff + c] = (tile_residual(Q, U, B, f, lnx, lny, fy, fx, d, s_min)
-                                       + tile_residual(Q, U, B, f + 1, lnx, lny, fy, fx + 1, d, s_min)
-                                       + tile_residual(Q, U, B, f + lnx, lnx, lny, fy + 1, fx, d, s_min)
-                                       + tile_residual(Q, U, B, f + lnx + 1, lnx, lny, fy + 1, fx + 1, d, s_min))
-                        U[coff + c] = zero
-                    barrier[0] = 0
-                    loff = coff
+                if step >= depth:  # back up one level; u += the prolonged correction of the level below
+                    loff -= lnx * lny
+                    slice_prolong(U, loff, lnx, lny, correction_scale, gs, lane, bd, flag)
+                    slice_smooth(Q, U, B, loff, lnx, lny, post_smooth, smooth_omega, d, s_min, lane, bd, flag)
+                elif step == depth - 1:
+                    slice_smooth(Q, U, B, loff, lnx, lny, coarse_sweeps, coarse_omega, d, s_min, lane, bd, flag)
+                else:
+                    slice_smooth(Q, U, B, loff, lnx, lny, pre_smooth, smooth_omega, d, s_min, lane, bd, flag)
+                    slice_restrict(Q, U, B, loff, lnx, lny, d, s_min, lane, bd, flag)
+                    loff += lnx * lny
         r2 = zero
         b2 = zero
         for c in range(lane, n0, bd):

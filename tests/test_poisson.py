@@ -710,6 +710,27 @@ def test_slice_vcycle_matches_the_per_level_vcycle(device, monkeypatch, n, borde
     np.testing.assert_allclose(b2_b[0], b2_l[0], rtol=1e-12)
 
 
+@pytest.mark.parametrize("n,border", [((64, 48), "dirichlet"), ((66, 66), "neumann")])
+def test_slice_vcycle_full_multigrid_start_is_the_per_level_one(device, monkeypatch, n, border):
+    """The slice kernel's full-multigrid mode (one launch) = ``_full_multigrid`` through the per-level kernels."""
+    _global_blocks(monkeypatch)
+    psf = _batch(device, n, nworld=2, border=border)
+    assert psf._block_level == 0
+    psf._active.fill_(1)
+    lev = psf._levels[0]
+    rhs = np.random.default_rng(9).normal(size=lev.rhs.shape)
+    results = []
+    for block in (0, None):
+        psf._block_level = block
+        lev.rhs.assign(rhs)
+        lev.u.assign(np.full(lev.u.shape, 7.0))  # overwritten: the start is from 0
+        psf._full_multigrid()
+        results.append(lev.u.numpy().copy())
+    psf._block_level = 0
+    assert np.max(np.abs(results[0] - results[1])) <= 1e-12 * np.max(np.abs(results[1]))
+    assert np.max(np.abs(results[0])) > 1e-3
+
+
 def test_slice_vcycle_in_global_memory_is_the_shared_memory_block_vcycle(device, monkeypatch):
     """At the same block level (32 x 32 of 64 x 64) the global-scratch kernel gives the shared-memory one's h."""
     import layered_safety.poisson as P

@@ -830,6 +830,9 @@ class PoissonSafetyFunction:
         if self._shards:
             self._on_shards("_full_multigrid")
             return
+        if self._block_level == 0 and self._block_scratch is not None:  # all of it inside the slice V-cycle
+            self._block_vcycle(0, norms=self._fused_norms, fmg=True)
+            return
         bottom = len(self._levels) - 1 if self._block_level is None else self._block_level
         for fine, coarse in zip(self._levels[:bottom], self._levels[1:bottom + 1]):
             fine.u.zero_()  # with u = 0 the restricted residual is the restricted right-hand side
@@ -979,22 +982,23 @@ class PoissonSafetyFunction:
                             outputs=[u_out, self._unused4 if coarse is None else coarse.rhs,
                                      self._unused4 if coarse is None else coarse.u, self._r2, self._b2])
 
-    def _block_vcycle(self, li: int, norms: bool = False) -> None:
+    def _block_vcycle(self, li: int, norms: bool = False, fmg: bool = False) -> None:
         """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``);
-        with ``norms`` (global storage only) the launch also accumulates the residual norms of level ``li``."""
+        with ``norms`` (global storage only) the launch also accumulates the residual norms of level ``li``; with
+        ``fmg`` (global storage only) it is the full-multigrid start from 0 instead (``_full_multigrid``)."""
         cfg, lev, last = self.config, self._levels[li], self._levels[-1]
         if self._block_scratch is not None:
             with self._tile_launch_guard():
                 wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_SLICE_BLOCK_DIM,
                                 device=self.device,
-                                inputs=[1, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
+                                inputs=[1, int(fmg), cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
                                         wp.float64(self._smooth_omega), wp.float64(last.omega),
                                         wp.float64(self._correction_scale), wp.float64(cfg.min_fraction),
                                         int(norms), lev.phi, lev.rhs, self._dirichlet, self._active,
                                         *self._block_scratch],
                                 outputs=[lev.u, self._r2, self._b2])
             return
-        assert not norms
+        assert not (norms or fmg)
         with self._tile_launch_guard():
             wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_BLOCK_DIM,
                             device=self.device,
