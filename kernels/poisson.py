@@ -16,6 +16,17 @@ from typing import Any
 
 import warp as wp
 
+# Columns of the per-world frame scalars (``frame``: [w, column], float64; whole numbers where integral): the
+# window shift since the last frame in cells (x, y), warm start 0/1, has a previous frame 0/1, dt (s), the dh/dt
+# low-pass factor alpha.
+FRAME_SHIFT_X = wp.constant(0)
+FRAME_SHIFT_Y = wp.constant(1)
+FRAME_WARM = wp.constant(2)
+FRAME_HAS_PREV = wp.constant(3)
+FRAME_DT = wp.constant(4)
+FRAME_ALPHA = wp.constant(5)
+FRAME_COLUMNS = 6
+
 @wp.func
 def arm(p: float, inside: int, q: float, vq: wp.float64, dirichlet: int):
     """Arm of the stencil towards one neighbour: (length in cells, active 0/1, value at its end)."""
@@ -748,8 +759,7 @@ def shift_initial_guess(
     phi: wp.array4d(dtype=float),
     forcing: wp.array3d(dtype=wp.float64),
     forcing_prev: wp.array3d(dtype=wp.float64),
-    shift: wp.array(dtype=wp.vec2i),
-    warm: wp.array(dtype=int),
+    frame: wp.array2d(dtype=wp.float64),
     # Out:
     u_out: wp.array4d(dtype=wp.float64),
 ):
@@ -758,9 +768,9 @@ def shift_initial_guess(
     0 for cells that entered the window or without a warm start. Launch over [w, k, iy, ix]."""
     w, k, iy, ix = wp.tid()
     v = wp.float64(0.0)
-    if warm[w] == 1:
-        sx = ix + shift[w][0]
-        sy = iy + shift[w][1]
+    if frame[w, FRAME_WARM] == wp.float64(1.0):
+        sx = ix + int(frame[w, FRAME_SHIFT_X])
+        sy = iy + int(frame[w, FRAME_SHIFT_Y])
         if sx >= 0 and sy >= 0 and sx < u_prev.shape[3] and sy < u_prev.shape[2]:
             v = u_prev[w, k, sy, sx]
             region = 1
@@ -778,10 +788,7 @@ def time_derivative(
     u: wp.array4d(dtype=wp.float64),
     u_prev: wp.array4d(dtype=wp.float64),
     dhdt_prev: wp.array4d(dtype=wp.float64),
-    shift: wp.array(dtype=wp.vec2i),
-    has_prev: wp.array(dtype=int),
-    dt: wp.array(dtype=wp.float64),
-    alpha: wp.array(dtype=wp.float64),
+    frame: wp.array2d(dtype=wp.float64),
     # Out:
     dhdt_out: wp.array4d(dtype=wp.float64),
 ):
@@ -790,13 +797,13 @@ def time_derivative(
     Launch over [w, k, iy, ix]."""
     w, k, iy, ix = wp.tid()
     d = wp.float64(0.0)
-    if has_prev[w] == 1:
-        sx = ix + shift[w][0]
-        sy = iy + shift[w][1]
+    if frame[w, FRAME_HAS_PREV] == wp.float64(1.0):
+        sx = ix + int(frame[w, FRAME_SHIFT_X])
+        sy = iy + int(frame[w, FRAME_SHIFT_Y])
         if sx >= 0 and sy >= 0 and sx < u_prev.shape[3] and sy < u_prev.shape[2]:
-            raw = (u[w, k, iy, ix] - u_prev[w, k, sy, sx]) / dt[w]
+            raw = (u[w, k, iy, ix] - u_prev[w, k, sy, sx]) / frame[w, FRAME_DT]
             old = dhdt_prev[w, k, sy, sx]
-            d = old + alpha[w] * (raw - old)
+            d = old + frame[w, FRAME_ALPHA] * (raw - old)
     dhdt_out[w, k, iy, ix] = d
 
 

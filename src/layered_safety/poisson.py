@@ -297,11 +297,10 @@ class PoissonSafetyFunction:
         self._discs = None
         self._disc_radii = None
         self._ensure_discs(16)
-        self._shift = wp.zeros(n, dtype=wp.vec2i, device=dev)
-        self._warm = wp.zeros(n, dtype=int, device=dev)
-        self._has_prev = wp.zeros(n, dtype=int, device=dev)
-        self._dt = wp.ones(n, dtype=wp.float64, device=dev)
-        self._alpha = wp.ones(n, dtype=wp.float64, device=dev)
+        # A frame's per-world scalars, one row a world (columns: kernels.poisson.FRAME_*), staged in one copy from a
+        # pinned host buffer (each frame ends with a synchronisation, so the buffer is free again by the next).
+        self._frame = wp.zeros((n, kpois.FRAME_COLUMNS), dtype=wp.float64, device=dev)
+        self._frame_host = wp.zeros((n, kpois.FRAME_COLUMNS), dtype=wp.float64, device="cpu", pinned=dev.is_cuda)
 
         # Multigrid hierarchy; level 0 holds phi and the solution.
         self._levels: list[_Level] = []
@@ -642,11 +641,13 @@ class PoissonSafetyFunction:
         """Stage the per-world scalars (shift, warm start, dt), launch, and wrap the results."""
         n, res, cfg = self.nworld, self.map_config.resolution, self.config
         t_start = time.perf_counter()
-        shift = np.zeros((n, 2), dtype=np.int32)
-        warm = np.zeros(n, dtype=np.int32)
-        has_prev = np.zeros(n, dtype=np.int32)
-        dt = np.ones(n, dtype=np.float64)
-        alpha = np.ones(n, dtype=np.float64)
+        frame = self._frame_host.numpy()
+        frame[:] = 0.0
+        shift = frame[:, kpois.FRAME_SHIFT_X:kpois.FRAME_SHIFT_Y + 1]
+        warm, has_prev = frame[:, kpois.FRAME_WARM], frame[:, kpois.FRAME_HAS_PREV]
+        dt, alpha = frame[:, kpois.FRAME_DT], frame[:, kpois.FRAME_ALPHA]
+        dt[:] = 1.0
+        alpha[:] = 1.0
         lattice_reset = np.zeros(n, dtype=bool)
         for w in range(n):
             if not self._has_prev_host[w]:
@@ -656,18 +657,14 @@ class PoissonSafetyFunction:
             if np.any(np.abs(delta - whole) > 1e-4):
                 lattice_reset[w] = True
                 continue
-            shift[w] = whole.astype(np.int32)
-            has_prev[w] = 1
-            warm[w] = int(cfg.warm_start)
+            shift[w] = whole
+            has_prev[w] = 1.0
+            warm[w] = float(cfg.warm_start)
             dt[w] = times[w] - self._t_prev[w]
             tau = cfg.dhdt_time_constant
             if tau:
                 alpha[w] = -math.expm1(-dt[w] / tau)
-        self._shift.assign(shift)
-        self._warm.assign(warm)
-        self._has_prev.assign(has_prev)
-        self._dt.assign(dt)
-        self._alpha.assign(alpha)
+        wp.copy(self._frame, self._frame_host)
         self._cold_start = not np.any(warm) and self._use_fmg
         self._execute(source)
         wp.synchronize_device(self.device)
@@ -803,13 +800,13 @@ class PoissonSafetyFunction:
                   inputs=[self.map_config.resolution, wp.float64(cfg.min_fraction), top.phi, self._forcing,
                           self._dirichlet], outputs=[top.rhs, top.r])
         wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
-                  inputs=[self._u_prev, top.phi, self._forcing, self._forcing_prev, self._shift, self._warm],
+                  inputs=[self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
                   outputs=[top.u])
 
     def _dhdt_slices(self) -> None:
         top = self._levels[0]
         wp.launch(kpois.time_derivative, dim=(self.nworld, self.config.num_theta, top.ny, top.nx), device=self.device,
-                  inputs=[top.u, self._u_prev, self._dhdt_prev, self._shift, self._has_prev, self._dt, self._alpha],
+                  inputs=[top.u, self._u_prev, self._dhdt_prev, self._frame],
                   outputs=[self._dhdt])
 
     def _scatter(self, count: int) -> None:
