@@ -374,6 +374,12 @@ class PoissonSafetyFunction:
         self._rel = wp.zeros(n, dtype=wp.float64, device=dev)
         self._active = wp.zeros(n, dtype=int, device=dev)
         self._state = wp.zeros(6, dtype=int, device=dev)
+        # Host copies of the solve's diagnostics, filled by asynchronous copies right after a frame's launch (the
+        # frame's one synchronisation covers them), so reading a field's diagnostics costs no device round trip.
+        pinned = dev.is_cuda
+        self._diag_host = (wp.zeros(6, dtype=int, device="cpu", pinned=pinned),
+                           wp.zeros(n, dtype=wp.float64, device="cpu", pinned=pinned),
+                           wp.zeros(n, dtype=int, device="cpu", pinned=pinned))
         self._mode = wp.zeros(1, dtype=int, device=dev)
         self._gcr = None
         if cfg.solver == "multigrid" and cfg.acceleration == "gcr":
@@ -667,6 +673,8 @@ class PoissonSafetyFunction:
         wp.copy(self._frame, self._frame_host)
         self._cold_start = not np.any(warm) and self._use_fmg
         self._execute(source)
+        for host, dev_array in zip(self._diag_host, (self._state, self._rel, self._active)):
+            wp.copy(host, dev_array)
         wp.synchronize_device(self.device)
         self._last_seconds = time.perf_counter() - t_start
         self._generation += 1
@@ -1082,9 +1090,7 @@ class PoissonSafetyFunction:
 
     # ------------------------------------------------------------------ diagnostics (read lazily by SafetyField)
     def _read_diagnostics(self, w: int) -> dict:
-        state = self._state.numpy()
-        rel = self._rel.numpy()
-        active = self._active.numpy()
+        state, rel, active = (a.numpy() for a in self._diag_host)
         return {
             "solver": self.config.solver,
             "sweeps": int(state[2]),
