@@ -242,11 +242,12 @@ def residual_norms_cells(
     rhs: wp.array4d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
     # Out:
-    r2_out: wp.array(dtype=wp.float64),
-    b2_out: wp.array(dtype=wp.float64),
+    parts_out: wp.array3d(dtype=wp.float64),
 ):
-    """``residual_norms`` with one thread per cell and one atomic per block (the CUDA form). Launch with
-    ``wp.launch_tiled`` over [w, ceil(K ny nx / block)], block = the block size in effect (Warp's CPU runs 1)."""
+    """``residual_norms`` with one thread per cell (the CUDA form): each block's two sums (block reductions, no
+    atomics) go to ``parts_out[w, block]`` ([.., 0] ||r||^2, [.., 1] ||b||^2), which ``reduce_norms`` adds in a
+    fixed order. Launch with ``wp.launch_tiled`` over [w, ceil(K ny nx / block)], block = the block size in
+    effect."""
     w, blk, lane = wp.tid()
     K = phi.shape[1]
     ny = phi.shape[2]
@@ -263,6 +264,27 @@ def residual_norms_cells(
         r = cell_residual(s_min, phi, u, rhs, dirichlet[w, k], w, k, iy, ix)
         r2 = r * r
         b2 = b * b
+    wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
+    wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(b2)), offset=1)
+
+
+@wp.kernel
+def reduce_norms(
+    # In:
+    parts: wp.array3d(dtype=wp.float64),
+    # Out:
+    r2_out: wp.array(dtype=wp.float64),
+    b2_out: wp.array(dtype=wp.float64),
+):
+    """Add ``residual_norms_cells``' per-block partials of world w to ``r2_out[w]`` / ``b2_out[w]`` in a fixed
+    order (a fixed stride per thread, then a block reduction; one add per world into the accumulators, which
+    their readers zero). Launch with ``wp.launch_tiled`` over [w]."""
+    w, lane = wp.tid()
+    r2 = wp.float64(0.0)
+    b2 = wp.float64(0.0)
+    for b in range(lane, parts.shape[1], wp.block_dim()):
+        r2 += parts[w, b, 0]
+        b2 += parts[w, b, 1]
     wp.tile_atomic_add(r2_out, wp.tile_sum(wp.tile(r2)), offset=w)
     wp.tile_atomic_add(b2_out, wp.tile_sum(wp.tile(b2)), offset=w)
 
@@ -555,13 +577,15 @@ def measure_regions(
 def measure_regions_cells(
     # In:
     resolution: float,
+    blocks: int,
     phi: wp.array4d(dtype=float),
     # Out:
-    stats_out: wp.array(dtype=float),
+    parts_out: wp.array(dtype=float),
 ):
-    """``measure_regions`` with one thread per cell and one atomic per block and statistic (the CUDA form), into
-    the flat view of the (world, K, 6) statistics. Launch with ``wp.launch_tiled`` over [w, k, ceil(ny nx / block)],
-    block = the block size in effect (Warp's CPU runs 1)."""
+    """``measure_regions`` with one thread per cell (the CUDA form): each block's six sums (block reductions, no
+    atomics) go to the flat view of the [world, K, blocks, 6] partials, which ``reduce_region_stats`` sums in a
+    fixed order, so the statistics (and the forcing, h) are the same bits every run. Launch with
+    ``wp.launch_tiled`` over [w, k, blocks], blocks = ceil(ny nx / block), block = the block size in effect."""
     w, k, blk, lane = wp.tid()
     ny = phi.shape[2]
     nx = phi.shape[3]
@@ -576,13 +600,34 @@ def measure_regions_cells(
         free, faces, per, cross = region_terms(phi, w, k, iy, i - iy * nx)
         obs = 1.0 - free
     r2 = resolution * resolution
-    base = (w * phi.shape[1] + k) * 6
-    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(free * r2)), offset=base)
-    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(obs * r2)), offset=base + 1)
-    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(per * resolution)), offset=base + 2)
-    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(free * faces * resolution)), offset=base + 3)
-    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(obs * faces * resolution)), offset=base + 4)
-    wp.tile_atomic_add(stats_out, wp.tile_sum(wp.tile(cross)), offset=base + 5)
+    base = ((w * phi.shape[1] + k) * blocks + blk) * 6
+    wp.tile_store(parts_out, wp.tile_sum(wp.tile(free * r2)), offset=base)
+    wp.tile_store(parts_out, wp.tile_sum(wp.tile(obs * r2)), offset=base + 1)
+    wp.tile_store(parts_out, wp.tile_sum(wp.tile(per * resolution)), offset=base + 2)
+    wp.tile_store(parts_out, wp.tile_sum(wp.tile(free * faces * resolution)), offset=base + 3)
+    wp.tile_store(parts_out, wp.tile_sum(wp.tile(obs * faces * resolution)), offset=base + 4)
+    wp.tile_store(parts_out, wp.tile_sum(wp.tile(cross)), offset=base + 5)
+
+
+@wp.kernel
+def reduce_region_stats(
+    # In:
+    num_theta: int,
+    blocks: int,
+    parts: wp.array(dtype=float),
+    # Out:
+    stats_out: wp.array(dtype=float),
+):
+    """The (world, K, 6) region statistics (flat view) as the sums of ``measure_regions_cells``' per-block partials
+    (flat [world, K, blocks, 6]): each thread of a block adds a fixed stride of them, then a block reduction, so
+    the order is the same every run. Launch with ``wp.launch_tiled`` over [w, k]."""
+    w, k, lane = wp.tid()
+    wk = w * num_theta + k
+    for j in range(6):
+        s = float(0.0)
+        for b in range(lane, blocks, wp.block_dim()):
+            s += parts[(wk * blocks + b) * 6 + j]
+        wp.tile_store(stats_out, wp.tile_sum(wp.tile(s)), offset=wk * 6 + j)
 
 
 @wp.kernel

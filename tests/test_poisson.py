@@ -845,10 +845,17 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
                       inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, top.regular], outputs=[r2, b2])
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])
         else:
-            wp.launch_tiled(kp.residual_norms_cells, dim=(n, -(-K * top.ny * top.nx // bd)), block_dim=bd,
-                            device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet], outputs=[r2, b2])
-            wp.launch_tiled(kp.measure_regions_cells, dim=(n, K, -(-top.ny * top.nx // bd)), block_dim=bd,
-                            device=device, inputs=[RES, top.phi], outputs=[stats.flatten()])
+            parts = wp.full((n, -(-K * top.ny * top.nx // bd), 2), 7.0, dtype=wp.float64, device=device)
+            wp.launch_tiled(kp.residual_norms_cells, dim=(n, parts.shape[1]), block_dim=bd,
+                            device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet], outputs=[parts])
+            wp.launch_tiled(kp.reduce_norms, dim=(n,), block_dim=bd, device=device, inputs=[parts],
+                            outputs=[r2, b2])
+            blocks = -(-top.ny * top.nx // bd)
+            parts = wp.full(n * K * blocks * 6, 7.0, dtype=float, device=device)  # every slot is written
+            wp.launch_tiled(kp.measure_regions_cells, dim=(n, K, blocks), block_dim=bd,
+                            device=device, inputs=[RES, blocks, top.phi], outputs=[parts])
+            wp.launch_tiled(kp.reduce_region_stats, dim=(n, K), block_dim=bd, device=device,
+                            inputs=[K, blocks, parts], outputs=[stats.flatten()])
         out[form] = (r2.numpy(), b2.numpy(), stats.numpy())
     assert np.allclose(out["rows"][0], out["cells"][0], rtol=1e-10) and np.all(out["rows"][0] > 0)
     assert np.allclose(out["rows"][1], out["cells"][1], rtol=1e-10) and np.all(out["rows"][1] > 0)

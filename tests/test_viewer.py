@@ -665,6 +665,8 @@ def test_viewer_example_runs_headless(device, capsys):
     import importlib.util
     import pathlib
 
+    pytest.importorskip("viser")  # the example builds the viewer's scene (its GPU run had no viser installed)
+
     path = pathlib.Path(__file__).resolve().parents[1] / "examples" / "02_viewer.py"
     spec = importlib.util.spec_from_file_location("example_02_viewer", path)
     module = importlib.util.module_from_spec(spec)

@@ -354,7 +354,8 @@ class PoissonSafetyFunction:
             if storage == "shared":
                 self._block_kernel = kpois.block_vcycle_kernel(b.nx, b.ny, nlev)
             else:
-                self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, _SLICE_BLOCK_DIM)
+                self._slice_block_dim = _SLICE_BLOCK_DIM  # the kernel's launch bound: launches use this one
+                self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, self._slice_block_dim)
                 self._block_scratch = (wp.zeros((n, K, cells), dtype=float, device=dev),
                                        wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
                                        wp.zeros((n, K, cells), dtype=wp.float64, device=dev))
@@ -366,10 +367,16 @@ class PoissonSafetyFunction:
         self._dhdt_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._field = wp.zeros(shape, dtype=kfield.vec8, device=dev)
         self._stats = wp.zeros((n, K, 6), dtype=float, device=dev)
+        # Per-block partial sums of the region statistics (CUDA), summed in a fixed order (reduce_region_stats).
+        self._region_parts = wp.zeros(n * K * -(-nx * ny // _BLOCK_DIM) * 6 if dev.is_cuda else 1, dtype=float,
+                                      device=dev)
         self._forcing = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
         self._forcing_prev = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
         self._dirichlet = wp.zeros((n, K), dtype=int, device=dev)
         self._r2 = wp.zeros(n, dtype=wp.float64, device=dev)
+        # Per-block partial sums of the residual norms (CUDA), added in a fixed order (reduce_norms).
+        self._norm_parts = wp.zeros((n, -(-K * ny * nx // _BLOCK_DIM) if dev.is_cuda else 1, 2), dtype=wp.float64,
+                                    device=dev)
         self._b2 = wp.zeros(n, dtype=wp.float64, device=dev)
         self._rel = wp.zeros(n, dtype=wp.float64, device=dev)
         self._active = wp.zeros(n, dtype=int, device=dev)
@@ -672,10 +679,12 @@ class PoissonSafetyFunction:
                 alpha[w] = -math.expm1(-dt[w] / tau)
         wp.copy(self._frame, self._frame_host)
         self._cold_start = not np.any(warm) and self._use_fmg
-        self._execute(source)
-        for host, dev_array in zip(self._diag_host, (self._state, self._rel, self._active)):
-            wp.copy(host, dev_array)
-        wp.synchronize_device(self.device)
+        try:
+            self._execute(source)
+            for host, dev_array in zip(self._diag_host, (self._state, self._rel, self._active)):
+                wp.copy(host, dev_array)
+        finally:  # also after a failed launch: no copy from the pinned buffers may still be in flight
+            wp.synchronize_device(self.device)
         self._last_seconds = time.perf_counter() - t_start
         self._generation += 1
         self._t_prev = times.copy()
@@ -793,8 +802,11 @@ class PoissonSafetyFunction:
                 wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev, inputs=[lev.phi],
                           outputs=[lev.regular])
         if dev.is_cuda:
-            wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, -(-nx * ny // _BLOCK_DIM)), block_dim=_BLOCK_DIM,
-                            device=dev, inputs=[res, phi], outputs=[self._stats.flatten()])
+            blocks = -(-nx * ny // _BLOCK_DIM)
+            wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, blocks), block_dim=_BLOCK_DIM,
+                            device=dev, inputs=[res, blocks, phi], outputs=[self._region_parts])
+            wp.launch_tiled(kpois.reduce_region_stats, dim=(n, K), block_dim=_BLOCK_DIM, device=dev,
+                            inputs=[K, blocks, self._region_parts], outputs=[self._stats.flatten()])
         else:
             wp.launch(kpois.measure_regions, dim=(n, K, ny), device=dev, inputs=[res, phi], outputs=[self._stats])
 
@@ -899,9 +911,11 @@ class PoissonSafetyFunction:
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         if dev.is_cuda:
-            wp.launch_tiled(kpois.residual_norms_cells, dim=(n, -(-K * top.ny * top.nx // _BLOCK_DIM)),
-                            block_dim=_BLOCK_DIM, device=dev,
-                            inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet], outputs=[self._r2, self._b2])
+            wp.launch_tiled(kpois.residual_norms_cells, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM,
+                            device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet],
+                            outputs=[self._norm_parts])
+            wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=dev,
+                            inputs=[self._norm_parts], outputs=[self._r2, self._b2])
         else:
             wp.launch(kpois.residual_norms, dim=(n, K, top.ny), device=dev,
                       inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular],
@@ -994,7 +1008,7 @@ class PoissonSafetyFunction:
         cfg, lev, last = self.config, self._levels[li], self._levels[-1]
         if self._block_scratch is not None:
             with self._tile_launch_guard():
-                wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_SLICE_BLOCK_DIM,
+                wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=self._slice_block_dim,
                                 device=self.device,
                                 inputs=[1, int(fmg), cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
                                         wp.float64(self._smooth_omega), wp.float64(last.omega),
