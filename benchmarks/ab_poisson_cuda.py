@@ -8,7 +8,7 @@ Variants of the committed code, switched at run time through module knobs (no fi
   gall       every level in the block V-cycle: one launch per V-cycle; gall512 / gall1024: 512 / 1024 threads
              a block; g16k1024: g16k with 1024
   global1024, g4k1024  global scratch with 1024 threads a block (from the first level of <= 1024 / 4096 cells);
-             ...c4: and at most 4 coarsest-level sweeps (default 8); coarse4: the default with 4
+  coarse8    at most 8 coarsest-level sweeps (the default before 2026-12-13 12:50 UTC; now 4)
   s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block (the most its 128 registers a thread allow); tile_s3: with 3 + 3
@@ -44,11 +44,8 @@ VARIANTS = {"default": {},
             "gall1024": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 1024},
             "g16k1024": {"_BLOCK_CELLS": {"cuda": 16384, "cpu": 16384}, "_SLICE_BLOCK_DIM": 1024},
             "global1024": {"_BLOCK_STORAGE": "global", "_SLICE_BLOCK_DIM": 1024},
-            "global1024c4": {"_BLOCK_STORAGE": "global", "_SLICE_BLOCK_DIM": 1024, "_COARSEST_SWEEPS_MAX": 4},
             "g4k1024": {"_BLOCK_CELLS": {"cuda": 4096, "cpu": 4096}, "_SLICE_BLOCK_DIM": 1024},
-            "g4k1024c4": {"_BLOCK_CELLS": {"cuda": 4096, "cpu": 4096}, "_SLICE_BLOCK_DIM": 1024,
-                          "_COARSEST_SWEEPS_MAX": 4},
-            "coarse4": {"_COARSEST_SWEEPS_MAX": 4},
+            "coarse8": {"_COARSEST_SWEEPS_MAX": 8},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},
             "tile_s3": {**TILE, "config": {"pre_smooth": 3, "post_smooth": 3}},

@@ -66,7 +66,7 @@ obstacles vanish on coarse levels, the coarse domains grow past the fine ones, t
 overshoots and the V-cycle diverges; measured ~0.2-0.3 residual reduction per cycle with this rule on
 random maps.) The residual is restricted by summing the four children (the coarse rows are scaled by
 (2 res)^2), the correction is prolonged bilinearly (cell-centred 9/16, 3/16, 3/16, 1/16, mirrored
-across the window border); the coarsest level gets 2 max(nx, ny) SOR sweeps, at most 8 when there are coarser
+across the window border); the coarsest level gets 2 max(nx, ny) SOR sweeps, at most 4 when there are coarser
 levels than the grid itself (more do not lower the V-cycle count: measured on 120 x 120 x 18, whose coarsest level
 is 15 x 15, 4 to 30 sweeps all need 9-11 cycles). If two V-cycles in a row shrink the residual by less than x0.7, the solve
 continues with SOR and the diagnostics say ``fallback``. With ``acceleration="gcr"`` each "cycle" is one
@@ -172,8 +172,11 @@ _TILE_SMOOTHER = "never"
 ``cut_cell_row`` removed most of the tile kernel's divisions; not re-measured since."""
 _COARSEST_SWEEPS_PER_CELL = 2
 """SOR sweeps on the coarsest level per cell of its larger side."""
-_COARSEST_SWEEPS_MAX = 8
-"""... but at most this many in a V-cycle of two or more levels (more do not lower the V-cycle count)."""
+_COARSEST_SWEEPS_MAX = 4
+"""... but at most this many in a V-cycle of two or more levels: more do not lower the V-cycle count (bench
+sequence on the CPU, 8 frames: 120 x 120 x 18 needs the same 10-11 V-cycles a frame with 4 as with 8, 2 need up to
+13; 256 x 256 x 32 the same 11-13 with 8, 4 or 2; 2026-12-13), and on CUDA the coarsest level's sweeps are
+passes of the block V-cycle one after another."""
 _GCR_RESTART = 4
 """Stored search directions of ``acceleration="gcr"`` (GCR(m) restarts after m iterations; measured on the crowded
 128 x 128 maps: m = 2, 4, 8, 16 need 8-9, 7-8, 7-8, 7 iterations)."""
