@@ -3,17 +3,11 @@
 Variants of the committed code, switched at run time through module knobs (no file edits):
   default    as committed: per-cell sweep launches on the large levels, the coarse end as one block V-cycle
   percell    per-cell launches on every level (no block V-cycle)
-  global     the block V-cycle's levels in global scratch (slice_vcycle_kernel) instead of shared memory
-  g4k, g16k  the block V-cycle (global scratch) from the first level of <= 4096 / 16384 cells a slice
-  gall       every level in the block V-cycle: one launch per V-cycle; gall512 / gall1024: 512 / 1024 threads
-             a block; g16k1024: g16k with 1024
-  global1024, g4k1024  global scratch with 1024 threads a block (from the first level of <= 1024 / 4096 cells);
+  g4k, g16k  the block V-cycle from the first level of <= 4096 / 16384 cells a slice (default: 1024)
+  gall       every level in the block V-cycle: one launch per V-cycle (256 threads a block); gall512 / gall1024:
+             512 / 1024 threads (1024 is the default block size)
+  t256       the block V-cycle with 256 threads a block
   coarse8    at most 8 coarsest-level sweeps (the default before 2026-12-13 12:50 UTC; now 4)
-  s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
-  tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
-  tile_t512  ... with 512 threads a block (the most its 128 registers a thread allow); tile_s3: with 3 + 3
-             sweeps; tile_t32: 32 x 32 tiles (512 threads; ~51 KB of shared memory, above the 48 KB gate:
-             falls back to per-cell sweeps unless poisson._TILE_SHARED_BYTES is raised)
 and, with ``AB_BASE=DIR`` (a directory holding an older ``layered_safety`` package with its ``kernels`` inside;
 cuda_check.sh makes one from BASE), the same loop run on that code in a subprocess ("base").
 
@@ -36,15 +30,12 @@ wp.config.log_level = wp.LOG_WARNING
 TILE = {"_TILE_SMOOTHER": "cuda"}
 VARIANTS = {"default": {},
             "percell": {"_BLOCK_CELLS": {"cuda": 0, "cpu": 0}},
-            "global": {"_BLOCK_STORAGE": "global"},
             "g4k": {"_BLOCK_CELLS": {"cuda": 4096, "cpu": 4096}},
             "g16k": {"_BLOCK_CELLS": {"cuda": 16384, "cpu": 16384}},
-            "gall": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}},
+            "gall": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 256},
+            "t256": {"_SLICE_BLOCK_DIM": 256},
             "gall512": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 512},
             "gall1024": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 1024},
-            "g16k1024": {"_BLOCK_CELLS": {"cuda": 16384, "cpu": 16384}, "_SLICE_BLOCK_DIM": 1024},
-            "global1024": {"_BLOCK_STORAGE": "global", "_SLICE_BLOCK_DIM": 1024},
-            "g4k1024": {"_BLOCK_CELLS": {"cuda": 4096, "cpu": 4096}, "_SLICE_BLOCK_DIM": 1024},
             "coarse8": {"_COARSEST_SWEEPS_MAX": 8},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},

@@ -853,9 +853,9 @@ def time_derivative(
 
 
 # ---------------------------------------------------------------------------------------------------------------
-# Block V-cycle: the coarse end of the hierarchy relaxed, restricted and prolonged inside one thread block per
-# (world, slice), every level held in shared memory (CUDA: one launch instead of ~10 per level; the CPU runs the
-# same code with one thread per block, i.e. in sequence).
+# Block V-cycle: the coarse end of the hierarchy (or all of it) relaxed, restricted and prolonged inside one thread
+# block per (world, slice), its levels in global scratch arrays that stay in the SM's cache (CUDA: one launch
+# instead of ~10 per level; the CPU runs the same code).
 
 
 @wp.func
@@ -942,172 +942,6 @@ def tile_prolonged(u: Any, offset: int, nx: int, ny: int, iy: int, ix: int, ghos
     return v / wp.float64(16.0)
 
 
-_BLOCK_VCYCLE_KERNELS = {}
-
-
-def block_vcycle_kernel(nx0: int, ny0: int, levels: int):
-    """The kernel running ``cycles`` V-cycles over ``levels`` levels whose finest is ``nx0`` x ``ny0`` (each
-    coarser one half as large on both axes), one block per (world, slice): the same smoothing, restriction,
-    coarse clearance rule and prolongation as the per-level kernels above. Launch with ``wp.launch_tiled`` over
-    [w, k]; shared memory ~20 B per cell of all levels together. Cached per shape."""
-    key = (int(nx0), int(ny0), int(levels))
-    if key in _BLOCK_VCYCLE_KERNELS:
-        return _BLOCK_VCYCLE_KERNELS[key]
-    NX0, NY0, LEVELS = key
-    TOTAL = sum((NX0 >> m) * (NY0 >> m) for m in range(LEVELS)) + 1
-    JUNK = TOTAL - 1  # the slot threads without a cell write to (every thread must reach each tile write)
-
-    @wp.kernel(module="unique", enable_backward=False)
-    def block_vcycle(
-        # In:
-        cycles: int,
-        pre_smooth: int,
-        post_smooth: int,
-        coarse_sweeps: int,
-        smooth_omega: wp.float64,
-        coarse_omega: wp.float64,
-        correction_scale: wp.float64,
-        s_min: wp.float64,
-        phi: wp.array4d(dtype=float),
-        rhs: wp.array4d(dtype=wp.float64),
-        dirichlet: wp.array2d(dtype=int),
-        active: wp.array(dtype=int),
-        # Out:
-        u_out: wp.array4d(dtype=wp.float64),
-    ):
-        w, k, lane = wp.tid()
-        if active[w] == 0:
-            return
-        bd = wp.block_dim()
-        d = dirichlet[w, k]
-        gs = ghost_sign(d)
-        zero = wp.float64(0.0)
-        U = wp.tile_zeros(shape=TOTAL, dtype=wp.float64, storage="shared")
-        B = wp.tile_zeros(shape=TOTAL, dtype=wp.float64, storage="shared")
-        Q = wp.tile_zeros(shape=TOTAL, dtype=float, storage="shared")
-        n0 = NX0 * NY0
-        for j in range((n0 + bd - 1) // bd):
-            c = j * bd + lane
-            slot = JUNK
-            vu = zero
-            vb = zero
-            vq = float(0.0)
-            if c < n0:
-                iy = c // NX0
-                ix = c - iy * NX0
-                slot = c
-                vu = u_out[w, k, iy, ix]
-                vb = rhs[w, k, iy, ix]
-                vq = phi[w, k, iy, ix]
-            U[slot] = vu
-            B[slot] = vb
-            Q[slot] = vq
-        # Coarse clearances (``coarsen_clearance``).
-        off = int(0)
-        for lev in range(1, LEVELS):
-            fnx = NX0 >> (lev - 1)
-            fny = NY0 >> (lev - 1)
-            cnx = NX0 >> lev
-            ncell = cnx * (NY0 >> lev)
-            coff = off + fnx * fny
-            for j in range((ncell + bd - 1) // bd):
-                c = j * bd + lane
-                slot = JUNK
-                vc = float(0.0)
-                if c < ncell:
-                    cy = c // cnx
-                    cx = c - cy * cnx
-                    f = off + 2 * cy * fnx + 2 * cx
-                    a = Q[f]
-                    b = Q[f + 1]
-                    e = Q[f + fnx]
-                    g = Q[f + fnx + 1]
-                    vc = 0.25 * (a + b + e + g)
-                    lo = wp.min(wp.min(a, b), wp.min(e, g))
-                    hi = wp.max(wp.max(a, b), wp.max(e, g))
-                    if (lo <= 0.0 and hi > 0.0) or a == 0.0 or b == 0.0 or e == 0.0 or g == 0.0:
-                        vc = 0.0
-                    slot = coff + c
-                Q[slot] = vc
-            off = coff
-        for _cycle in range(cycles):
-            for step in range(2 * LEVELS - 1):
-                lev = step
-                if step >= LEVELS:
-                    lev = 2 * (LEVELS - 1) - step
-                lnx = NX0 >> lev
-                lny = NY0 >> lev
-                cells = lnx * lny
-                loff = int(0)
-                for m in range(lev):
-                    loff += (NX0 >> m) * (NY0 >> m)
-                if step >= LEVELS:  # u += prolonged correction of the level below
-                    for j in range((cells + bd - 1) // bd):
-                        c = j * bd + lane
-                        slot = JUNK
-                        v = zero
-                        if c < cells:
-                            iy = c // lnx
-                            ix = c - iy * lnx
-                            slot = loff + c
-                            v = U[slot] + correction_scale * tile_prolonged(U, loff + cells, lnx >> 1, lny >> 1,
-                                                                            iy, ix, gs)
-                        U[slot] = v
-                sweeps = pre_smooth
-                om = smooth_omega
-                if step == LEVELS - 1:
-                    sweeps = coarse_sweeps
-                    om = coarse_omega
-                if step >= LEVELS:
-                    sweeps = post_smooth
-                for _s in range(sweeps):
-                    for color in range(2):
-                        for j in range((cells + bd - 1) // bd):
-                            c = j * bd + lane
-                            slot = JUNK
-                            v = zero
-                            if c < cells:
-                                iy = c // lnx
-                                ix = c - iy * lnx
-                                slot = loff + c
-                                v = U[slot]
-                                if (ix + iy) % 2 == color:
-                                    W, S, pinned = tile_cut_cell(Q, U, slot, lnx, lny, iy, ix, d, s_min)
-                                    if pinned == 1:
-                                        v = zero
-                                    else:
-                                        v = v + om * ((S - B[slot]) / W - v)
-                            U[slot] = v
-                if step < LEVELS - 1:  # restrict the residual; the coarse correction starts at 0
-                    cnx = lnx >> 1
-                    ncell = cnx * (lny >> 1)
-                    coff = loff + cells
-                    for j in range((ncell + bd - 1) // bd):
-                        c = j * bd + lane
-                        slot = JUNK
-                        r = zero
-                        if c < ncell:
-                            cy = c // cnx
-                            cx = c - cy * cnx
-                            fy = 2 * cy
-                            fx = 2 * cx
-                            f = loff + fy * lnx + fx
-                            r = (tile_residual(Q, U, B, f, lnx, lny, fy, fx, d, s_min)
-                                 + tile_residual(Q, U, B, f + 1, lnx, lny, fy, fx + 1, d, s_min)
-                                 + tile_residual(Q, U, B, f + lnx, lnx, lny, fy + 1, fx, d, s_min)
-                                 + tile_residual(Q, U, B, f + lnx + 1, lnx, lny, fy + 1, fx + 1, d, s_min))
-                            slot = coff + c
-                        B[slot] = r
-                        U[slot] = zero
-        for j in range((n0 + bd - 1) // bd):
-            c = j * bd + lane
-            if c < n0:
-                iy = c // NX0
-                ix = c - iy * NX0
-                u_out[w, k, iy, ix] = U[c]
-
-    _BLOCK_VCYCLE_KERNELS[key] = block_vcycle
-    return block_vcycle
 
 
 
@@ -1178,10 +1012,11 @@ _SLICE_VCYCLE_KERNELS = {}
 
 
 def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
-    """``block_vcycle_kernel`` with every level in global scratch arrays instead of shared memory, so the block
-    level can be any level, the finest included: then one launch is a whole V-cycle of a slice, with no limit
-    on its size but the scratch (``q_s``/``u_s``/``b_s``: [w, k, cells of all levels], row-major level after
-    level). One thread block per (world, slice); the passes are separated by block barriers, so no two threads
+    """The kernel running ``cycles`` V-cycles over ``levels`` levels whose finest is ``nx0`` x ``ny0`` (each coarser
+    one half as large on both axes): the same smoothing, restriction, coarse clearance rule (``coarsen_clearance``)
+    and prolongation as the per-level kernels, every level in global scratch arrays (``q_s``/``u_s``/``b_s``:
+    [w, k, cells of all levels], row-major level after level). The block level can be any level, the finest
+    included: then one launch is a whole V-cycle of a slice. One thread block per (world, slice); the passes are separated by block barriers, so no two threads
     ever race: a colour's cells only read the other colour, the restriction and the prolongation only read the
     level they do not write. ``fmg`` = 1: instead of ``cycles`` V-cycles from the guess, the full-multigrid start
     of ``_full_multigrid`` from u = 0 (b restricted to the coarsest level, then on each finer level the prolonged

@@ -72,14 +72,6 @@ def forward_resources(kernel, tmp_path):
     return r
 
 
-@pytest.mark.parametrize("nx,ny,levels", [(30, 30, 2), (32, 32, 4), (32, 32, 6)])
-def test_block_vcycle_fits_its_block(tmp_path, nx, ny, levels):
-    """The block V-cycle at the hierarchy's largest block levels (<= 1024 cells a slice, down to 1 x 1)."""
-    r = forward_resources(kp.block_vcycle_kernel(nx, ny, levels), tmp_path)
-    assert r["registers"] * P._BLOCK_DIM <= REGISTERS_PER_SM, r
-    assert r["shared"] <= STATIC_SHARED, r
-
-
 @pytest.mark.parametrize("sweeps", [1, 2, 3])
 def test_tile_smoother_fits_its_block(tmp_path, sweeps):
     r = forward_resources(kp.tile_smoother_kernel(sweeps, P._TILE), tmp_path)
@@ -89,10 +81,11 @@ def test_tile_smoother_fits_its_block(tmp_path, sweeps):
     assert r["shared"] <= bound <= P._TILE_SHARED_BYTES, (bound, r)
 
 
-@pytest.mark.parametrize("block", [P._SLICE_BLOCK_DIM, 512, 1024])
-def test_slice_vcycle_fits_its_block(tmp_path, block):
-    """The global-storage block V-cycle at 120 x 120 (4 levels) with each block size it may launch with (its launch
-    bound makes the compiler keep to them)."""
-    r = forward_resources(kp.slice_vcycle_kernel(120, 120, 4, block), tmp_path)
+@pytest.mark.parametrize("nx,ny,levels,block", [(30, 30, 2, P._SLICE_BLOCK_DIM), (32, 32, 6, P._SLICE_BLOCK_DIM),
+                                                 (120, 120, 4, 256), (120, 120, 4, 512), (120, 120, 4, 1024)])
+def test_block_vcycle_fits_its_block(tmp_path, nx, ny, levels, block):
+    """The block V-cycle at the hierarchy's block levels (30 x 30, 32 x 32) and as the whole V-cycle at 120 x 120,
+    with each block size it may launch with (its launch bound makes the compiler keep to them)."""
+    r = forward_resources(kp.slice_vcycle_kernel(nx, ny, levels, block), tmp_path)
     assert r["registers"] * block <= REGISTERS_PER_SM, (block, r)
     assert r["shared"] <= STATIC_SHARED, r

@@ -644,7 +644,7 @@ def _batch(device, n, K=2, nworld=1, seed=4, **cfg):
                                                    ("dirichlet", 0, 3, 1.0), ("neumann", 3, 0, 1.0),
                                                    ("dirichlet", 2, 2, 0.5)])
 def test_block_vcycle_matches_the_per_level_vcycle(device, border, pre, post, scale):
-    """The block V-cycle (every level from 32 x 32 down to 1 x 1 in shared memory, coarse clearances computed
+    """The block V-cycle (every level from 32 x 32 down to 1 x 1 in one launch, coarse clearances computed
     there) = the V-cycle of the per-level kernels, from a nonzero guess, with an inactive world left alone."""
     psf = _batch(device, (64, 64), nworld=2, border=border, pre_smooth=pre, post_smooth=post, min_coarse_cells=1)
     assert psf._block_level == 1 and psf.num_levels == 7
@@ -667,11 +667,10 @@ def test_block_vcycle_matches_the_per_level_vcycle(device, border, pre, post, sc
 
 
 def _global_blocks(monkeypatch, cells=1 << 30):
-    """Block V-cycles in global scratch memory from the first level of at most ``cells`` cells a slice."""
+    """The block V-cycle from the first level of at most ``cells`` cells a slice (default: the finest)."""
     import layered_safety.poisson as P
 
     monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": cells, "cpu": cells})
-    monkeypatch.setattr(P, "_BLOCK_STORAGE", "global")
 
 
 @pytest.mark.parametrize("n,border,pre,post,scale", [((64, 48), "dirichlet", 2, 2, 1.0),
@@ -729,19 +728,6 @@ def test_slice_vcycle_full_multigrid_start_is_the_per_level_one(device, monkeypa
     psf._block_level = 0
     assert np.max(np.abs(results[0] - results[1])) <= 1e-12 * np.max(np.abs(results[1]))
     assert np.max(np.abs(results[0])) > 1e-3
-
-
-def test_slice_vcycle_in_global_memory_is_the_shared_memory_block_vcycle(device, monkeypatch):
-    """At the same block level (32 x 32 of 64 x 64) the global-scratch kernel gives the shared-memory one's h."""
-    import layered_safety.poisson as P
-
-    outs = []
-    for storage in ("shared", "global"):
-        monkeypatch.setattr(P, "_BLOCK_STORAGE", storage)
-        psf = _batch(device, (64, 64), nworld=2)
-        assert psf._block_level == 1 and (psf._block_scratch is not None) == (storage == "global")
-        outs.append(psf._u.numpy().copy())
-    assert np.max(np.abs(outs[0] - outs[1])) <= 1e-12 * np.max(np.abs(outs[0]))
 
 
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}])

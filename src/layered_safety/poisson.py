@@ -82,8 +82,11 @@ Devices
 The same arithmetic runs in several kernel forms (one Shortley-Weller row, ``kernels.poisson.cut_cell_row``):
 
 * the coarse end of the hierarchy, from the first level of at most ``_BLOCK_CELLS`` (1024) cells a slice down, is
-  one *block V-cycle* per launch (``block_vcycle_kernel``): one thread block per (world, slice) holds all those
-  levels in shared memory and runs their smoothing, restriction, coarse clearances and prolongation itself;
+  one *block V-cycle* per launch (``slice_vcycle_kernel``): one thread block per (world, slice) keeps all those
+  levels in global scratch arrays (in the SM's cache at these sizes) and runs their smoothing, restriction,
+  coarse clearances and prolongation itself, its passes separated by block barriers. A ``_BLOCK_CELLS`` of at
+  least the finest level's cells makes every V-cycle one launch, the residual norms and the full-multigrid
+  start included; measured slower on an H100 (one block per slice leaves most of the GPU idle);
 * on CUDA the larger levels are relaxed by one thread per cell, two launches per red-black sweep, with the
   restriction, prolongation and residual norms (a block reduction) as launches of their own. The *tile smoother*
   (``tile_smoother_kernel``, off by default, see ``_TILE_SMOOTHER``) does all the sweeps of a smoothing step in
@@ -138,17 +141,13 @@ _BLOCK_CELLS = {"cuda": 1024, "cpu": 1024}
 """By device kind: the coarse end of the hierarchy, from the first level of at most this many cells per slice
 down, runs as one block V-cycle per launch, one thread block per (world, slice). A value at least the finest
 level's cells makes every V-cycle one launch."""
-_BLOCK_STORAGE = "auto"
-"""Where the block V-cycle keeps its levels: "shared" (``kernels.poisson.block_vcycle_kernel``, shared memory),
-"global" (``kernels.poisson.slice_vcycle_kernel``, scratch arrays in global memory, any size) or "auto": shared
-where the levels fit ``_BLOCK_SHARED_BYTES``, else global."""
-_BLOCK_SHARED_BYTES = 48 * 1024
-_SLICE_BLOCK_DIM = 256
-"""Threads per block of the global-storage block V-cycle (its launch bound: 256 leaves the compiler its ~176
-registers a thread; 512 and 1024 make it keep to 128 and 64)."""
+_SLICE_BLOCK_DIM = 1024
+"""Threads per block of the block V-cycle (``kernels.poisson.slice_vcycle_kernel``; its launch bound, so the compiler
+keeps to 64 registers a thread; 256 would leave it its ~255). On an H100 (2026-12-13, benchmarks/RESULTS.md) 1024
+threads with the levels in global scratch beat the former shared-memory kernel with 256: 3.85 -> 3.46 ms a frame
+at 120 x 120 x 18, 13.11 -> 12.99 ms at 256 x 256 x 32 (same run); on the CPU it is ~2 % slower (210 vs 206 ms)."""
 _BLOCK_DIM = 256
-"""Threads per block of the block V-cycle and of the reductions on CUDA (the block V-cycle needs ~176 registers a
-thread, so 256 is the most a block of 65536 registers holds)."""
+"""Threads per block of the reductions on CUDA (residual norms, region statistics)."""
 _SCATTER_LANES = 2048
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
 cells (their count is known on the device only)."""
@@ -326,7 +325,7 @@ class PoissonSafetyFunction:
         self._coarsest_sweeps = _COARSEST_SWEEPS_PER_CELL * max(self._levels[-1].nx, self._levels[-1].ny)
         if len(self._levels) > 1:
             self._coarsest_sweeps = min(self._coarsest_sweeps, _COARSEST_SWEEPS_MAX)
-        # The block V-cycle serves the levels from the first one small enough for shared memory down (None: the
+        # The block V-cycle serves the levels from the first one of at most _BLOCK_CELLS cells down (None: the
         # coarsest level is larger and is relaxed by the per-level kernels).
         limit = _BLOCK_CELLS["cuda" if dev.is_cuda else "cpu"]
         self._block_level = next((i for i, lev in enumerate(self._levels) if lev.nx * lev.ny <= limit), None)
@@ -351,19 +350,13 @@ class PoissonSafetyFunction:
             b = self._levels[self._block_level]
             nlev = len(self._levels) - self._block_level
             cells = sum(lev.nx * lev.ny for lev in self._levels[self._block_level:])
-            storage = _BLOCK_STORAGE
-            if storage == "auto":
-                storage = "shared" if 20 * (cells + 1) + 64 <= _BLOCK_SHARED_BYTES else "global"
-            if storage == "shared":
-                self._block_kernel = kpois.block_vcycle_kernel(b.nx, b.ny, nlev)
-            else:
-                self._slice_block_dim = _SLICE_BLOCK_DIM  # the kernel's launch bound: launches use this one
-                self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, self._slice_block_dim)
-                self._block_scratch = (wp.zeros((n, K, cells), dtype=float, device=dev),
-                                       wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
-                                       wp.zeros((n, K, cells), dtype=wp.float64, device=dev))
-                # A block level that is the finest: each V-cycle is one launch, which accumulates the norms too.
-                self._fused_norms = self._fused_norms or self._block_level == 0
+            self._slice_block_dim = _SLICE_BLOCK_DIM  # the kernel's launch bound: launches use this one
+            self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, self._slice_block_dim)
+            self._block_scratch = (wp.zeros((n, K, cells), dtype=float, device=dev),
+                                   wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
+                                   wp.zeros((n, K, cells), dtype=wp.float64, device=dev))
+            # A block level that is the finest: each V-cycle is one launch, which accumulates the norms too.
+            self._fused_norms = self._fused_norms or self._block_level == 0
         shape = (n, K, ny, nx)
         self._u_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._dhdt = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -850,7 +843,7 @@ class PoissonSafetyFunction:
         if self._shards:
             self._on_shards("_full_multigrid")
             return
-        if self._block_level == 0 and self._block_scratch is not None:  # all of it inside the slice V-cycle
+        if self._block_level == 0:  # all of it inside the block V-cycle
             self._block_vcycle(0, norms=self._fused_norms, fmg=True)
             return
         bottom = len(self._levels) - 1 if self._block_level is None else self._block_level
@@ -1005,30 +998,18 @@ class PoissonSafetyFunction:
                                      self._unused4 if coarse is None else coarse.u, self._r2, self._b2])
 
     def _block_vcycle(self, li: int, norms: bool = False, fmg: bool = False) -> None:
-        """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``);
-        with ``norms`` (global storage only) the launch also accumulates the residual norms of level ``li``; with
-        ``fmg`` (global storage only) it is the full-multigrid start from 0 instead (``_full_multigrid``)."""
+        """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``); with
+        ``norms`` the launch also accumulates the residual norms of level ``li``, with ``fmg`` it is the
+        full-multigrid start from 0 instead (``_full_multigrid``; ``li`` = 0 only)."""
         cfg, lev, last = self.config, self._levels[li], self._levels[-1]
-        if self._block_scratch is not None:
-            with self._tile_launch_guard():
-                wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=self._slice_block_dim,
-                                device=self.device,
-                                inputs=[1, int(fmg), cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
-                                        wp.float64(self._smooth_omega), wp.float64(last.omega),
-                                        wp.float64(self._correction_scale), wp.float64(cfg.min_fraction),
-                                        int(norms), lev.phi, lev.rhs, self._dirichlet, self._active,
-                                        *self._block_scratch],
-                                outputs=[lev.u, self._r2, self._b2])
-            return
-        assert not (norms or fmg)
         with self._tile_launch_guard():
-            wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=_BLOCK_DIM,
+            wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=self._slice_block_dim,
                             device=self.device,
-                            inputs=[1, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
+                            inputs=[1, int(fmg), cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
                                     wp.float64(self._smooth_omega), wp.float64(last.omega),
-                                    wp.float64(self._correction_scale), wp.float64(cfg.min_fraction), lev.phi,
-                                    lev.rhs, self._dirichlet, self._active],
-                            outputs=[lev.u])
+                                    wp.float64(self._correction_scale), wp.float64(cfg.min_fraction), int(norms),
+                                    lev.phi, lev.rhs, self._dirichlet, self._active, *self._block_scratch],
+                            outputs=[lev.u, self._r2, self._b2])
 
     def _tile_launch_guard(self):
         """Around a tile kernel's launch: the CPU tile lock (see ``_CPU_TILE_LOCK``), nothing on CUDA."""
