@@ -8,10 +8,15 @@ Variants of the committed code, switched at run time through module knobs (no fi
              512 / 1024 threads (1024 is the default block size)
   t256       the block V-cycle with 256 threads a block
   coarse8    at most 8 coarsest-level sweeps (the default before 2026-12-13 12:50 UTC; now 4)
+  s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
+  tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
+  tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
+             ~51 KB of shared memory, above the 48 KB gate: falls back to per-cell sweeps unless
+             poisson._TILE_SHARED_BYTES is raised)
 and, with ``AB_BASE=DIR`` (a directory holding an older ``layered_safety`` package with its ``kernels`` inside;
 cuda_check.sh makes one from BASE), the same loop run on that code in a subprocess ("base").
 
-    python benchmarks/ab_poisson_cuda.py            # AB_SIZES=120,256,512 (default 120,256), AB_VARIANTS=a,b
+    python benchmarks/ab_poisson_cuda.py            # AB_SIZES=120,256,512 (default and "all": 120,256), AB_VARIANTS=a,b
 
 Prints a table; writes ``$OUT/ab.json`` (or ``/tmp/ab.json``).
 """

@@ -860,7 +860,7 @@ def time_derivative(
 
 @wp.func
 def tile_cut_cell(q: Any, u: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int, s_min: wp.float64):
-    """``stencil`` of the cell at ``slot`` of a level stored row-major in the 1-D block tiles ``q`` (clearance) and
+    """``stencil`` of the cell at ``slot`` of a level stored row-major in the 1-D arrays or tiles ``q`` (clearance) and
     ``u`` (values), ``nx`` x ``ny`` cells, (iy, ix) its coordinates."""
     p = q[slot]
     zero = wp.float64(0.0)
@@ -898,7 +898,7 @@ def tile_cut_cell(q: Any, u: Any, slot: int, nx: int, ny: int, iy: int, ix: int,
 @wp.func
 def tile_residual(q: Any, u: Any, b: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int,
                   s_min: wp.float64):
-    """``cell_residual`` on block tiles."""
+    """``cell_residual`` on 1-D level storage (``tile_cut_cell``)."""
     W, S, pinned = tile_cut_cell(q, u, slot, nx, ny, iy, ix, dirichlet, s_min)
     if pinned == 1:
         return -u[slot]
@@ -907,7 +907,7 @@ def tile_residual(q: Any, u: Any, b: Any, slot: int, nx: int, ny: int, iy: int, 
 
 @wp.func
 def tile_coarse_value(u: Any, offset: int, nx: int, ny: int, iy: int, ix: int, ghost: wp.float64):
-    """``coarse_value`` on a block tile level."""
+    """``coarse_value`` on 1-D level storage (``tile_cut_cell``)."""
     sgn = wp.float64(1.0)
     if iy < 0:
         iy = 0
@@ -940,9 +940,6 @@ def tile_prolonged(u: Any, offset: int, nx: int, ny: int, iy: int, ix: int, ghos
          + wp.float64(3.0) * tile_coarse_value(u, offset, nx, ny, cy, ox, ghost)
          + tile_coarse_value(u, offset, nx, ny, oy, ox, ghost))
     return v / wp.float64(16.0)
-
-
-
 
 
 @wp.func
@@ -1011,17 +1008,18 @@ def slice_prolong(U: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, 
 _SLICE_VCYCLE_KERNELS = {}
 
 
-def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
-    """The kernel running ``cycles`` V-cycles over ``levels`` levels whose finest is ``nx0`` x ``ny0`` (each coarser
-    one half as large on both axes): the same smoothing, restriction, coarse clearance rule (``coarsen_clearance``)
-    and prolongation as the per-level kernels, every level in global scratch arrays (``q_s``/``u_s``/``b_s``:
-    [w, k, cells of all levels], row-major level after level). The block level can be any level, the finest
-    included: then one launch is a whole V-cycle of a slice. One thread block per (world, slice); the passes are separated by block barriers, so no two threads
-    ever race: a colour's cells only read the other colour, the restriction and the prolongation only read the
-    level they do not write. ``fmg`` = 1: instead of ``cycles`` V-cycles from the guess, the full-multigrid start
-    of ``_full_multigrid`` from u = 0 (b restricted to the coarsest level, then on each finer level the prolonged
-    coarser solution improved by one V-cycle). With ``norms`` = 1 the launch also accumulates ||b - A u||^2 and
-    ||b||^2 of its finest level into ``r2_out``/``b2_out`` (one atomic a block). Launch with
+def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
+    """The kernel running ``cycles`` V-cycles (the solver launches one a time) over ``levels`` levels whose finest is
+    ``nx0`` x ``ny0`` (each coarser one half as large on both axes): the same smoothing, restriction, coarse
+    clearance rule (``coarsen_clearance``) and prolongation as the per-level kernels, every level in global
+    scratch arrays (``q_s``/``u_s``/``b_s``: [w, k, cells of all levels], row-major level after level). The
+    block level can be any level, the finest included: then one launch is a whole V-cycle of a slice.
+    One thread block per (world, slice); the passes are separated by block barriers, so no two threads ever race:
+    a colour's cells only read the other colour, the restriction and the prolongation only read the level they do
+    not write. ``fmg`` = 1: instead of the V-cycles from the guess, the full-multigrid start of
+    ``_full_multigrid`` from u = 0 (b restricted to the coarsest level, then on each finer level the prolonged
+    coarser solution improved by one V-cycle). With ``norms`` = 1 the launch also writes ||b - A u||^2 and
+    ||b||^2 of its finest level, per slice, to ``norm_parts_out[w, k]`` (``reduce_norms`` adds them). Launch with
     ``wp.launch_tiled`` over [w, k] and ``block_dim`` threads a block (CUDA: the kernel's launch bound, so the
     compiler keeps to 65536 / block_dim registers a thread). Cached per (shape, block_dim)."""
     key = (int(nx0), int(ny0), int(levels), int(block_dim))
@@ -1051,11 +1049,12 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
         b_s: wp.array3d(dtype=wp.float64),
         # Out:
         u_out: wp.array4d(dtype=wp.float64),
-        r2_out: wp.array(dtype=wp.float64),
-        b2_out: wp.array(dtype=wp.float64),
+        norm_parts_out: wp.array3d(dtype=wp.float64),
     ):
         w, k, lane = wp.tid()
         if active[w] == 0:
+            if norms == 1:  # an inactive world's slices add nothing (reduce_norms reads every partial)
+                wp.tile_store(norm_parts_out[w, k], wp.tile_zeros(shape=2, dtype=wp.float64))
             return
         bd = wp.block_dim()
         d = dirichlet[w, k]
@@ -1115,7 +1114,7 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
                 for m in range(top):
                     toff += (NX0 >> m) * (NY0 >> m)
                 if top < LEVELS - 1:  # the coarser level's solution, prolonged (this level's u is 0)
-                    slice_prolong(U, toff, NX0 >> top, NY0 >> top, wp.float64(1.0), gs, lane, bd, flag)
+                    slice_prolong(U, toff, NX0 >> top, NY0 >> top, correction_scale, gs, lane, bd, flag)
             depth = LEVELS - top
             loff = toff
             for step in range(2 * depth - 1):
@@ -1144,12 +1143,13 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int = 256):
                 r = tile_residual(Q, U, B, c, NX0, NY0, iy, ix, d, s_min)
                 r2 += r * r
                 b2 += B[c] * B[c]
-        if norms == 1:
-            wp.tile_atomic_add(r2_out, wp.tile_sum(wp.tile(r2)), offset=w)
-            wp.tile_atomic_add(b2_out, wp.tile_sum(wp.tile(b2)), offset=w)
+        if norms == 1:  # this slice's sums; reduce_norms adds the slices in a fixed order
+            wp.tile_store(norm_parts_out[w, k], wp.tile_sum(wp.tile(r2)), offset=0)
+            wp.tile_store(norm_parts_out[w, k], wp.tile_sum(wp.tile(b2)), offset=1)
 
     _SLICE_VCYCLE_KERNELS[key] = slice_vcycle
     return slice_vcycle
+
 
 # ---------------------------------------------------------------------------------------------------------------
 # Tile smoother: all the red-black Gauss-Seidel sweeps of one smoothing step in one launch. Each block owns a

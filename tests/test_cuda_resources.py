@@ -85,7 +85,8 @@ def test_tile_smoother_fits_its_block(tmp_path, sweeps):
                                                  (120, 120, 4, 256), (120, 120, 4, 512), (120, 120, 4, 1024)])
 def test_block_vcycle_fits_its_block(tmp_path, nx, ny, levels, block):
     """The block V-cycle at the hierarchy's block levels (30 x 30, 32 x 32) and as the whole V-cycle at 120 x 120,
-    with each block size it may launch with (its launch bound makes the compiler keep to them)."""
+    with each block size it may launch with: its launch bound must reach the compiler (a Warp build that dropped
+    ``launch_bounds`` would give the ~255 registers of the unbounded kernel and fail here for 512 and 1024)."""
     r = forward_resources(kp.slice_vcycle_kernel(nx, ny, levels, block), tmp_path)
     assert r["registers"] * block <= REGISTERS_PER_SM, (block, r)
     assert r["shared"] <= STATIC_SHARED, r

@@ -709,12 +709,15 @@ def test_slice_vcycle_matches_the_per_level_vcycle(device, monkeypatch, n, borde
     np.testing.assert_allclose(b2_b[0], b2_l[0], rtol=1e-12)
 
 
-@pytest.mark.parametrize("n,border", [((64, 48), "dirichlet"), ((66, 66), "neumann")])
-def test_slice_vcycle_full_multigrid_start_is_the_per_level_one(device, monkeypatch, n, border):
-    """The slice kernel's full-multigrid mode (one launch) = ``_full_multigrid`` through the per-level kernels."""
+@pytest.mark.parametrize("n,border,scale", [((64, 48), "dirichlet", 1.0), ((66, 66), "neumann", 1.0),
+                                            ((64, 48), "dirichlet", 0.5)])
+def test_slice_vcycle_full_multigrid_start_is_the_per_level_one(device, monkeypatch, n, border, scale):
+    """The slice kernel's full-multigrid mode (one launch) = ``_full_multigrid`` through the per-level kernels, also
+    with a correction scale other than 1 (both prolong the coarser solution with it)."""
     _global_blocks(monkeypatch)
     psf = _batch(device, n, nworld=2, border=border)
     assert psf._block_level == 0
+    psf._correction_scale = scale
     psf._active.fill_(1)
     lev = psf._levels[0]
     rhs = np.random.default_rng(9).normal(size=lev.rhs.shape)
@@ -799,8 +802,16 @@ def test_grid_without_a_block_level(device, monkeypatch):
 
 
 def test_whole_grid_in_the_block_v_cycle_with_gcr(device, monkeypatch):
+    """32 x 32: the block V-cycle is the whole V-cycle (GCR's preconditioner); h = spsolve's."""
     runs = _solve_both(device, monkeypatch, (32, 32), nworld=2, acceleration="gcr")
-    assert runs[1][0]._block_level == 0
+    psf, fields = runs[1][0], runs[1][1][1]
+    assert psf._block_level == 0
+    phi = psf._phi.numpy()
+    for w, (h, *_rest) in enumerate(fields):
+        for k in range(phi.shape[1]):
+            A, b = reference_system(phi[w, k], *reference_flux_forcing(phi[w, k])[:2])
+            ref = spla.spsolve(A.tocsc(), b).reshape(phi[w, k].shape)
+            assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-4
 
 
 def test_too_many_sweeps_for_the_tile_smoother_fall_back_to_per_cell_sweeps(monkeypatch):

@@ -145,9 +145,10 @@ _SLICE_BLOCK_DIM = 1024
 """Threads per block of the block V-cycle (``kernels.poisson.slice_vcycle_kernel``; its launch bound, so the compiler
 keeps to 64 registers a thread; 256 would leave it its ~255). On an H100 (2026-12-13, benchmarks/RESULTS.md) 1024
 threads with the levels in global scratch beat the former shared-memory kernel with 256: 3.85 -> 3.46 ms a frame
-at 120 x 120 x 18, 13.11 -> 12.99 ms at 256 x 256 x 32 (same run); on the CPU it is ~2 % slower (210 vs 206 ms)."""
+at 120 x 120 x 18, 13.11 -> 12.99 ms at 256 x 256 x 32 (same run). On the CPU (where Warp runs a block as one
+thread) global scratch instead of shared memory is ~2 % slower (210 vs 206 ms a frame)."""
 _BLOCK_DIM = 256
-"""Threads per block of the reductions on CUDA (residual norms, region statistics)."""
+"""Threads per block of the reductions on CUDA (residual norms, region statistics, GCR's dot products)."""
 _SCATTER_LANES = 2048
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
 cells (their count is known on the device only)."""
@@ -355,8 +356,10 @@ class PoissonSafetyFunction:
             self._block_scratch = (wp.zeros((n, K, cells), dtype=float, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev))
-            # A block level that is the finest: each V-cycle is one launch, which accumulates the norms too.
+            # A block level that is the finest: each V-cycle is one launch, which writes the norms' per-slice
+            # partial sums too (added in a fixed order by reduce_norms).
             self._fused_norms = self._fused_norms or self._block_level == 0
+            self._slice_norm_parts = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
         shape = (n, K, ny, nx)
         self._u_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._dhdt = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -427,6 +430,7 @@ class PoissonSafetyFunction:
             sh._dirichlet = self._dirichlet[:, k0:k1]
             if self._block_scratch is not None:
                 sh._block_scratch = tuple(a[:, k0:k1] for a in self._block_scratch)
+                sh._slice_norm_parts = self._slice_norm_parts[:, k0:k1]
             sh._verts, sh._edges, sh._bbox = self._verts[k0:k1], self._edges[k0:k1], self._bbox[k0:k1]
             sh._phi, sh._u = sh._levels[0].phi, sh._levels[0].u
             for name in ("_stats", "_forcing", "_forcing_prev", "_u_prev", "_dhdt", "_dhdt_prev"):
@@ -737,7 +741,7 @@ class PoissonSafetyFunction:
                               self._discs, self._disc_radii], outputs=[self._phi])
 
         # Lifting (per slice), forcing and right-hand side.
-        self._stats.zero_()
+        self._stats.zero_()  # the CPU's row kernel adds into it (CUDA's reduce_region_stats overwrites it)
         wp.copy(self._forcing_prev, self._forcing)
         self._per_slices("_lift_slices", source, count)
         wp.launch(kpois.compute_forcing, dim=(n, K), device=dev,
@@ -839,7 +843,8 @@ class PoissonSafetyFunction:
         """Initial guess of a cold solve: b restricted down to the block level (or the coarsest), one V-cycle
         there from zero (the block V-cycle: its own coarser levels get no nested start, measured to cost at most one
         more V-cycle on cold frames), then on each finer level the prolonged coarser solution improved by one
-        V-cycle."""
+        V-cycle. When the block level is the finest, all of it is one launch of the block V-cycle (its ``fmg``
+        mode: the nested start on every level)."""
         if self._shards:
             self._on_shards("_full_multigrid")
             return
@@ -955,8 +960,8 @@ class PoissonSafetyFunction:
         self._vcycle(0, norms=self._fused_norms)
 
     def _vcycle(self, li: int, norms: bool = False) -> None:
-        """One V-cycle from level ``li`` down; with ``norms`` (level 0 under the tile smoother only) its last
-        launch also accumulates the residual norms (``_fused_norms``)."""
+        """One V-cycle from level ``li`` down; with ``norms`` (level 0, under the tile smoother or when level 0 is the
+        block level) its launches also accumulate the residual norms (``_fused_norms``)."""
         cfg = self.config
         lev = self._levels[li]
         if li == self._block_level:
@@ -1009,7 +1014,10 @@ class PoissonSafetyFunction:
                                     wp.float64(self._smooth_omega), wp.float64(last.omega),
                                     wp.float64(self._correction_scale), wp.float64(cfg.min_fraction), int(norms),
                                     lev.phi, lev.rhs, self._dirichlet, self._active, *self._block_scratch],
-                            outputs=[lev.u, self._r2, self._b2])
+                            outputs=[lev.u, self._slice_norm_parts])
+            if norms:
+                wp.launch_tiled(kpois.reduce_norms, dim=(self.nworld,), block_dim=_BLOCK_DIM, device=self.device,
+                                inputs=[self._slice_norm_parts], outputs=[self._r2, self._b2])
 
     def _tile_launch_guard(self):
         """Around a tile kernel's launch: the CPU tile lock (see ``_CPU_TILE_LOCK``), nothing on CUDA."""
