@@ -155,6 +155,20 @@ def test_bench_clouds_have_exactly_the_requested_size():
         assert not np.array_equal(clouds[0], clouds[1])  # a fresh scan every frame
 
 
+def test_bench_skips_the_cpu_baselines_where_warp_cannot_build_cpu_kernels(monkeypatch):
+    """Where Warp has no CPU compiler (the GPU machine's build) the Poisson baselines are skipped with the reason,
+    and the other results are kept (they used to be lost with an exception at the end of the run)."""
+    from layered_safety import bench
+
+    reason = "RuntimeError: no CPU compiler (test)"
+    monkeypatch.setattr(bench, "cpu_kernels_unavailable", lambda: reason)
+    lines = []
+    out = bench.run_all(devices=["cpu"], sizes=[(48, 40, 2)], points=[3000], mapping=False, solvers=(),
+                        log=lines.append)
+    assert out["records"] == [] and out["skipped"] == [{"stage": "poisson-baselines", "reason": reason}]
+    assert any("skipped" in line and reason in line for line in lines)
+
+
 @pytest.mark.cpu_only("the bench's Poisson baselines solve on the CPU device; --cpu-threads is a CPU feature")
 def test_bench_cli_on_a_small_grid_and_its_poisson_reference(tmp_path):
     """``layered-safety bench`` end to end on the CPU; the scipy reference it times must be the solver's own

@@ -466,11 +466,29 @@ def run_all(devices=None, sizes=SIZES, points=POINT_COUNTS, frames: int = 50, ba
         if d.is_cuda:
             for nx, ny, k in sizes:
                 emit(profile_stages(d, nx, ny, k, points[0], clouds=clouds[points[0]], bandwidth=bw))
+    skipped = []
     if baselines:
-        for nx, ny, k in sizes:
-            if nx * ny <= 256 * 256:
-                emit(baseline_poisson(nx, ny, k, points[0], clouds=clouds[points[0]][:2]))
-    return {"runs": runs, "records": records}
+        reason = cpu_kernels_unavailable()
+        if reason is not None:  # e.g. a Warp build without its CPU compiler (the GPU machine): keep the rest
+            skipped.append({"stage": "poisson-baselines", "reason": reason})
+            log(f"poisson baselines skipped: Warp cannot build kernels on the CPU here ({reason})")
+        else:
+            for nx, ny, k in sizes:
+                if nx * ny <= 256 * 256:
+                    emit(baseline_poisson(nx, ny, k, points[0], clouds=clouds[points[0]][:2]))
+    return {"runs": runs, "records": records, "skipped": skipped}
+
+
+def cpu_kernels_unavailable() -> str | None:
+    """Why Warp cannot build kernels for its CPU device here (None: it can). The Poisson baselines assemble their
+    system from the solver run on the CPU device."""
+    from layered_safety.kernels import poisson as kpois
+
+    try:
+        wp.load_module(kpois, device="cpu")
+    except Exception as exc:  # Warp raises AttributeError / RuntimeError for a missing CPU compiler
+        return f"{type(exc).__name__}: {exc}"
+    return None
 
 
 def plot_latency(records: list[dict], path: str) -> None:

@@ -122,6 +122,8 @@ def _cmd_bench(args: argparse.Namespace) -> int:
     print()
     print("\n".join(f"# {r['device']}: warp {r['warp']}, {r['date']}" for r in result["runs"]))
     print(bench.format_table(result["records"]))
+    for r in result.get("skipped", []):
+        print(f"{r['stage']} skipped: {r['reason']}")
     for r in result["records"]:
         if r["stage"] == "poisson-baselines":
             print(f"poisson baselines (CPU) {r['nx']}x{r['ny']}x{r['num_theta']}: spsolve {r['spsolve_ms']:.1f} ms, "
