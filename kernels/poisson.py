@@ -1180,7 +1180,7 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
     CELLS = SIDE * SIDE
     SLOTS = CELLS + 1  # the last is written by threads without a cell (every thread must reach each tile write)
 
-    @wp.kernel(module="unique", enable_backward=False)
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=512)  # the largest block it launches with
     def smooth_tiles(
         # In:
         omega: wp.float64,
@@ -1198,13 +1198,12 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
         u_out: wp.array4d(dtype=wp.float64),
         rhs_coarse_out: wp.array4d(dtype=wp.float64),
         u_coarse_out: wp.array4d(dtype=wp.float64),
-        r2_out: wp.array(dtype=wp.float64),
-        b2_out: wp.array(dtype=wp.float64),
+        norm_parts_out: wp.array3d(dtype=wp.float64),
     ):
         """u_out = the sweeps from u_in (+ scale x the prolonged coarse correction ``e`` where ``prolong`` is 1,
         as ``prolong_add``); inactive worlds are copied unchanged. Then, by ``residual_mode``: 1, the coarse
-        right-hand side (sum of the four children's residuals) and a zero coarse correction; 2, ||b - A u||^2 and
-        ||b||^2 added to ``r2_out`` / ``b2_out`` per world."""
+        right-hand side (sum of the four children's residuals) and a zero coarse correction; 2, the tile's
+        ||b - A u||^2 and ||b||^2 to ``norm_parts_out[w, k * tiles + tile]`` (``reduce_norms`` adds them)."""
         w, k, t, lane = wp.tid()
         ny = phi.shape[2]
         nx = phi.shape[3]
@@ -1338,8 +1337,9 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
                         rhs_coarse_out[w, k, cgy // 2, cgx // 2] = R[f] + R[f + 1] + R[f + TILE] + R[f + TILE + 1]
                         u_coarse_out[w, k, cgy // 2, cgx // 2] = zero
         if residual_mode == 2:
-            wp.tile_atomic_add(r2_out, wp.tile_sum(wp.tile(r2)), offset=w)
-            wp.tile_atomic_add(b2_out, wp.tile_sum(wp.tile(b2)), offset=w)
+            slot = k * ntx * ((ny + TILE - 1) // TILE) + t
+            wp.tile_store(norm_parts_out[w, slot], wp.tile_sum(wp.tile(r2)), offset=0)
+            wp.tile_store(norm_parts_out[w, slot], wp.tile_sum(wp.tile(b2)), offset=1)
 
     _TILE_KERNELS[key] = smooth_tiles
     return smooth_tiles

@@ -343,8 +343,11 @@ class PoissonSafetyFunction:
         if self._tile_smoother:
             for lev in self._levels[:last_smoothed]:
                 lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
-        # The finest level's post-smoothing launch accumulates the residual norms of a V-cycle too.
+        # The finest level's post-smoothing launch accumulates the residual norms of a V-cycle too (per-tile
+        # partials, added in a fixed order by reduce_norms).
         self._fused_norms = self._tile_smoother and last_smoothed > 0
+        tiles0 = -(-ny // _TILE) * -(-nx // _TILE)
+        self._tile_norm_parts = wp.zeros((n, K * tiles0, 2), dtype=wp.float64, device=dev)
         self._block_kernel = None
         self._block_scratch = None
         if self._block_level is not None:
@@ -992,6 +995,8 @@ class PoissonSafetyFunction:
         tiles = -(-lev.ny // _TILE) * -(-lev.nx // _TILE)
         block = _TILE_BLOCK_DIM or min(512, -(-(_TILE + 4 * sweeps + 2) ** 2 // 32) * 32)
         mode = 1 if coarse is not None else (2 if norms else 0)
+        if mode == 2 and self._tile_norm_parts.shape[1] < K * tiles:  # only where a test changed _TILE since
+            self._tile_norm_parts = wp.zeros((n, K * tiles, 2), dtype=wp.float64, device=self.device)
         with self._tile_launch_guard():
             wp.launch_tiled(kpois.tile_smoother_kernel(sweeps, _TILE), dim=(n, K, tiles), block_dim=block,
                             device=self.device,
@@ -1000,7 +1005,10 @@ class PoissonSafetyFunction:
                                     lev.rhs, self._dirichlet, self._active,
                                     u_in if correction is None else correction, u_in, mode],
                             outputs=[u_out, self._unused4 if coarse is None else coarse.rhs,
-                                     self._unused4 if coarse is None else coarse.u, self._r2, self._b2])
+                                     self._unused4 if coarse is None else coarse.u, self._tile_norm_parts])
+            if mode == 2:
+                wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=self.device,
+                                inputs=[self._tile_norm_parts], outputs=[self._r2, self._b2])
 
     def _block_vcycle(self, li: int, norms: bool = False, fmg: bool = False) -> None:
         """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``); with
