@@ -66,6 +66,23 @@ def apply_variant(label):
             setattr(P, name, value)
 
 
+def time_pipeline_graph(pipe):
+    """From now on, CUDA events bracket each replay of ``pipe``'s frame graph (a PerceptionPipeline on CUDA;
+    here, not in layered_safety.bench, so that the "base" run of an older tree can use it too);
+    returns a function giving the device time of the last replay, seconds (valid after the frame's sync)."""
+    device = pipe.device
+    start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
+    replay = pipe._replay
+
+    def timed_replay():
+        device.stream.record_event(start)
+        replay()
+        device.stream.record_event(end)
+
+    pipe._replay = timed_replay
+    return lambda: wp.get_event_elapsed_time(start, end) * 1e-3
+
+
 def run(label, size, K, frames, device):
     import layered_safety.poisson as P
     from layered_safety import MapConfig, PoissonConfig
@@ -78,17 +95,7 @@ def run(label, size, K, frames, device):
         p = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(), PoissonConfig(num_theta=K, **config),
                                device=device)
         lat, cyc, gpu = [], [], []
-        events = None
-        if wp.get_device(device).is_cuda:  # device time of the frame's graph: events around its replay
-            events = [wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)]
-            replay = p._replay
-
-            def timed_replay():
-                wp.record_event(events[0])
-                replay()
-                wp.record_event(events[1])
-
-            p._replay = timed_replay
+        graph_seconds = time_pipeline_graph(p) if wp.get_device(device).is_cuda else None
         for k in range(frames):
             s = time.perf_counter()
             _, f = p.update(cl[k % 4], frame_pose(k), 0.05 * (k + 1))
@@ -96,8 +103,8 @@ def run(label, size, K, frames, device):
             if k >= min(5, frames // 2):
                 lat.append(time.perf_counter() - s)
                 cyc.append(f.diagnostics.cycles)
-                if events is not None:
-                    gpu.append(wp.get_event_elapsed_time(events[0], events[1]) / 1e3)
+                if graph_seconds is not None:
+                    gpu.append(graph_seconds())
         d = f.diagnostics
         return dict(grid=f"{size}x{size}x{K}", variant=label, device=device_name(wp.get_device(device)),
                     wall=stats_ms(lat), graph=stats_ms(gpu) if gpu else None, cycles_median=float(np.median(cyc)), converged=d.converged,

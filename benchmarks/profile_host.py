@@ -17,6 +17,7 @@ wp.config.log_level = wp.LOG_WARNING
 
 def main():
     from layered_safety import MapConfig, PoissonConfig
+    from ab_poisson_cuda import time_pipeline_graph
     from layered_safety.bench import bench_clouds, frame_pose
     from layered_safety.footprint import Footprint
     from layered_safety.pipeline import PerceptionPipeline
@@ -28,15 +29,7 @@ def main():
                            device=device)
     for k in range(6):
         p.update(cl[k % 4], frame_pose(k), 0.05 * (k + 1))
-    events = [wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)]
-    replay = p._replay
-
-    def timed_replay():
-        wp.record_event(events[0])
-        replay()
-        wp.record_event(events[1])
-
-    p._replay = timed_replay
+    graph_seconds = time_pipeline_graph(p)
     wall, gpu = [], []
     prof = cProfile.Profile()
     for k in range(6, 6 + frames):
@@ -46,7 +39,7 @@ def main():
         cycles = f.diagnostics.cycles
         prof.disable()
         wall.append(time.perf_counter() - s)
-        gpu.append(wp.get_event_elapsed_time(events[0], events[1]) / 1e3)
+        gpu.append(graph_seconds())
     print(f"{size}x{size}x{K}: update + diagnostics wall median {np.median(wall) * 1e3:.3f} ms, graph device "
           f"{np.median(gpu) * 1e3:.3f} ms, host beside it ~{(np.median(wall) - np.median(gpu)) * 1e3:.3f} ms, "
           f"cycles {cycles}")
