@@ -13,16 +13,8 @@
 # (the suite alone takes a good part of a call's 10 minutes). FULL_TESTS_TIMEOUT (default 540 s) bounds it; the
 # summary line and the first 30 FAILED/ERROR lines are printed.
 # Results go to $OUT (what comes back from the device); the last lines of each step are printed.
-set -u
-export PYTHONUNBUFFERED=1
-export PYTHONPATH=/tmp/site:${PYTHONPATH:-}
-test -f /tmp/site/.installed || { echo "bundle missing: stage .gpu/a and .gpu/b again"; exit 3; }
-python3 -m pip install -q --no-deps --no-build-isolation --no-index --target /tmp/proj . || exit 4
-export PYTHONPATH=/tmp/proj:$PYTHONPATH
-OUT=${OUT:-/tmp/cuda_check}
-mkdir -p "$OUT"
+source "$(dirname "$0")/cuda_env.sh" /tmp/cuda_check
 QUICK=${QUICK:-1}
-nvidia-smi --query-gpu=name,driver_version --format=csv,noheader | tee "$OUT/card.txt"
 git rev-parse --short HEAD 2>/dev/null | tee "$OUT/rev.txt"
 ab_base=""
 if [ -n "${BASE:-}" ] && [ -d "$BASE/src/layered_safety" ]; then
