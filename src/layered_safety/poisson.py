@@ -995,8 +995,6 @@ class PoissonSafetyFunction:
         tiles = -(-lev.ny // _TILE) * -(-lev.nx // _TILE)
         block = _TILE_BLOCK_DIM or min(512, -(-(_TILE + 4 * sweeps + 2) ** 2 // 32) * 32)
         mode = 1 if coarse is not None else (2 if norms else 0)
-        if mode == 2 and self._tile_norm_parts.shape[1] < K * tiles:  # only where a test changed _TILE since
-            self._tile_norm_parts = wp.zeros((n, K * tiles, 2), dtype=wp.float64, device=self.device)
         with self._tile_launch_guard():
             wp.launch_tiled(kpois.tile_smoother_kernel(sweeps, _TILE), dim=(n, K, tiles), block_dim=block,
                             device=self.device,
