@@ -6,14 +6,17 @@ Variants of the committed code, switched at run time through module knobs (no fi
   g4k, g16k  the block V-cycle from the first level of <= 4096 / 16384 cells a slice (default: 1024)
   gall       every level in the block V-cycle: one launch per V-cycle (256 threads a block); gall512 / gall1024:
              512 / 1024 threads (1024 is the default block size)
-  t256       the block V-cycle with 256 threads a block
+  t256, t512 the block V-cycle with 256 / 512 threads a block (its launch bound: 255 / 128 registers a thread
+             instead of 64)
   coarse8    at most 8 coarsest-level sweeps (the default before 2026-12-13 12:50 UTC; now 4)
   s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
              ~51 KB of shared memory, above the 48 KB gate: falls back to per-cell sweeps unless
              poisson._TILE_SHARED_BYTES is raised)
-and, with ``AB_BASE=DIR`` (a directory holding an older ``layered_safety`` package with its ``kernels`` inside;
+A ``:cold`` suffix (``default:cold``) times cold frames: the solver is reset before every frame
+(``PoissonSafetyFunction.reset``: no warm start, so the full-multigrid start runs; dh/dt starts over), and,
+with ``AB_BASE=DIR`` (a directory holding an older ``layered_safety`` package with its ``kernels`` inside;
 cuda_check.sh makes one from BASE), the same loop run on that code in a subprocess ("base").
 
     python benchmarks/ab_poisson_cuda.py            # AB_SIZES=120,256,512 (default and "all": 120,256), AB_VARIANTS=a,b
@@ -39,6 +42,7 @@ VARIANTS = {"default": {},
             "g16k": {"_BLOCK_CELLS": {"cuda": 16384, "cpu": 16384}},
             "gall": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 256},
             "t256": {"_SLICE_BLOCK_DIM": 256},
+            "t512": {"_SLICE_BLOCK_DIM": 512},
             "gall512": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 512},
             "gall1024": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 1024},
             "coarse8": {"_COARSEST_SWEEPS_MAX": 8},
@@ -90,13 +94,16 @@ def run(label, size, K, frames, device):
     from layered_safety.footprint import Footprint
     from layered_safety.pipeline import PerceptionPipeline
 
-    with apply_variant("default" if label == "base" else label) as config:  # "base": an older tree, as it is
+    variant, cold = label.split(":")[0], label.endswith(":cold")
+    with apply_variant("default" if variant == "base" else variant) as config:  # "base": an older tree, as it is
         cl = bench_clouds(20000, 4)
         p = PerceptionPipeline(MapConfig(size_cells=(size, size)), Footprint.go2(), PoissonConfig(num_theta=K, **config),
                                device=device)
         lat, cyc, gpu = [], [], []
         graph_seconds = time_pipeline_graph(p) if wp.get_device(device).is_cuda else None
         for k in range(frames):
+            if cold:
+                p.poisson.reset()
             s = time.perf_counter()
             _, f = p.update(cl[k % 4], frame_pose(k), 0.05 * (k + 1))
             wp.synchronize_device(device)
@@ -128,7 +135,7 @@ def main():
         labels = (chosen.split(",") if chosen else list(VARIANTS)) + (["base"] if base else [])
         for label in labels:
             try:
-                if label == "base":
+                if label.split(":")[0] == "base":
                     env = dict(os.environ, PYTHONPATH=base + os.pathsep + os.environ.get("PYTHONPATH", ""))
                     res = subprocess.run([sys.executable, __file__, "--one", label, str(size), str(K), str(frames),
                                           device], env=env, capture_output=True, text=True, timeout=300)

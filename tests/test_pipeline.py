@@ -155,6 +155,37 @@ def test_bench_clouds_have_exactly_the_requested_size():
         assert not np.array_equal(clouds[0], clouds[1])  # a fresh scan every frame
 
 
+@wp.kernel
+def _add_one(a: wp.array(dtype=int)):
+    a[wp.tid()] += 1
+
+
+def test_timed_launches_counts_every_launch_and_replays_each_in_a_graph(device):
+    """``timed_launches``: every launch is counted and timed; with ``replay`` = R on CUDA each launch runs once as
+    it comes and then 2 R times more (R to warm the graph up, R timed), which the counter shows exactly."""
+    from layered_safety.bench import timed_launches
+
+    repeats = 3 if wp.get_device(device).is_cuda else 0
+    a = wp.zeros(5, dtype=int, device=device)
+    with timed_launches(device, lambda kernel, kwargs: "add", replay=repeats) as (ms, count):
+        for _ in range(2):
+            wp.launch(_add_one, dim=5, inputs=[a], device=device)
+    assert count == {"add": 2} and ms["add"] > 0.0
+    np.testing.assert_array_equal(a.numpy(), 2 + 2 * 2 * repeats)
+
+
+def test_stage_profile_puts_every_launch_of_a_frame_in_a_stage(device):
+    from layered_safety.bench import profile_stages
+
+    rec = profile_stages(device, 48, 40, 2, 3000, frames=1, replay=2, bandwidth=1e11)
+    stages = ("mapping", "lifting", "forcing", "solve", "derivatives")
+    assert set(rec["stage_device_ms"]) == set(stages) and set(rec["launches_per_frame"]) == set(stages)
+    assert all(rec["stage_device_ms"][s] > 0.0 and rec["launches_per_frame"][s] > 0 for s in stages)
+    assert rec["timing"] == ("graph replay x2" if wp.get_device(device).is_cuda else "events per launch")
+    assert all(rec["times_floor"][s] == rec["stage_device_ms"][s] / rec["floor_ms"][s] for s in stages)
+    assert rec["cycles"] >= 1
+
+
 def test_bench_skips_the_cpu_baselines_where_warp_cannot_build_cpu_kernels(monkeypatch):
     """Where Warp has no CPU compiler (the GPU machine's build) the Poisson baselines are skipped with the reason,
     and the other results are kept (they used to be lost with an exception at the end of the run)."""

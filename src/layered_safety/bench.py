@@ -557,19 +557,39 @@ def stage_bytes(nx: int, ny: int, num_theta: int, num_points: int, sweeps: int, 
             "forcing": 12 * ck, "solve": int(solve), "derivatives": (8 * 4 + 8 * 2 + 64) * ck}
 
 
+_REPLAY_ZERO_FIRST_OUTPUT = ("compact_boundary",)
+"""Kernels whose first output is an atomic counter that indexes their other outputs: zeroed before each repetition
+of a replay (a memset in the timed graph), so that repeating them stays in bounds."""
+
+
 @contextlib.contextmanager
-def timed_launches(device, key_of):
-    """Inside the block every ``wp.launch`` / ``wp.launch_tiled`` on ``device`` is timed and waited for (CUDA
-    events around it on CUDA; CPU launches are synchronous): yields ``(ms, count)``, dicts summing milliseconds
-    and launches per ``key_of(kernel, launch_kwargs)``. Launch gaps are excluded; a graph removes most of them."""
+def timed_launches(device, key_of, replay: int = 0):
+    """Inside the block every ``wp.launch`` / ``wp.launch_tiled`` on ``device`` is timed: yields ``(ms, count)``,
+    dicts summing milliseconds and launches per ``key_of(kernel, launch_kwargs)``.
+
+    ``replay`` = 0: each launch is waited for, with CUDA events around it on CUDA (CPU launches are synchronous).
+    On CUDA this charges each launch the host's launch overhead too (tens of microseconds in Warp), which is most
+    of what a small kernel's entry shows. ``replay`` = R > 0 (CUDA): the launches run as they come, untimed, and
+    when the block ends each one is captured ``R`` times into a graph that is replayed once to warm up and once
+    timed (CUDA events around it), so ``ms`` gets its device time inside a graph, launch gap included, as in the
+    frame's own graph; ``ms`` is filled at the end of the block. The replays run on the state the block left (they
+    change it: use it for timing only); the data-dependent work of a kernel is then that of the block's last
+    state, and copies (``wp.copy``) are not counted."""
     device = wp.get_device(device)
+    replay = replay if device.is_cuda else 0
     if device.is_cuda:
         e0, e1 = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
     ms, count = {}, {}
+    recorded = []
     originals = {"launch": wp.launch, "launch_tiled": wp.launch_tiled}
 
     def timer(orig):
         def timed(kernel, *args, **kwargs):
+            key = key_of(kernel, kwargs)
+            count[key] = count.get(key, 0) + 1
+            if replay:
+                recorded.append((orig, kernel, args, kwargs, key))
+                return orig(kernel, *args, **kwargs)
             if not device.is_cuda:
                 start = time.perf_counter()
                 out = orig(kernel, *args, **kwargs)
@@ -580,9 +600,7 @@ def timed_launches(device, key_of):
                 device.stream.record_event(e1)
                 wp.synchronize_event(e1)
                 t = wp.get_event_elapsed_time(e0, e1)
-            key = key_of(kernel, kwargs)
             ms[key] = ms.get(key, 0.0) + t
-            count[key] = count.get(key, 0) + 1
             return out
         return timed
 
@@ -593,13 +611,32 @@ def timed_launches(device, key_of):
     finally:
         for name, orig in originals.items():
             setattr(wp, name, orig)
+    for orig, kernel, args, kwargs, key in recorded:
+        ms[key] = ms.get(key, 0.0) + _replay_ms(device, replay, orig, kernel, args, kwargs, e0, e1)
+
+
+def _replay_ms(device, repeats, launch, kernel, args, kwargs, e0, e1) -> float:
+    """Device time of one launch inside a graph, milliseconds: the mean of ``repeats`` captured launches."""
+    zero = any(kernel.key.startswith(n) for n in _REPLAY_ZERO_FIRST_OUTPUT)
+    with wp.ScopedCapture(device=device) as capture:
+        for _ in range(repeats):
+            if zero:
+                kwargs["outputs"][0].zero_()
+            launch(kernel, *args, **kwargs)
+    wp.capture_launch(capture.graph)
+    device.stream.record_event(e0)
+    wp.capture_launch(capture.graph)
+    device.stream.record_event(e1)
+    wp.synchronize_event(e1)
+    return wp.get_event_elapsed_time(e0, e1) / repeats
 
 
 def profile_stages(device, nx: int, ny: int, num_theta: int, num_points: int, frames: int = 3,
-                   clouds: list | None = None, bandwidth: float | None = None) -> dict:
-    """Device time per stage of a perception frame on CUDA: every launch of an uncaptured frame bracketed by
-    CUDA events and waited for, summed per stage (so launch gaps are excluded; a graph removes most of them).
-    With ``bandwidth``, each stage's floor time (``stage_bytes`` / bandwidth) and fraction of it."""
+                   clouds: list | None = None, bandwidth: float | None = None, replay: int = 20) -> dict:
+    """Device time per stage of a perception frame on CUDA, the median of ``frames`` uncaptured frames: each
+    launch's time inside a graph (``timed_launches`` with ``replay``; 0: events around each launch, which adds the
+    host's launch overhead to every launch), summed per stage. With ``bandwidth``, each stage's floor time
+    (``stage_bytes`` / bandwidth) and fraction of it."""
     from .config import MapConfig, PoissonConfig
     from .footprint import Footprint
     from .pipeline import PerceptionPipeline
@@ -612,18 +649,17 @@ def profile_stages(device, nx: int, ny: int, num_theta: int, num_points: int, fr
     for _ in range(3):
         pipe.update(*src.next())
     wp.synchronize_device(device)
-    per_frame = []
-    with timed_launches(device, lambda kernel, kwargs: _stage_of(kernel.key)) as (ms, launches):
-        for _ in range(frames):
+    per_frame, launches = [], {}
+    for _ in range(frames):
+        with timed_launches(device, lambda kernel, kwargs: _stage_of(kernel.key), replay=replay) as (ms, launches):
             m, f = pipe.update(*src.next())
-            per_frame.append(dict(ms))
-            ms.clear()
+        per_frame.append(ms)
     d = f.diagnostics
     stages = {s: float(np.median([fr.get(s, 0.0) for fr in per_frame])) for s in
               ("mapping", "lifting", "forcing", "solve", "derivatives")}
     rec = {"stage": "profile", "device": device_name(device), "nx": nx, "ny": ny, "num_theta": num_theta,
-           "num_points": num_points, "stage_device_ms": stages, "launches_per_frame": {
-               s: v // frames for s, v in launches.items()}, "sweeps": d.sweeps, "cycles": d.cycles}
+           "num_points": num_points, "timing": f"graph replay x{replay}" if replay and device.is_cuda else "events per launch",
+           "stage_device_ms": stages, "launches_per_frame": launches, "sweeps": d.sweeps, "cycles": d.cycles}
     if bandwidth:
         floors = stage_bytes(nx, ny, num_theta, num_points, d.sweeps, d.cycles)
         rec["floor_ms"] = {s: b / bandwidth * 1e3 for s, b in floors.items()}
