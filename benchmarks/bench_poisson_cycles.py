@@ -94,8 +94,8 @@ def main(argv=None) -> int:
     print(f"V-cycles to tolerance 1e-6 on {device}")
     print(f"{'scene':>28} {'accel':>5} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} {'ok':>4}")
     for acc in ("none", "gcr"):
-        for name, run in ((f"pipeline 120x120x18", lambda c: pipeline(120, 18, args.frames, c, device)),
-                          (f"pipeline 256x256x32", lambda c: pipeline(256, 32, args.frames, c, device)),
+        for name, run in (("pipeline 120x120x18", lambda c: pipeline(120, 18, args.frames, c, device)),
+                          ("pipeline 256x256x32", lambda c: pipeline(256, 32, args.frames, c, device)),
                           ("box scene 120x120x18", lambda c: box_scene(120, 18, c, device)),
                           ("box scene 256x256x32", lambda c: box_scene(256, 32, c, device)),
                           ("crowded 128x128x4 (9 maps)", lambda c: crowded(c, device))):
