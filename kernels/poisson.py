@@ -50,11 +50,19 @@ def cut_cell_row(p: float, ql: float, qr: float, qd: float, qu: float, il: int, 
         pos = p > 0.0
         if (ql > 0.0) == pos and (qr > 0.0) == pos and (qd > 0.0) == pos and (qu > 0.0) == pos:
             return wp.float64(4.0), ul + ur + ud + uu, 0
-    two = wp.float64(2.0)
     sl, al, vl = arm(p, il, ql, ul, dirichlet)
     sr, ar, vr = arm(p, ir, qr, ur, dirichlet)
     sd, ad, vd = arm(p, id, qd, ud, dirichlet)
     su, au, vu = arm(p, iu, qu, uu, dirichlet)
+    return sw_row(p, sl, al, vl, sr, ar, vr, sd, ad, vd, su, au, vu, s_min)
+
+
+@wp.func
+def sw_row(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp.float64, ar: wp.float64, vr: wp.float64,
+           sd: wp.float64, ad: wp.float64, vd: wp.float64, su: wp.float64, au: wp.float64, vu: wp.float64,
+           s_min: wp.float64):
+    """(W, S, pinned) of a cell from its four arms (length, active, value at the end; -x, +x, -y, +y)."""
+    two = wp.float64(2.0)
     smin = wp.min(wp.min(sl, sr), wp.min(sd, su))
     pinned = 0
     if smin < s_min or p == 0.0:
@@ -68,10 +76,79 @@ def cut_cell_row(p: float, ql: float, qr: float, qd: float, qu: float, il: int, 
     return W, S, pinned
 
 
+# Coarse levels store their arms (``coarse_arms``): one float per arm, -x, +x, -y, +y: ARM_LINK a plain link to the
+# neighbour (length 1, its value), a length in (0, 1] a cut (the value 0 at that distance), ARM_BORDER the window
+# border's arm (as ``arm`` outside the window).
+ARM_LINK = wp.constant(2.0)
+ARM_BORDER = wp.constant(0.0)
+
+
 @wp.func
-def stencil(phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int,
-            dirichlet: int, s_min: wp.float64):
-    """(W, S, pinned) of cell i: the row reads S - W h_i = b_i; pinned cells read h_i = 0."""
+def coarse_arm(code: float, vq: wp.float64, dirichlet: int):
+    """(length, active, value at its end) of a stored coarse arm (see ``ARM_LINK``)."""
+    if code > 1.5:
+        return wp.float64(1.0), wp.float64(1.0), vq
+    if code > 0.0:
+        return wp.float64(code), wp.float64(1.0), wp.float64(0.0)
+    if dirichlet == 1:
+        return wp.float64(0.5), wp.float64(1.0), wp.float64(0.0)
+    return wp.float64(1.0), wp.float64(0.0), wp.float64(0.0)
+
+
+@wp.func
+def arms_row(p: float, a: wp.vec4, ul: wp.float64, ur: wp.float64, ud: wp.float64, uu: wp.float64, dirichlet: int,
+             s_min: wp.float64):
+    """(W, S, pinned) of a coarse cell with clearance p (its sign; 0: pinned) and stored arms ``a`` from its four
+    neighbours' values (0 where outside the window)."""
+    if p != 0.0 and a[0] > 1.5 and a[1] > 1.5 and a[2] > 1.5 and a[3] > 1.5:
+        return wp.float64(4.0), ul + ur + ud + uu, 0
+    sl, al, vl = coarse_arm(a[0], ul, dirichlet)
+    sr, ar, vr = coarse_arm(a[1], ur, dirichlet)
+    sd, ad, vd = coarse_arm(a[2], ud, dirichlet)
+    su, au, vu = coarse_arm(a[3], uu, dirichlet)
+    W, S, pinned = sw_row(p, sl, al, vl, sr, ar, vr, sd, ad, vd, su, au, vu, s_min)
+    if W == wp.float64(0.0):  # no active arm (a one-cell level between Neumann borders): no equation, h = 0
+        pinned = 1
+    return W, S, pinned
+
+
+@wp.func
+def stencil(phi: wp.array4d(dtype=float), arms: wp.array4d(dtype=wp.vec4), use_arms: int,
+            u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int, dirichlet: int, s_min: wp.float64):
+    """(W, S, pinned) of cell i on any level: the row reads S - W h_i = b_i; pinned cells read h_i = 0.
+    ``use_arms`` = 1 (coarse levels): the stored ``arms`` (``coarse_arms``), phi giving the sign only; 0 (the
+    finest level, where ``arms`` is not read): ``stencil_fine``."""
+    if use_arms == 1:
+        return stencil_arms(phi, arms, u, w, k, iy, ix, dirichlet, s_min)
+    return stencil_fine(phi, u, w, k, iy, ix, dirichlet, s_min)
+
+
+@wp.func
+def stencil_arms(phi: wp.array4d(dtype=float), arms: wp.array4d(dtype=wp.vec4), u: wp.array4d(dtype=wp.float64),
+                 w: int, k: int, iy: int, ix: int, dirichlet: int, s_min: wp.float64):
+    """(W, S, pinned) of cell i of a coarse level: its stored arms (``arms_row``)."""
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    zero = wp.float64(0.0)
+    ul = zero
+    ur = zero
+    ud = zero
+    uu = zero
+    if ix > 0:
+        ul = u[w, k, iy, ix - 1]
+    if ix < nx - 1:
+        ur = u[w, k, iy, ix + 1]
+    if iy > 0:
+        ud = u[w, k, iy - 1, ix]
+    if iy < ny - 1:
+        uu = u[w, k, iy + 1, ix]
+    return arms_row(phi[w, k, iy, ix], arms[w, k, iy, ix], ul, ur, ud, uu, dirichlet, s_min)
+
+
+@wp.func
+def stencil_fine(phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int,
+                 dirichlet: int, s_min: wp.float64):
+    """(W, S, pinned) of cell i of the finest level, its arms from phi (``cut_cell_row``)."""
     ny = phi.shape[2]
     nx = phi.shape[3]
     p = phi[w, k, iy, ix]
@@ -115,10 +192,11 @@ def stencil(phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64), w: in
 
 
 @wp.func
-def relax_cell(omega: wp.float64, s_min: wp.float64, phi: wp.array4d(dtype=float), rhs: wp.array4d(dtype=wp.float64),
-               dirichlet: int, u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int):
+def relax_cell(omega: wp.float64, s_min: wp.float64, phi: wp.array4d(dtype=float), arms: wp.array4d(dtype=wp.vec4),
+               use_arms: int, rhs: wp.array4d(dtype=wp.float64), dirichlet: int, u: wp.array4d(dtype=wp.float64),
+               w: int, k: int, iy: int, ix: int):
     """SOR update of one cell in place: h_i += omega ((S - b_i) / W - h_i); pinned cells: h_i = 0."""
-    W, S, pinned = stencil(phi, u, w, k, iy, ix, dirichlet, s_min)
+    W, S, pinned = stencil(phi, arms, use_arms, u, w, k, iy, ix, dirichlet, s_min)
     if pinned == 1:
         u[w, k, iy, ix] = wp.float64(0.0)
     else:
@@ -133,6 +211,8 @@ def sweep(
     omega: wp.float64,
     s_min: wp.float64,
     phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
     rhs: wp.array4d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
     active: wp.array(dtype=int),
@@ -140,14 +220,15 @@ def sweep(
     u_out: wp.array4d(dtype=wp.float64),
 ):
     """One colour of a red-black SOR / Gauss-Seidel sweep (in place on ``u_out``; cells of the other colour
-    are only read). Launch over [w, k, iy, ceil(nx/2)]; worlds with ``active[w] == 0`` are left alone."""
+    are only read). ``arms``/``use_arms``: see ``stencil``. Launch over [w, k, iy, ceil(nx/2)]; worlds with
+    ``active[w] == 0`` are left alone."""
     w, k, iy, jx = wp.tid()
     if active[w] == 0:
         return
     ix = 2 * jx + ((iy + color) % 2)
     if ix >= phi.shape[3]:
         return
-    relax_cell(omega, s_min, phi, rhs, dirichlet[w, k], u_out, w, k, iy, ix)
+    relax_cell(omega, s_min, phi, arms, use_arms, rhs, dirichlet[w, k], u_out, w, k, iy, ix)
 
 
 @wp.kernel
@@ -157,6 +238,8 @@ def sweep_slices(
     omega: wp.float64,
     s_min: wp.float64,
     phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
     rhs: wp.array4d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
     active: wp.array(dtype=int),
@@ -182,23 +265,30 @@ def sweep_slices(
                         S = u_out[w, k, iy, ix - 1] + u_out[w, k, iy, ix + 1] + u_out[w, k, iy - 1, ix] + u_out[w, k, iy + 1, ix]
                         u_out[w, k, iy, ix] = old + omega * ((S - rhs[w, k, iy, ix]) / wp.float64(4.0) - old)
                     else:
-                        relax_cell(omega, s_min, phi, rhs, d, u_out, w, k, iy, ix)
+                        relax_cell(omega, s_min, phi, arms, use_arms, rhs, d, u_out, w, k, iy, ix)
 
 
 @wp.kernel
 def mark_regular(
     # In:
     phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
     # Out:
     regular_out: wp.array4d(dtype=wp.uint8),
 ):
-    """1 where the cell and its four neighbours are inside the window and on one side (the plain 5-point row)."""
+    """1 where the cell's row is the plain 5-point one: its four neighbours inside the window and on its side
+    (coarse levels, ``use_arms`` = 1: its four stored arms plain links) and phi != 0."""
     w, k, iy, ix = wp.tid()
     ny = phi.shape[2]
     nx = phi.shape[3]
     r = wp.uint8(0)
     p = phi[w, k, iy, ix]
-    if ix > 0 and iy > 0 and ix < nx - 1 and iy < ny - 1 and p != 0.0:
+    if use_arms == 1:
+        a = arms[w, k, iy, ix]
+        if p != 0.0 and a[0] > 1.5 and a[1] > 1.5 and a[2] > 1.5 and a[3] > 1.5:
+            r = wp.uint8(1)
+    elif ix > 0 and iy > 0 and ix < nx - 1 and iy < ny - 1 and p != 0.0:
         pos = p > 0.0
         if ((phi[w, k, iy, ix - 1] > 0.0) == pos and (phi[w, k, iy, ix + 1] > 0.0) == pos
                 and (phi[w, k, iy - 1, ix] > 0.0) == pos and (phi[w, k, iy + 1, ix] > 0.0) == pos):
@@ -226,7 +316,7 @@ def residual_norms(
     d = dirichlet[w, k]
     for ix in range(phi.shape[3]):
         b = rhs[w, k, iy, ix]
-        r = cell_residual_masked(s_min, phi, u, rhs, regular, d, w, k, iy, ix)
+        r = fine_residual_masked(s_min, phi, u, rhs, regular, d, w, k, iy, ix)
         r2 += r * r
         b2 += b * b
     wp.atomic_add(r2_out, w, r2)
@@ -261,7 +351,7 @@ def residual_norms_cells(
         iy = rem // nx
         ix = rem - iy * nx
         b = rhs[w, k, iy, ix]
-        r = cell_residual(s_min, phi, u, rhs, dirichlet[w, k], w, k, iy, ix)
+        r = fine_residual(s_min, phi, u, rhs, dirichlet[w, k], w, k, iy, ix)
         r2 = r * r
         b2 = b * b
     wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
@@ -290,40 +380,57 @@ def reduce_norms(
 
 
 @wp.func
-def cell_residual(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
-                  rhs: wp.array4d(dtype=wp.float64), dirichlet: int, w: int, k: int, iy: int, ix: int):
-    """b_i - (A u)_i of the scaled row (pinned rows: -u_i)."""
-    W, S, pinned = stencil(phi, u, w, k, iy, ix, dirichlet, s_min)
+def row_residual(W: wp.float64, S: wp.float64, pinned: int, ui: wp.float64, bi: wp.float64):
+    """b_i - (A u)_i of the scaled row (S - W h_i = b_i; pinned rows: -u_i)."""
     if pinned == 1:
-        return -u[w, k, iy, ix]
-    return rhs[w, k, iy, ix] - (S - W * u[w, k, iy, ix])
+        return -ui
+    return bi - (S - W * ui)
 
 
 @wp.func
-def cell_residual_masked(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
+def plain_residual(u: wp.array4d(dtype=wp.float64), rhs: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int,
+                   ix: int):
+    """``row_residual`` of a plain 5-point cell (the plain-cell mask's fast path)."""
+    return rhs[w, k, iy, ix] - (u[w, k, iy, ix - 1] + u[w, k, iy, ix + 1] + u[w, k, iy - 1, ix]
+                                + u[w, k, iy + 1, ix] - wp.float64(4.0) * u[w, k, iy, ix])
+
+
+@wp.func
+def fine_residual(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
+                  rhs: wp.array4d(dtype=wp.float64), dirichlet: int, w: int, k: int, iy: int, ix: int):
+    """b_i - (A u)_i of a cell of the finest level (``stencil_fine``)."""
+    W, S, pinned = stencil_fine(phi, u, w, k, iy, ix, dirichlet, s_min)
+    return row_residual(W, S, pinned, u[w, k, iy, ix], rhs[w, k, iy, ix])
+
+
+@wp.func
+def fine_residual_masked(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
                          rhs: wp.array4d(dtype=wp.float64), regular: wp.array4d(dtype=wp.uint8), dirichlet: int,
                          w: int, k: int, iy: int, ix: int):
-    """``cell_residual`` reading the plain-cell mask first (the CPU row kernels)."""
+    """``fine_residual`` reading the plain-cell mask first (the CPU row kernels)."""
     if regular[w, k, iy, ix] == wp.uint8(1):
-        return rhs[w, k, iy, ix] - (u[w, k, iy, ix - 1] + u[w, k, iy, ix + 1] + u[w, k, iy - 1, ix]
-                                    + u[w, k, iy + 1, ix] - wp.float64(4.0) * u[w, k, iy, ix])
-    W, S, pinned = stencil(phi, u, w, k, iy, ix, dirichlet, s_min)
-    if pinned == 1:
-        return -u[w, k, iy, ix]
-    return rhs[w, k, iy, ix] - (S - W * u[w, k, iy, ix])
+        return plain_residual(u, rhs, w, k, iy, ix)
+    return fine_residual(s_min, phi, u, rhs, dirichlet, w, k, iy, ix)
 
 
 @wp.func
-def restrict_cell(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
-                  rhs: wp.array4d(dtype=wp.float64), d: int, rhs_coarse_out: wp.array4d(dtype=wp.float64),
-                  u_coarse_out: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int):
-    fy = 2 * iy
-    fx = 2 * ix
-    rhs_coarse_out[w, k, iy, ix] = (cell_residual(s_min, phi, u, rhs, d, w, k, fy, fx)
-                                    + cell_residual(s_min, phi, u, rhs, d, w, k, fy, fx + 1)
-                                    + cell_residual(s_min, phi, u, rhs, d, w, k, fy + 1, fx)
-                                    + cell_residual(s_min, phi, u, rhs, d, w, k, fy + 1, fx + 1))
-    u_coarse_out[w, k, iy, ix] = wp.float64(0.0)
+def cell_residual(s_min: wp.float64, phi: wp.array4d(dtype=float), arms: wp.array4d(dtype=wp.vec4), use_arms: int,
+                  u: wp.array4d(dtype=wp.float64), rhs: wp.array4d(dtype=wp.float64), dirichlet: int, w: int, k: int,
+                  iy: int, ix: int):
+    """b_i - (A u)_i of a cell of any level (``stencil``)."""
+    W, S, pinned = stencil(phi, arms, use_arms, u, w, k, iy, ix, dirichlet, s_min)
+    return row_residual(W, S, pinned, u[w, k, iy, ix], rhs[w, k, iy, ix])
+
+
+@wp.func
+def coarse_residual_masked(s_min: wp.float64, phi: wp.array4d(dtype=float), arms: wp.array4d(dtype=wp.vec4),
+                           u: wp.array4d(dtype=wp.float64), rhs: wp.array4d(dtype=wp.float64),
+                           regular: wp.array4d(dtype=wp.uint8), dirichlet: int, w: int, k: int, iy: int, ix: int):
+    """``fine_residual_masked`` of a coarse level (``stencil_arms``; the CPU row kernels)."""
+    if regular[w, k, iy, ix] == wp.uint8(1):
+        return plain_residual(u, rhs, w, k, iy, ix)
+    W, S, pinned = stencil_arms(phi, arms, u, w, k, iy, ix, dirichlet, s_min)
+    return row_residual(W, S, pinned, u[w, k, iy, ix], rhs[w, k, iy, ix])
 
 
 @wp.kernel
@@ -331,17 +438,28 @@ def restrict_residual(
     # In:
     s_min: wp.float64,
     phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
     u: wp.array4d(dtype=wp.float64),
     rhs: wp.array4d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
+    regular: wp.array4d(dtype=wp.uint8),
     # Out:
     rhs_coarse_out: wp.array4d(dtype=wp.float64),
     u_coarse_out: wp.array4d(dtype=wp.float64),
 ):
     """Coarse right-hand side = sum of the four children's scaled residuals b - A u (= 4 x their mean, since
-    coarse rows are scaled by (2 res)^2); the coarse correction starts at 0. Launch over the coarse grid."""
+    coarse rows are scaled by (2 res)^2); the coarse correction starts at 0. ``arms``/``use_arms``: the fine
+    level's (see ``stencil``; ``regular`` is not read). Launch over the coarse grid."""
     w, k, iy, ix = wp.tid()
-    restrict_cell(s_min, phi, u, rhs, dirichlet[w, k], rhs_coarse_out, u_coarse_out, w, k, iy, ix)
+    d = dirichlet[w, k]
+    fy = 2 * iy
+    fx = 2 * ix
+    rhs_coarse_out[w, k, iy, ix] = (cell_residual(s_min, phi, arms, use_arms, u, rhs, d, w, k, fy, fx)
+                                    + cell_residual(s_min, phi, arms, use_arms, u, rhs, d, w, k, fy, fx + 1)
+                                    + cell_residual(s_min, phi, arms, use_arms, u, rhs, d, w, k, fy + 1, fx)
+                                    + cell_residual(s_min, phi, arms, use_arms, u, rhs, d, w, k, fy + 1, fx + 1))
+    u_coarse_out[w, k, iy, ix] = wp.float64(0.0)
 
 
 @wp.kernel
@@ -349,6 +467,8 @@ def restrict_residual_rows(
     # In:
     s_min: wp.float64,
     phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
     u: wp.array4d(dtype=wp.float64),
     rhs: wp.array4d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
@@ -363,10 +483,18 @@ def restrict_residual_rows(
     fy = 2 * iy
     for ix in range(rhs_coarse_out.shape[3]):
         fx = 2 * ix
-        rhs_coarse_out[w, k, iy, ix] = (cell_residual_masked(s_min, phi, u, rhs, regular, d, w, k, fy, fx)
-                                        + cell_residual_masked(s_min, phi, u, rhs, regular, d, w, k, fy, fx + 1)
-                                        + cell_residual_masked(s_min, phi, u, rhs, regular, d, w, k, fy + 1, fx)
-                                        + cell_residual_masked(s_min, phi, u, rhs, regular, d, w, k, fy + 1, fx + 1))
+        r = wp.float64(0.0)
+        if use_arms == 0:  # two loops rather than one generic call: the CPU compiler keeps each one lean
+            r = (fine_residual_masked(s_min, phi, u, rhs, regular, d, w, k, fy, fx)
+                 + fine_residual_masked(s_min, phi, u, rhs, regular, d, w, k, fy, fx + 1)
+                 + fine_residual_masked(s_min, phi, u, rhs, regular, d, w, k, fy + 1, fx)
+                 + fine_residual_masked(s_min, phi, u, rhs, regular, d, w, k, fy + 1, fx + 1))
+        else:
+            r = (coarse_residual_masked(s_min, phi, arms, u, rhs, regular, d, w, k, fy, fx)
+                 + coarse_residual_masked(s_min, phi, arms, u, rhs, regular, d, w, k, fy, fx + 1)
+                 + coarse_residual_masked(s_min, phi, arms, u, rhs, regular, d, w, k, fy + 1, fx)
+                 + coarse_residual_masked(s_min, phi, arms, u, rhs, regular, d, w, k, fy + 1, fx + 1))
+        rhs_coarse_out[w, k, iy, ix] = r
         u_coarse_out[w, k, iy, ix] = wp.float64(0.0)
 
 
@@ -463,10 +591,10 @@ def coarsen_clearance(
     # Out:
     phi_coarse_out: wp.array4d(dtype=float),
 ):
-    """Coarse phi from the four children, keeping every boundary: the mean (the clearance at the coarse centre)
-    where all children have one sign and none is pinned, else exactly 0 (a pinned coarse cell, h = 0). With the
-    mean alone thin gaps and obstacles vanish on coarse levels, the coarse domains grow past the fine ones and
-    the V-cycle diverges. Launch over the coarse grid."""
+    """Coarse phi from the four children: their mean (so the mean of the finest cells under it, whose sign is the
+    coarse cell's side), exactly 0 (a pinned coarse cell, h = 0) where one of them is pinned. The sign is all a
+    coarse row takes from phi: its arms are measured on the finest phi (``coarse_arms``). Launch over the coarse
+    grid."""
     w, k, iy, ix = wp.tid()
     fy = 2 * iy
     fx = 2 * ix
@@ -475,11 +603,124 @@ def coarsen_clearance(
     c = phi[w, k, fy + 1, fx]
     d = phi[w, k, fy + 1, fx + 1]
     v = 0.25 * (a + b + c + d)
-    lo = wp.min(wp.min(a, b), wp.min(c, d))
-    hi = wp.max(wp.max(a, b), wp.max(c, d))
-    if (lo <= 0.0 and hi > 0.0) or a == 0.0 or b == 0.0 or c == 0.0 or d == 0.0:
+    if a == 0.0 or b == 0.0 or c == 0.0 or d == 0.0:
         v = 0.0
     phi_coarse_out[w, k, iy, ix] = v
+
+
+@wp.func
+def walk_sample(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, lane: int, along: int):
+    """Finest phi at ``along`` on the walk's axis (clamped to the window: the edge cell repeats beyond it, which adds
+    no crossing) and ``lane`` across it."""
+    if axis == 0:
+        return phi0[w, k, lane, wp.clamp(along, 0, phi0.shape[3] - 1)]
+    return phi0[w, k, wp.clamp(along, 0, phi0.shape[2] - 1), lane]
+
+
+@wp.func
+def walk_arm(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: int, start: int, across: int,
+             block: int, pos: bool):
+    """One arm of a coarse cell of ``block`` x ``block`` finest cells, measured on the finest phi: along each of
+    its ``block`` fine lines (``across`` + j across the axis) the piecewise-linear phi is walked from the cell's
+    centre (between fine cells ``start`` + block/2 - 1 and ``start`` + block/2 on the axis) one coarse cell in
+    direction ``step`` (+1/-1), to the neighbour's centre. Lines whose value at the centre is on the cell's side
+    (``pos``: phi > 0) count; each gives the distance to its first change of side in coarse cells, 1 without one.
+    Returns (sum of those distances, lines counted, 1 if a line changed side)."""
+    m = start + block // 2 - 1
+    first = m + 1
+    if step < 0:
+        first = m
+    total = float(0.0)
+    counted = int(0)
+    found = int(0)
+    for j in range(block):
+        lane = across + j
+        prev = 0.5 * (walk_sample(phi0, w, k, axis, lane, m) + walk_sample(phi0, w, k, axis, lane, m + 1))
+        if (prev > 0.0) == pos:
+            counted += 1
+            t_prev = float(0.0)
+            d = float(block)
+            hit = int(0)
+            for i in range(block + 1):
+                v = float(0.0)
+                t = float(block)
+                if i < block:
+                    v = walk_sample(phi0, w, k, axis, lane, first + step * i)
+                    t = float(i) + 0.5
+                else:
+                    last = first + step * (block - 1)
+                    v = 0.5 * (walk_sample(phi0, w, k, axis, lane, last)
+                               + walk_sample(phi0, w, k, axis, lane, last + step))
+                if hit == 0 and (v > 0.0) != pos:
+                    d = t_prev + (t - t_prev) * prev / (prev - v)
+                    hit = 1
+                prev = v
+                t_prev = t
+            total += wp.min(d / float(block), 1.0)
+            found = wp.max(found, hit)
+    return total, counted, found
+
+
+@wp.func
+def coarse_arm_code(phi0: wp.array4d(dtype=float), phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int,
+                    ix: int, block: int, axis: int, step: int):
+    """The stored arm (see ``ARM_LINK``) of coarse cell (iy, ix) towards its neighbour in direction ``step`` on
+    ``axis`` (0: x, 1: y): a cut at the mean distance of its fine lines if one of them changes side on the way
+    (so regions apart on the finest level stay apart), else a plain link to a neighbour on the same side, else the
+    linear zero crossing of the two coarse phi (``arm``); outside the window the border's arm unless a line
+    changes side within half a cell."""
+    p = phi_c[w, k, iy, ix]
+    pos = p > 0.0
+    start = ix * block
+    across = iy * block
+    if axis == 1:
+        start = iy * block
+        across = ix * block
+    total, counted, found = walk_arm(phi0, w, k, axis, step, start, across, block, pos)
+    s = float(1.0)
+    if counted > 0:
+        s = total / float(counted)
+    jy = iy
+    jx = ix
+    if axis == 0:
+        jx = ix + step
+    else:
+        jy = iy + step
+    if jx < 0 or jy < 0 or jx >= phi_c.shape[3] or jy >= phi_c.shape[2]:
+        if found == 1 and s < 0.5:
+            return s
+        return ARM_BORDER
+    if found == 1:
+        return s
+    q = phi_c[w, k, jy, jx]
+    if (q > 0.0) == pos:
+        return ARM_LINK
+    return p / (p - q)
+
+
+@wp.kernel
+def coarse_arms(
+    # In:
+    block: int,
+    phi0: wp.array4d(dtype=float),
+    phi_c: wp.array4d(dtype=float),
+    # Out:
+    arms_out: wp.array4d(dtype=wp.vec4),
+):
+    """The arms (-x, +x, -y, +y) of every cell of a coarse level of ``block`` x ``block`` finest cells
+    (``coarse_arm_code``) from the finest phi ``phi0`` and the level's own ``phi_c`` (``coarsen_clearance``):
+    the coarse rows keep the fine domains' extent and their separations, which the coarse phi alone cannot (with
+    its mean thin gaps and obstacles vanish; pinning every cell the boundary crosses shrinks the coarse domains,
+    and the coarse correction of their smooth modes falls short: ~0.3 residual reduction a V-cycle on the bench
+    maps instead of ~0.15). Pinned cells (phi_c = 0) get plain links (not read). Launch over the coarse grid."""
+    w, k, iy, ix = wp.tid()
+    a = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
+    if phi_c[w, k, iy, ix] != 0.0:
+        a = wp.vec4(coarse_arm_code(phi0, phi_c, w, k, iy, ix, block, 0, -1),
+                    coarse_arm_code(phi0, phi_c, w, k, iy, ix, block, 0, 1),
+                    coarse_arm_code(phi0, phi_c, w, k, iy, ix, block, 1, -1),
+                    coarse_arm_code(phi0, phi_c, w, k, iy, ix, block, 1, 1))
+    arms_out[w, k, iy, ix] = a
 
 
 @wp.func
@@ -682,7 +923,7 @@ def assemble_rhs(
     """b_i = res^2 f(sign phi_i), 0 on pinned cells. ``scratch_out`` is any zeroed h-shaped array (the
     stencil reads it but only its pinned flag is used). Launch over [w, k, iy, ix]."""
     w, k, iy, ix = wp.tid()
-    W, S, pinned = stencil(phi, scratch_out, w, k, iy, ix, dirichlet[w, k], s_min)
+    W, S, pinned = stencil_fine(phi, scratch_out, w, k, iy, ix, dirichlet[w, k], s_min)
     f = forcing[w, k, 1]
     if phi[w, k, iy, ix] > 0.0:
         f = forcing[w, k, 0]
@@ -896,13 +1137,40 @@ def tile_cut_cell(q: Any, u: Any, slot: int, nx: int, ny: int, iy: int, ix: int,
 
 
 @wp.func
-def tile_residual(q: Any, u: Any, b: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int,
-                  s_min: wp.float64):
-    """``cell_residual`` on 1-D level storage (``tile_cut_cell``)."""
-    W, S, pinned = tile_cut_cell(q, u, slot, nx, ny, iy, ix, dirichlet, s_min)
-    if pinned == 1:
-        return -u[slot]
-    return b[slot] - (S - W * u[slot])
+def tile_arms_cell(q: Any, a: Any, u: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int,
+                   s_min: wp.float64):
+    """``stencil`` of a coarse cell (stored arms ``a``, see ``arms_row``) on 1-D level storage (``tile_cut_cell``)."""
+    zero = wp.float64(0.0)
+    ul = zero
+    ur = zero
+    ud = zero
+    uu = zero
+    if ix > 0:
+        ul = u[slot - 1]
+    if ix < nx - 1:
+        ur = u[slot + 1]
+    if iy > 0:
+        ud = u[slot - nx]
+    if iy < ny - 1:
+        uu = u[slot + nx]
+    return arms_row(q[slot], a[slot], ul, ur, ud, uu, dirichlet, s_min)
+
+
+@wp.func
+def level_cell(q: Any, a: Any, u: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int,
+               s_min: wp.float64, arms_on: int):
+    """``stencil`` on 1-D level storage: from the stored arms (``arms_on`` = 1, coarse levels) or from phi."""
+    if arms_on == 1:
+        return tile_arms_cell(q, a, u, slot, nx, ny, iy, ix, dirichlet, s_min)
+    return tile_cut_cell(q, u, slot, nx, ny, iy, ix, dirichlet, s_min)
+
+
+@wp.func
+def tile_residual(q: Any, a: Any, u: Any, b: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int,
+                  s_min: wp.float64, arms_on: int):
+    """``cell_residual`` on 1-D level storage (``level_cell``)."""
+    W, S, pinned = level_cell(q, a, u, slot, nx, ny, iy, ix, dirichlet, s_min, arms_on)
+    return row_residual(W, S, pinned, u[slot], b[slot])
 
 
 @wp.func
@@ -950,9 +1218,9 @@ def block_barrier(flag: Any):
 
 
 @wp.func
-def slice_smooth(Q: wp.array(dtype=float), U: wp.array(dtype=wp.float64), B: wp.array(dtype=wp.float64), loff: int,
-                 lnx: int, lny: int, sweeps: int, om: wp.float64, d: int, s_min: wp.float64, lane: int, bd: int,
-                 flag: Any):
+def slice_smooth(Q: wp.array(dtype=float), A: wp.array(dtype=wp.vec4), U: wp.array(dtype=wp.float64),
+                 B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, arms_on: int, sweeps: int,
+                 om: wp.float64, d: int, s_min: wp.float64, lane: int, bd: int, flag: Any):
     """``sweeps`` red-black SOR sweeps of the level at ``loff`` (``sweep``'s arithmetic and colours)."""
     hx = (lnx + 1) // 2
     half = hx * lny
@@ -963,7 +1231,7 @@ def slice_smooth(Q: wp.array(dtype=float), U: wp.array(dtype=wp.float64), B: wp.
                 ix = 2 * (h - iy * hx) + (iy + color) % 2
                 if ix < lnx:
                     slot = loff + iy * lnx + ix
-                    W, S, pinned = tile_cut_cell(Q, U, slot, lnx, lny, iy, ix, d, s_min)
+                    W, S, pinned = level_cell(Q, A, U, slot, lnx, lny, iy, ix, d, s_min, arms_on)
                     v = wp.float64(0.0)
                     if pinned == 0:
                         v = U[slot]
@@ -973,8 +1241,9 @@ def slice_smooth(Q: wp.array(dtype=float), U: wp.array(dtype=wp.float64), B: wp.
 
 
 @wp.func
-def slice_restrict(Q: wp.array(dtype=float), U: wp.array(dtype=wp.float64), B: wp.array(dtype=wp.float64), loff: int,
-                   lnx: int, lny: int, d: int, s_min: wp.float64, lane: int, bd: int, flag: Any):
+def slice_restrict(Q: wp.array(dtype=float), A: wp.array(dtype=wp.vec4), U: wp.array(dtype=wp.float64),
+                   B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, arms_on: int, d: int,
+                   s_min: wp.float64, lane: int, bd: int, flag: Any):
     """The residual of the level at ``loff`` restricted to the next (``restrict_residual``), whose u becomes 0."""
     cnx = lnx >> 1
     ncell = cnx * (lny >> 1)
@@ -985,10 +1254,10 @@ def slice_restrict(Q: wp.array(dtype=float), U: wp.array(dtype=wp.float64), B: w
         fy = 2 * cy
         fx = 2 * cx
         f = loff + fy * lnx + fx
-        B[coff + c] = (tile_residual(Q, U, B, f, lnx, lny, fy, fx, d, s_min)
-                       + tile_residual(Q, U, B, f + 1, lnx, lny, fy, fx + 1, d, s_min)
-                       + tile_residual(Q, U, B, f + lnx, lnx, lny, fy + 1, fx, d, s_min)
-                       + tile_residual(Q, U, B, f + lnx + 1, lnx, lny, fy + 1, fx + 1, d, s_min))
+        B[coff + c] = (tile_residual(Q, A, U, B, f, lnx, lny, fy, fx, d, s_min, arms_on)
+                       + tile_residual(Q, A, U, B, f + 1, lnx, lny, fy, fx + 1, d, s_min, arms_on)
+                       + tile_residual(Q, A, U, B, f + lnx, lnx, lny, fy + 1, fx, d, s_min, arms_on)
+                       + tile_residual(Q, A, U, B, f + lnx + 1, lnx, lny, fy + 1, fx + 1, d, s_min, arms_on))
         U[coff + c] = wp.float64(0.0)
     block_barrier(flag)
 
@@ -1005,15 +1274,37 @@ def slice_prolong(U: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, 
     block_barrier(flag)
 
 
+@wp.kernel
+def pack_block_level(
+    # In:
+    offset: int,
+    phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
+    # Out:
+    q_out: wp.array3d(dtype=float),
+    a_out: wp.array3d(dtype=wp.vec4),
+):
+    """One level's phi and stored arms (``use_arms`` = 0: none, the finest level) into the block V-cycle's scratch at
+    ``offset`` (``slice_vcycle_kernel``), once a frame. Launch over the level's [w, k, iy, ix]."""
+    w, k, iy, ix = wp.tid()
+    c = offset + iy * phi.shape[3] + ix
+    q_out[w, k, c] = phi[w, k, iy, ix]
+    if use_arms == 1:
+        a_out[w, k, c] = arms[w, k, iy, ix]
+
+
 _SLICE_VCYCLE_KERNELS = {}
 
 
 def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
     """The kernel running ``cycles`` V-cycles (the solver launches one a time) over ``levels`` levels whose finest is
-    ``nx0`` x ``ny0`` (each coarser one half as large on both axes): the same smoothing, restriction, coarse
-    clearance rule (``coarsen_clearance``) and prolongation as the per-level kernels, every level in global
-    scratch arrays (``q_s``/``u_s``/``b_s``: [w, k, cells of all levels], row-major level after level). The
-    block level can be any level, the finest included: then one launch is a whole V-cycle of a slice.
+    ``nx0`` x ``ny0`` (each coarser one half as large on both axes): the same smoothing, restriction and
+    prolongation as the per-level kernels, every level in global scratch arrays (``q_s``/``a_s``/``u_s``/``b_s``:
+    [w, k, cells of all levels], row-major level after level), phi and the stored arms of the levels packed there
+    once a frame (``pack_block_level``); ``first_level`` is the block level's index in the hierarchy (0: its
+    finest level takes its arms from phi, as the finest level of the hierarchy does). The block level can be any
+    level, the finest included: then one launch is a whole V-cycle of a slice.
     One thread block per (world, slice); the passes are separated by block barriers, so no two threads ever race:
     a colour's cells only read the other colour, the restriction and the prolongation only read the level they do
     not write. ``fmg`` = 1: instead of the V-cycles from the guess, the full-multigrid start of
@@ -1040,11 +1331,12 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
         correction_scale: wp.float64,
         s_min: wp.float64,
         norms: int,
-        phi: wp.array4d(dtype=float),
+        first_level: int,
         rhs: wp.array4d(dtype=wp.float64),
         dirichlet: wp.array2d(dtype=int),
         active: wp.array(dtype=int),
         q_s: wp.array3d(dtype=float),
+        a_s: wp.array3d(dtype=wp.vec4),
         u_s: wp.array3d(dtype=wp.float64),
         b_s: wp.array3d(dtype=wp.float64),
         # Out:
@@ -1062,6 +1354,7 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
         zero = wp.float64(0.0)
         flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
         Q = q_s[w, k]
+        A = a_s[w, k]
         U = u_s[w, k]
         B = b_s[w, k]
         n0 = NX0 * NY0
@@ -1073,38 +1366,19 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
                 u0 = u_out[w, k, iy, ix]
             U[c] = u0
             B[c] = rhs[w, k, iy, ix]
-            Q[c] = phi[w, k, iy, ix]
         block_barrier(flag)
-        # Coarse clearances (``coarsen_clearance``), level after level.
-        off = int(0)
-        for lev in range(1, LEVELS):
-            fnx = NX0 >> (lev - 1)
-            fny = NY0 >> (lev - 1)
-            cnx = NX0 >> lev
-            ncell = cnx * (NY0 >> lev)
-            coff = off + fnx * fny
-            for c in range(lane, ncell, bd):
-                cy = c // cnx
-                cx = c - cy * cnx
-                f = off + 2 * cy * fnx + 2 * cx
-                a = Q[f]
-                b = Q[f + 1]
-                e = Q[f + fnx]
-                g = Q[f + fnx + 1]
-                vc = 0.25 * (a + b + e + g)
-                lo = wp.min(wp.min(a, b), wp.min(e, g))
-                hi = wp.max(wp.max(a, b), wp.max(e, g))
-                if (lo <= 0.0 and hi > 0.0) or a == 0.0 or b == 0.0 or e == 0.0 or g == 0.0:
-                    vc = 0.0
-                Q[coff + c] = vc
-            block_barrier(flag)
-            off = coff
+        arms0 = int(0)  # the block level's rows: stored arms unless it is the finest level
+        if first_level > 0:
+            arms0 = 1
         passes = cycles
         if fmg == 1:  # b (u = 0: the residual) restricted down to the coarsest level, then one V-cycle a level
             passes = LEVELS
             off = int(0)
             for lev in range(LEVELS - 1):
-                slice_restrict(Q, U, B, off, NX0 >> lev, NY0 >> lev, d, s_min, lane, bd, flag)
+                arms_f = arms0
+                if lev > 0:
+                    arms_f = 1
+                slice_restrict(Q, A, U, B, off, NX0 >> lev, NY0 >> lev, arms_f, d, s_min, lane, bd, flag)
                 off += (NX0 >> lev) * (NY0 >> lev)
         for p in range(passes):
             top = int(0)
@@ -1123,15 +1397,21 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
                     lev = top + 2 * (depth - 1) - step
                 lnx = NX0 >> lev
                 lny = NY0 >> lev
+                arms_on = arms0
+                if lev > 0:
+                    arms_on = 1
                 if step >= depth:  # back up one level; u += the prolonged correction of the level below
                     loff -= lnx * lny
                     slice_prolong(U, loff, lnx, lny, correction_scale, gs, lane, bd, flag)
-                    slice_smooth(Q, U, B, loff, lnx, lny, post_smooth, smooth_omega, d, s_min, lane, bd, flag)
+                    slice_smooth(Q, A, U, B, loff, lnx, lny, arms_on, post_smooth, smooth_omega, d, s_min, lane, bd,
+                                 flag)
                 elif step == depth - 1:
-                    slice_smooth(Q, U, B, loff, lnx, lny, coarse_sweeps, coarse_omega, d, s_min, lane, bd, flag)
+                    slice_smooth(Q, A, U, B, loff, lnx, lny, arms_on, coarse_sweeps, coarse_omega, d, s_min, lane,
+                                 bd, flag)
                 else:
-                    slice_smooth(Q, U, B, loff, lnx, lny, pre_smooth, smooth_omega, d, s_min, lane, bd, flag)
-                    slice_restrict(Q, U, B, loff, lnx, lny, d, s_min, lane, bd, flag)
+                    slice_smooth(Q, A, U, B, loff, lnx, lny, arms_on, pre_smooth, smooth_omega, d, s_min, lane, bd,
+                                 flag)
+                    slice_restrict(Q, A, U, B, loff, lnx, lny, arms_on, d, s_min, lane, bd, flag)
                     loff += lnx * lny
         r2 = zero
         b2 = zero
@@ -1140,7 +1420,7 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
             ix = c - iy * NX0
             u_out[w, k, iy, ix] = U[c]
             if norms == 1:
-                r = tile_residual(Q, U, B, c, NX0, NY0, iy, ix, d, s_min)
+                r = tile_residual(Q, A, U, B, c, NX0, NY0, iy, ix, d, s_min, arms0)
                 r2 += r * r
                 b2 += B[c] * B[c]
         if norms == 1:  # this slice's sums; reduce_norms adds the slices in a fixed order
@@ -1362,11 +1642,11 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
 @wp.func
 def cell_apply_masked(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
                       regular: wp.array4d(dtype=wp.uint8), dirichlet: int, w: int, k: int, iy: int, ix: int):
-    """(A u)_i of the scaled row (pinned rows: u_i), the operator of ``cell_residual``."""
+    """(A u)_i of the scaled row of the finest level (pinned rows: u_i), the operator of ``fine_residual``."""
     if regular[w, k, iy, ix] == wp.uint8(1):
         return (u[w, k, iy, ix - 1] + u[w, k, iy, ix + 1] + u[w, k, iy - 1, ix] + u[w, k, iy + 1, ix]
                 - wp.float64(4.0) * u[w, k, iy, ix])
-    W, S, pinned = stencil(phi, u, w, k, iy, ix, dirichlet, s_min)
+    W, S, pinned = stencil_fine(phi, u, w, k, iy, ix, dirichlet, s_min)
     if pinned == 1:
         return u[w, k, iy, ix]
     return S - W * u[w, k, iy, ix]
@@ -1406,7 +1686,7 @@ def krylov_start_rows(
         return
     d = dirichlet[w, k]
     for ix in range(phi.shape[3]):
-        r_out[w, k, iy, ix] = cell_residual_masked(s_min, phi, u, rhs, regular, d, w, k, iy, ix)
+        r_out[w, k, iy, ix] = fine_residual_masked(s_min, phi, u, rhs, regular, d, w, k, iy, ix)
         z_out[w, k, iy, ix] = wp.float64(0.0)
 
 
@@ -1428,7 +1708,7 @@ def krylov_start_cells(
     w, k, iy, ix = wp.tid()
     if active[w] == 0:
         return
-    r_out[w, k, iy, ix] = cell_residual_masked(s_min, phi, u, rhs, regular, dirichlet[w, k], w, k, iy, ix)
+    r_out[w, k, iy, ix] = fine_residual_masked(s_min, phi, u, rhs, regular, dirichlet[w, k], w, k, iy, ix)
     z_out[w, k, iy, ix] = wp.float64(0.0)
 
 

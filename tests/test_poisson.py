@@ -173,7 +173,7 @@ def test_gcr_needs_fewer_vcycles_than_plain_multigrid_for_the_same_answer(device
 
 @pytest.mark.parametrize("acceleration,tiles", [("gcr", False), ("gcr", True), ("none", False)])
 def test_worlds_stop_separately_and_converged_worlds_are_untouched(device, acceleration, tiles, monkeypatch):
-    """World 0 (crowded) and world 1 (one box) need different iteration counts: each world's answer equals its own
+    """World 0 (crowded) and world 1 (empty) need different iteration counts: each world's answer equals its own
     single-world solve, i.e. the world that met the tolerance first was left alone from then on. In the second frame world 0 sees
     the same map again (its warm start is already converged: not one iteration may touch it) and world 1 a
     changed map. ``tiles``: through the tile smoother (opt-in on CUDA), forced on whatever the device."""
@@ -181,12 +181,10 @@ def test_worlds_stop_separately_and_converged_worlds_are_untouched(device, accel
 
     if tiles:
         monkeypatch.setattr(P, "_TILE_SMOOTHER", "always")
-    n = 64
+    n = 128
     mc = ls.MapConfig(size_cells=(n, n), resolution=RES)
     cfg = ls.PoissonConfig(num_theta=2, acceleration=acceleration)
-    easy = np.zeros((n, n), dtype=bool)
-    easy[20:26, 30:40] = True
-    maps = np.stack([crowded_map(n, 2), easy]).astype(np.float32)
+    maps = np.stack([crowded_map(n, 2), np.zeros((n, n))]).astype(np.float32)
     batch = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), cfg, device=device, nworld=2)
     f0 = batch.update_batch(maps, [[0, 0], [0, 0]], 0.0)
     singles = []
@@ -571,7 +569,8 @@ def _solved(device, n=(76, 52), K=3, seed=21):
 @pytest.mark.parametrize("with_correction", [False, True])
 def test_tile_smoother_gives_the_global_red_black_sweeps(device, sweeps, tile, with_correction, monkeypatch):
     """One launch of the tile smoother (halo of 2 x sweeps cells) = the per-level sweeps (after the prolongation
-    of a coarse correction), on a grid that is no multiple of the tile and on a coarser level."""
+    of a coarse correction), on a grid that is no multiple of the tile (the finest level: the only one it serves,
+    coarse levels have stored arms)."""
     import warp as wp
 
     import layered_safety.poisson as P
@@ -579,7 +578,7 @@ def test_tile_smoother_gives_the_global_red_black_sweeps(device, sweeps, tile, w
     monkeypatch.setattr(P, "_TILE", tile)
     psf = _solved(device)
     rng = np.random.default_rng(sweeps)
-    for li in (0, 1):
+    for li in (0,):
         lev, coarse = psf._levels[li], psf._levels[li + 1]
         u0 = rng.normal(size=lev.u.shape)
         e = rng.normal(size=coarse.u.shape)
@@ -644,8 +643,8 @@ def _batch(device, n, K=2, nworld=1, seed=4, **cfg):
                                                    ("dirichlet", 0, 3, 1.0), ("neumann", 3, 0, 1.0),
                                                    ("dirichlet", 2, 2, 0.5)])
 def test_block_vcycle_matches_the_per_level_vcycle(device, border, pre, post, scale):
-    """The block V-cycle (every level from 32 x 32 down to 1 x 1 in one launch, coarse clearances computed
-    there) = the V-cycle of the per-level kernels, from a nonzero guess, with an inactive world left alone."""
+    """The block V-cycle (every level from 32 x 32 down to 1 x 1 in one launch, their phi and stored arms packed
+    into its scratch) = the V-cycle of the per-level kernels, from a nonzero guess, with an inactive world left alone."""
     psf = _batch(device, (64, 64), nworld=2, border=border, pre_smooth=pre, post_smooth=post, min_coarse_cells=1)
     assert psf._block_level == 1 and psf.num_levels == 7
     psf._correction_scale = scale
@@ -765,7 +764,8 @@ def _solve_both(device, monkeypatch, n, nworld=1, **cfg):
         mc = ls.MapConfig(size_cells=(nx, ny), resolution=RES)
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
                                        device=device, nworld=nworld)
-        assert psf._tile_smoother == (mode == "always")
+        # The tile smoother serves the finest level, unless that is the block level.
+        assert psf._tile_smoother == (mode == "always" and psf._block_level != 0)
         rng = np.random.default_rng(7)
         maps = np.stack([random_map(rng, max(nx, ny), blobs=4 + 4 * w)[:ny, :nx]
                          for w in range(nworld)]).astype(np.float32)
@@ -837,7 +837,7 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
         r2, b2 = wp.zeros(n, dtype=wp.float64, device=device), wp.zeros(n, dtype=wp.float64, device=device)
         stats = wp.zeros((n, K, 6), dtype=float, device=device)
         if form == "rows":
-            wp.launch(kp.mark_regular, dim=top.phi.shape, device=device, inputs=[top.phi], outputs=[top.regular])
+            wp.launch(kp.mark_regular, dim=top.phi.shape, device=device, inputs=[top.phi, psf._no_arms, 0], outputs=[top.regular])
             wp.launch(kp.residual_norms, dim=(n, K, top.ny), device=device,
                       inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, top.regular], outputs=[r2, b2])
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])

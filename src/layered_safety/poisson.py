@@ -59,12 +59,16 @@ The relative residual ||b - A h||_2 / ||b||_2 of the scaled system, per world ov
 checked after every V-cycle (or every ``check_every`` SOR sweeps); a world stops when it is at most
 ``tolerance``; a solve stops at ``max_sweeps`` (fine-level sweeps) or ``max_cycles``. ``"sor"``: red-black
 SOR with omega = 2 / (1 + sin(pi / max(nx, ny))) unless given. ``"multigrid"``: V-cycles with red-black
-Gauss-Seidel smoothing; coarse levels re-discretise the same Shortley-Weller operator from a coarse phi
-that keeps every boundary: the mean of the four children where they all have one sign, exactly 0 (a
-pinned cell) where they are mixed or one is pinned. (With the plain mean, one-cell gaps and thin
-obstacles vanish on coarse levels, the coarse domains grow past the fine ones, the coarse correction
-overshoots and the V-cycle diverges; measured ~0.2-0.3 residual reduction per cycle with this rule on
-random maps.) The residual is restricted by summing the four children (the coarse rows are scaled by
+Gauss-Seidel smoothing; coarse levels re-discretise the Shortley-Weller operator, 5-point rows whose arms
+are measured on the finest phi (``kernels.poisson.coarse_arms``): a coarse cell of B x B finest cells is on
+the side of their mean phi (pinned where one of them is), and each of its arms is cut at the mean distance
+at which its B fine lines, walked on the piecewise-linear finest phi from its centre to the neighbour's,
+first change side (regions apart on the finest level stay apart on every level), else a plain link (same
+side) or the crossing of the two coarse phi. The coarse domains keep the fine ones' extent: 6-7 V-cycles a
+frame on the bench sequence at 120 x 120 x 18 instead of 10-11 with the former rule (pin every coarse cell
+whose children have mixed signs, which shrinks the coarse domains and leaves the smooth error of the pockets
+between obstacles to the smoother: ~0.3 residual reduction a cycle), 5 instead of 29 on the crowded
+128 x 128 test map (CPU, 2026-12-13). The residual is restricted by summing the four children (the coarse rows are scaled by
 (2 res)^2), the correction is prolonged bilinearly (cell-centred 9/16, 3/16, 3/16, 1/16, mirrored
 across the window border); the coarsest level gets 2 max(nx, ny) SOR sweeps, at most 4 when there are coarser
 levels than the grid itself (more do not lower the V-cycle count: measured on 120 x 120 x 18, whose coarsest level
@@ -193,7 +197,8 @@ class _Level:
     r: wp.array | None  # finest level only: zeroed scratch of assemble_rhs
     omega: float
     regular: wp.array = None
-    u2: wp.array = None  # the tile smoother's second buffer (levels above the block level, when it is used)
+    u2: wp.array = None  # the tile smoother's second buffer (the finest level, when it is used)
+    arms: wp.array = None  # coarse levels: the stored arms of their rows (kernels.poisson.coarse_arms)
 
 
 def tile_shared_bytes(sweeps: int, tile: int) -> int:
@@ -321,6 +326,9 @@ class PoissonSafetyFunction:
             lx, ly, lres = lx // 2, ly // 2, 2.0 * lres
         for lev in self._levels:
             lev.regular = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.uint8, device=dev)
+        for lev in self._levels[1:]:
+            lev.arms = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.vec4, device=dev)
+        self._no_arms = wp.zeros((1, 1, 1, 1), dtype=wp.vec4, device=dev)  # the finest level's (not read)
         top = self._levels[0]
         self._phi, self._u = top.phi, top.u
         self._coarsest_sweeps = _COARSEST_SWEEPS_PER_CELL * max(self._levels[-1].nx, self._levels[-1].ny)
@@ -339,10 +347,12 @@ class PoissonSafetyFunction:
         if self._tile_smoother:  # the kernels exist from here on (they load at their first, uncaptured launch)
             kpois.tile_smoother_kernel(cfg.pre_smooth, _TILE)
             kpois.tile_smoother_kernel(cfg.post_smooth, _TILE)
+        # The tile smoother serves the finest level only (its tiles take the arms from phi; coarse levels have
+        # stored arms), and only where the finest level is not in the block V-cycle.
         last_smoothed = len(self._levels) - 1 if self._block_level is None else self._block_level
+        self._tile_smoother = self._tile_smoother and last_smoothed > 0
         if self._tile_smoother:
-            for lev in self._levels[:last_smoothed]:
-                lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
+            self._levels[0].u2 = wp.zeros((n, K, ny, nx), dtype=wp.float64, device=dev)
         # The finest level's post-smoothing launch accumulates the residual norms of a V-cycle too (per-tile
         # partials, added in a fixed order by reduce_norms).
         self._fused_norms = self._tile_smoother and last_smoothed > 0
@@ -357,6 +367,7 @@ class PoissonSafetyFunction:
             self._slice_block_dim = _SLICE_BLOCK_DIM  # the kernel's launch bound: launches use this one
             self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, self._slice_block_dim)
             self._block_scratch = (wp.zeros((n, K, cells), dtype=float, device=dev),
+                                   wp.zeros((n, K, cells), dtype=wp.vec4, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev))
             # A block level that is the finest: each V-cycle is one launch, which writes the norms' per-slice
@@ -428,7 +439,8 @@ class PoissonSafetyFunction:
             sh.config = self.config.replace(num_theta=int(k1 - k0))
             sh._levels = [_Level(lev.nx, lev.ny, lev.resolution, lev.phi[:, k0:k1], lev.u[:, k0:k1],
                                  lev.rhs[:, k0:k1], None if lev.r is None else lev.r[:, k0:k1], lev.omega,
-                                 lev.regular[:, k0:k1], None if lev.u2 is None else lev.u2[:, k0:k1])
+                                 lev.regular[:, k0:k1], None if lev.u2 is None else lev.u2[:, k0:k1],
+                                 None if lev.arms is None else lev.arms[:, k0:k1])
                           for lev in self._levels]
             sh._dirichlet = self._dirichlet[:, k0:k1]
             if self._block_scratch is not None:
@@ -797,13 +809,22 @@ class PoissonSafetyFunction:
                       outputs=[phi])
             if count > 0:
                 self._scatter(count)
-        for fine, coarse in zip(self._levels[:-1], self._levels[1:]):
+        for li, (fine, coarse) in enumerate(zip(self._levels[:-1], self._levels[1:])):
             wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
                       outputs=[coarse.phi])
+            wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev,
+                      inputs=[2 << li, phi, coarse.phi], outputs=[coarse.arms])
         if not dev.is_cuda:
             for lev in self._levels:  # plain-cell masks (read by the CPU row and slice kernels)
-                wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev, inputs=[lev.phi],
-                          outputs=[lev.regular])
+                wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev,
+                          inputs=[lev.phi, *self._arms(lev)], outputs=[lev.regular])
+        if self._block_level is not None:  # the block V-cycle's levels, packed into its scratch
+            offset = 0
+            for lev in self._levels[self._block_level:]:
+                wp.launch(kpois.pack_block_level, dim=(n, K, lev.ny, lev.nx), device=dev,
+                          inputs=[offset, lev.phi, *self._arms(lev)],
+                          outputs=[self._block_scratch[0], self._block_scratch[1]])
+                offset += lev.nx * lev.ny
         if dev.is_cuda:
             blocks = -(-nx * ny // _BLOCK_DIM)
             wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, blocks), block_dim=_BLOCK_DIM,
@@ -865,6 +886,10 @@ class PoissonSafetyFunction:
             self._prolong(li)
             self._vcycle(li, norms=li == 0 and self._fused_norms)
 
+    def _arms(self, lev: _Level) -> tuple:
+        """(arms, use_arms) of a level for the kernels (``kernels.poisson.stencil``)."""
+        return (self._no_arms, 0) if lev.arms is None else (lev.arms, 1)
+
     def _restrict(self, fine, coarse, u=None) -> None:
         """Residual of ``fine`` (its solution ``u``, default ``fine.u``) restricted to ``coarse.rhs``
         (``coarse.u`` = 0). Thread per cell on CUDA, per row on the CPU (where threads run in sequence and cost
@@ -874,10 +899,11 @@ class PoissonSafetyFunction:
         u = fine.u if u is None else u
         if dev.is_cuda:
             wp.launch(kpois.restrict_residual, dim=(n, K, coarse.ny, coarse.nx), device=dev,
-                      inputs=[s_min, fine.phi, u, fine.rhs, self._dirichlet], outputs=[coarse.rhs, coarse.u])
+                      inputs=[s_min, fine.phi, *self._arms(fine), u, fine.rhs, self._dirichlet, fine.regular],
+                      outputs=[coarse.rhs, coarse.u])
         else:
             wp.launch(kpois.restrict_residual_rows, dim=(n, K, coarse.ny), device=dev,
-                      inputs=[s_min, fine.phi, u, fine.rhs, self._dirichlet, fine.regular],
+                      inputs=[s_min, fine.phi, *self._arms(fine), u, fine.rhs, self._dirichlet, fine.regular],
                       outputs=[coarse.rhs, coarse.u])
 
     def _prolong(self, li: int) -> None:
@@ -938,13 +964,15 @@ class PoissonSafetyFunction:
         # thread per cell, two launches per sweep.
         if not dev.is_cuda:
             wp.launch(kpois.sweep_slices, dim=(n, K), device=dev,
-                      inputs=[sweeps, om, s_min, level.phi, level.rhs, self._dirichlet, self._active, level.regular],
+                      inputs=[sweeps, om, s_min, level.phi, *self._arms(level), level.rhs, self._dirichlet,
+                              self._active, level.regular],
                       outputs=[level.u])
             return
         for _ in range(sweeps):
             for color in (0, 1):
                 wp.launch(kpois.sweep, dim=dim, device=dev,
-                          inputs=[color, om, s_min, level.phi, level.rhs, self._dirichlet, self._active],
+                          inputs=[color, om, s_min, level.phi, *self._arms(level), level.rhs, self._dirichlet,
+                                  self._active],
                           outputs=[level.u])
 
     def _sor_chunk(self) -> None:
@@ -974,7 +1002,7 @@ class PoissonSafetyFunction:
             self._relax(lev, self._coarsest_sweeps, lev.omega)
             return
         coarse = self._levels[li + 1]
-        if self._tile_smoother:  # u -> u2 (pre-smoothed, residual restricted) -> u (correction added, post-smoothed)
+        if self._tile_smoother and li == 0:  # u -> u2 (pre-smoothed, residual restricted) -> u (+ correction, smoothed)
             self._smooth_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, None, coarse=coarse)
             self._vcycle(li + 1)
             self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u, norms=norms)
@@ -1019,7 +1047,7 @@ class PoissonSafetyFunction:
                             inputs=[1, int(fmg), cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
                                     wp.float64(self._smooth_omega), wp.float64(last.omega),
                                     wp.float64(self._correction_scale), wp.float64(cfg.min_fraction), int(norms),
-                                    lev.phi, lev.rhs, self._dirichlet, self._active, *self._block_scratch],
+                                    li, lev.rhs, self._dirichlet, self._active, *self._block_scratch],
                             outputs=[lev.u, self._slice_norm_parts])
             if norms:
                 wp.launch_tiled(kpois.reduce_norms, dim=(self.nworld,), block_dim=_BLOCK_DIM, device=self.device,
