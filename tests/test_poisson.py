@@ -957,3 +957,97 @@ def test_cpu_threads_validation_and_gcr():
     assert len(build(8)._shards) == 4  # at most one thread per slice
     assert build("auto") is not None
     assert build(2, acceleration="gcr")._shards is None  # GCR's dot products span slices: one thread
+
+
+# ---------------------------------------------------------------------------------------------- coarse rows
+def reference_coarse_arms(phi0, block, dirichlet=True):
+    """Plain-Python reference of ``coarse_arms`` for one slice: (coarse phi, arms [cy, cx, 4]) at ``block``."""
+    ny, nx = phi0.shape
+    cy, cx = ny // block, nx // block
+    blocks = phi0.reshape(cy, block, cx, block).astype(np.float64)
+    mean = blocks.mean(axis=(1, 3))
+    phic = np.where((blocks == 0).any(axis=(1, 3)), 0.0, mean)
+    arms = np.empty((cy, cx, 4))
+    for iy in range(cy):
+        for ix in range(cx):
+            p = phic[iy, ix]
+            if p == 0.0:
+                arms[iy, ix] = 2.0
+                continue
+            for a, (axis, step) in enumerate(((1, -1), (1, 1), (0, -1), (0, 1))):  # -x, +x, -y, +y
+                n_along = nx if axis == 1 else ny
+                start = (ix if axis == 1 else iy) * block
+                across = (iy if axis == 1 else ix) * block
+                c = start + (block - 1) / 2.0
+                dists = []
+                crossed = False
+                for j in range(block):
+                    line = phi0[across + j, :] if axis == 1 else phi0[:, across + j]
+                    f = lambda t: np.interp(np.clip(t, 0, n_along - 1), np.arange(n_along), line)  # noqa: E731
+                    # breakpoints of the piecewise-linear line between the two centres
+                    ts = [c] + [float(t) for t in np.arange(np.floor(c) + 1, np.ceil(c + block))] if step > 0 else \
+                         [c] + [float(t) for t in np.arange(np.ceil(c) - 1, np.floor(c - block), -1)]
+                    ts.append(c + step * block)
+                    v = [f(t) for t in ts]
+                    if (v[0] > 0) != (p > 0):
+                        continue
+                    d = 1.0
+                    for t0, t1, v0, v1 in zip(ts[:-1], ts[1:], v[:-1], v[1:]):
+                        if (v1 > 0) != (p > 0):
+                            d = min(abs(t0 - c + (t1 - t0) * v0 / (v0 - v1)) / block, 1.0)
+                            crossed = True
+                            break
+                    dists.append(d)
+                s = float(np.mean(dists)) if dists else 1.0
+                jy, jx = iy + (step if axis == 0 else 0), ix + (step if axis == 1 else 0)
+                if not (0 <= jy < cy and 0 <= jx < cx):
+                    arms[iy, ix, a] = s if crossed and s < 0.5 else 0.0
+                elif crossed:
+                    arms[iy, ix, a] = s
+                elif (phic[jy, jx] > 0) == (p > 0):
+                    arms[iy, ix, a] = 2.0
+                else:
+                    arms[iy, ix, a] = p / (p - phic[jy, jx])
+    return phic, arms
+
+
+def test_coarse_arms_match_the_reference_walk(device):
+    """``coarsen_clearance`` + ``coarse_arms`` = a plain-Python walk along every fine line (np.interp), on a field
+    with many crossings, thin walls and gaps, at block sizes 2 and 4."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    rng = np.random.default_rng(3)
+    ny, nx = 24, 32
+    phi0 = (rng.normal(size=(ny, nx)) + 0.3).astype(np.float32)
+    phi0[5, 3] = 0.0  # a pinned fine cell pins its coarse cells
+    phi0[:, 13] = -0.2  # a one-cell wall ...
+    phi0[10:12, 13] = 0.4  # ... with a gap
+    fine = wp.array(phi0[None, None], dtype=float, device=device)
+    for block in (2, 4):
+        shape = (1, 1, ny // block, nx // block)
+        level = fine
+        for b in range(1, block.bit_length()):
+            coarse = wp.zeros((1, 1, ny >> b, nx >> b), dtype=float, device=device)
+            wp.launch(kp.coarsen_clearance, dim=coarse.shape, inputs=[level], outputs=[coarse], device=device)
+            level = coarse
+        arms = wp.zeros(shape, dtype=wp.vec4, device=device)
+        wp.launch(kp.coarse_arms, dim=shape, inputs=[block, fine, level], outputs=[arms], device=device)
+        phic_ref, arms_ref = reference_coarse_arms(phi0, block)
+        np.testing.assert_allclose(level.numpy()[0, 0], phic_ref, rtol=1e-5, atol=1e-6)
+        got = arms.numpy()[0, 0]
+        np.testing.assert_allclose(got, arms_ref, rtol=1e-4, atol=1e-5)
+        assert np.any((got > 0) & (got < 1.5)) and np.any(got == 0.0) and np.any(got == 2.0)  # cuts, borders, links
+
+
+def test_crowded_map_converges_in_few_v_cycles(device):
+    """The coarse rows keep the fine domains (``coarse_arms``): the crowded map, which took 29 V-cycles when coarse
+    cells crossed by the boundary were pinned, converges from cold in at most 8 (5 when written), to spsolve's h."""
+    f = make(128, 2, ls.Footprint.go2(), device).solve(crowded_map(), (0.0, 0.0))
+    assert f.converged and not f.diagnostics.fallback and f.diagnostics.cycles <= 8
+    phi, h = f.clearance.numpy().copy(), f.values.numpy().copy()
+    for k in range(2):
+        A, b = reference_system(phi[k], *reference_flux_forcing(phi[k])[:2])
+        ref = spla.spsolve(A.tocsc(), b).reshape(phi[k].shape)
+        assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-5
