@@ -10,6 +10,7 @@ Variants of the committed code, switched at run time through module knobs (no fi
              instead of 64)
   coarse8    at most 8 coarsest-level sweeps (the default before 2026-12-13 12:50 UTC; now 4)
   gcr        PoissonConfig(acceleration="gcr"): each cycle one GCR(4) iteration preconditioned by the V-cycle
+  s11, s12   1 + 1 / 1 + 2 smoothing sweeps
   s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
@@ -48,6 +49,8 @@ VARIANTS = {"default": {},
             "gall1024": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 1024},
             "coarse8": {"_COARSEST_SWEEPS_MAX": 8},
             "gcr": {"config": {"acceleration": "gcr"}},
+            "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
+            "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},
             "tile_s3": {**TILE, "config": {"pre_smooth": 3, "post_smooth": 3}},
