@@ -618,82 +618,80 @@ def walk_sample(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, lane: 
 
 
 @wp.func
-def walk_arm(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: int, start: int, across: int,
-             block: int, pos: bool):
-    """One arm of a coarse cell of ``block`` x ``block`` finest cells, measured on the finest phi: along each of
-    its ``block`` fine lines (``across`` + j across the axis) the piecewise-linear phi is walked from the cell's
-    centre (between fine cells ``start`` + block/2 - 1 and ``start`` + block/2 on the axis) one coarse cell in
-    direction ``step`` (+1/-1), to the neighbour's centre. Lines whose value at the centre is on the cell's side
-    (``pos``: phi > 0) count; each gives the distance to its first change of side in coarse cells, 1 without one.
-    Returns (sum of those distances, lines counted, 1 if a line changed side)."""
+def walk_line(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: int, start: int, lane: int,
+              block: int, pos: bool):
+    """One fine line (``lane`` across the axis) of an arm of a coarse cell of ``block`` x ``block`` finest cells:
+    the piecewise-linear finest phi walked from the cell's centre (between fine cells ``start`` + block/2 - 1 and
+    ``start`` + block/2 on the axis) one coarse cell in direction ``step`` (+1/-1), to the neighbour's centre.
+    Returns (distance to the first change of side in coarse cells, 1 without one; 1 if the line counts, i.e.
+    its value at the centre is on the cell's side ``pos`` (phi > 0), else 0; 1 if it changed side)."""
     m = start + block // 2 - 1
     first = m + 1
     if step < 0:
         first = m
-    total = float(0.0)
-    counted = int(0)
-    found = int(0)
-    for j in range(block):
-        lane = across + j
-        prev = 0.5 * (walk_sample(phi0, w, k, axis, lane, m) + walk_sample(phi0, w, k, axis, lane, m + 1))
-        if (prev > 0.0) == pos:
-            counted += 1
-            t_prev = float(0.0)
-            d = float(block)
-            hit = int(0)
-            for i in range(block + 1):
-                v = float(0.0)
-                t = float(block)
-                if i < block:
-                    v = walk_sample(phi0, w, k, axis, lane, first + step * i)
-                    t = float(i) + 0.5
-                else:
-                    last = first + step * (block - 1)
-                    v = 0.5 * (walk_sample(phi0, w, k, axis, lane, last)
-                               + walk_sample(phi0, w, k, axis, lane, last + step))
-                if hit == 0 and (v > 0.0) != pos:
-                    d = t_prev + (t - t_prev) * prev / (prev - v)
-                    hit = 1
-                prev = v
-                t_prev = t
-            total += wp.min(d / float(block), 1.0)
-            found = wp.max(found, hit)
-    return total, counted, found
+    prev = 0.5 * (walk_sample(phi0, w, k, axis, lane, m) + walk_sample(phi0, w, k, axis, lane, m + 1))
+    if (prev > 0.0) != pos:
+        return float(0.0), 0, 0
+    t_prev = float(0.0)
+    d = float(block)
+    hit = int(0)
+    for i in range(block + 1):
+        v = float(0.0)
+        t = float(block)
+        if i < block:
+            v = walk_sample(phi0, w, k, axis, lane, first + step * i)
+            t = float(i) + 0.5
+        else:
+            last = first + step * (block - 1)
+            v = 0.5 * (walk_sample(phi0, w, k, axis, lane, last) + walk_sample(phi0, w, k, axis, lane, last + step))
+        if hit == 0 and (v > 0.0) != pos:
+            d = t_prev + (t - t_prev) * prev / (prev - v)
+            hit = 1
+        prev = v
+        t_prev = t
+    return wp.min(d / float(block), 1.0), 1, hit
 
 
 @wp.func
-def coarse_arm_code(phi0: wp.array4d(dtype=float), phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int,
-                    ix: int, block: int, axis: int, step: int):
-    """The stored arm (see ``ARM_LINK``) of coarse cell (iy, ix) towards its neighbour in direction ``step`` on
-    ``axis`` (0: x, 1: y): a cut at the mean distance of its fine lines if one of them changes side on the way
-    (so regions apart on the finest level stay apart), else a plain link to a neighbour on the same side, else the
-    linear zero crossing of the two coarse phi (``arm``); outside the window the border's arm unless a line
-    changes side within half a cell."""
-    p = phi_c[w, k, iy, ix]
-    pos = p > 0.0
+def arm_walk_frame(iy: int, ix: int, block: int, a: int):
+    """(axis, step, start, across) of arm ``a`` (-x, +x, -y, +y) of coarse cell (iy, ix) for ``walk_line``."""
+    axis = a // 2
+    step = 2 * (a % 2) - 1
     start = ix * block
     across = iy * block
     if axis == 1:
         start = iy * block
         across = ix * block
-    total, counted, found = walk_arm(phi0, w, k, axis, step, start, across, block, pos)
+    return axis, step, start, across
+
+
+@wp.func
+def coarse_arm_code(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int, total: float,
+                    counted: float, found: float):
+    """The stored arm (see ``ARM_LINK``) ``a`` (-x, +x, -y, +y) of coarse cell (iy, ix) from its fine lines'
+    walks (``walk_line``: the sum of the distances of the lines that count, their number, how many changed
+    side): a cut at the mean distance if a line changes side on the way (so regions apart on the finest level
+    stay apart), else a plain link to a neighbour on the same side, else the linear zero crossing of the two
+    coarse phi (``arm``); outside the window the border's arm unless a line changes side within half a cell."""
+    p = phi_c[w, k, iy, ix]
     s = float(1.0)
-    if counted > 0:
-        s = total / float(counted)
+    if counted > 0.0:
+        s = total / counted
     jy = iy
     jx = ix
-    if axis == 0:
+    step = 2 * (a % 2) - 1
+    if a < 2:
         jx = ix + step
     else:
         jy = iy + step
     if jx < 0 or jy < 0 or jx >= phi_c.shape[3] or jy >= phi_c.shape[2]:
-        if found == 1 and s < 0.5:
+        if found > 0.0 and s < 0.5:
             return s
         return ARM_BORDER
-    if found == 1:
+    if found > 0.0:
         return s
     q = phi_c[w, k, jy, jx]
-    if (q > 0.0) == pos:
+    if (q > 0.0) == (p > 0.0):
         return ARM_LINK
     return p / (p - q)
 
@@ -708,19 +706,69 @@ def coarse_arms(
     arms_out: wp.array4d(dtype=wp.vec4),
 ):
     """The arms (-x, +x, -y, +y) of every cell of a coarse level of ``block`` x ``block`` finest cells
-    (``coarse_arm_code``) from the finest phi ``phi0`` and the level's own ``phi_c`` (``coarsen_clearance``):
-    the coarse rows keep the fine domains' extent and their separations, which the coarse phi alone cannot (with
-    its mean thin gaps and obstacles vanish; pinning every cell the boundary crosses shrinks the coarse domains,
-    and the coarse correction of their smooth modes falls short: ~0.3 residual reduction a V-cycle on the bench
-    maps instead of ~0.15). Pinned cells (phi_c = 0) get plain links (not read). Launch over the coarse grid."""
+    (``coarse_arm_code`` of the ``block`` fine lines of each arm, ``walk_line``) from the finest phi ``phi0`` and
+    the level's own ``phi_c`` (``coarsen_clearance``): the coarse rows keep the fine domains' extent and their
+    separations, which the coarse phi alone cannot (with its mean thin gaps and obstacles vanish; pinning every
+    cell the boundary crosses shrinks the coarse domains, and the coarse correction of their smooth modes falls
+    short: ~0.3 residual reduction a V-cycle on the bench maps instead of ~0.15). Pinned cells (phi_c = 0) get
+    plain links (not read). One thread a coarse cell; ``coarse_arms_tiled`` is the same with a thread block a
+    cell (CUDA, large blocks). Launch over the coarse grid."""
     w, k, iy, ix = wp.tid()
-    a = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
-    if phi_c[w, k, iy, ix] != 0.0:
-        a = wp.vec4(coarse_arm_code(phi0, phi_c, w, k, iy, ix, block, 0, -1),
-                    coarse_arm_code(phi0, phi_c, w, k, iy, ix, block, 0, 1),
-                    coarse_arm_code(phi0, phi_c, w, k, iy, ix, block, 1, -1),
-                    coarse_arm_code(phi0, phi_c, w, k, iy, ix, block, 1, 1))
-    arms_out[w, k, iy, ix] = a
+    p = phi_c[w, k, iy, ix]
+    out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
+    if p != 0.0:
+        for a in range(4):
+            axis, step, start, across = arm_walk_frame(iy, ix, block, a)
+            total = float(0.0)
+            counted = float(0.0)
+            found = float(0.0)
+            for j in range(block):
+                d, c, h = walk_line(phi0, w, k, axis, step, start, across + j, block, p > 0.0)
+                total += d
+                counted += float(c)
+                found += float(h)
+            out[a] = coarse_arm_code(phi_c, w, k, iy, ix, a, total, counted, found)
+    arms_out[w, k, iy, ix] = out
+
+
+@wp.kernel
+def coarse_arms_tiled(
+    # In:
+    block: int,
+    phi0: wp.array4d(dtype=float),
+    phi_c: wp.array4d(dtype=float),
+    # Out:
+    arms_out: wp.array4d(dtype=wp.vec4),
+):
+    """``coarse_arms`` with one thread block a coarse cell: its threads share the 4 x ``block`` fine lines, and
+    block reductions (fixed order) add them up, so the few cells of the coarsest levels (``block`` up to 128 at
+    512 x 512) do not each walk 4 block^2 samples on one thread. Launch with ``wp.launch_tiled`` over
+    [w, k, coarse cells]."""
+    w, k, c, lane = wp.tid()
+    cnx = phi_c.shape[3]
+    iy = c // cnx
+    ix = c - iy * cnx
+    p = phi_c[w, k, iy, ix]
+    total = wp.vec4(0.0)
+    counted = wp.vec4(0.0)
+    found = wp.vec4(0.0)
+    if p != 0.0:
+        for t in range(lane, 4 * block, wp.block_dim()):
+            a = t // block
+            axis, step, start, across = arm_walk_frame(iy, ix, block, a)
+            d, n, h = walk_line(phi0, w, k, axis, step, start, across + t - a * block, block, p > 0.0)
+            total[a] = total[a] + d
+            counted[a] = counted[a] + float(n)
+            found[a] = found[a] + float(h)
+    out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
+    for a in range(4):
+        tt = wp.tile_sum(wp.tile(total[a]))[0]
+        cc = wp.tile_sum(wp.tile(counted[a]))[0]
+        ff = wp.tile_sum(wp.tile(found[a]))[0]
+        if p != 0.0:
+            out[a] = coarse_arm_code(phi_c, w, k, iy, ix, a, tt, cc, ff)
+    if lane == 0:
+        arms_out[w, k, iy, ix] = out
 
 
 @wp.func

@@ -1013,7 +1013,7 @@ def reference_coarse_arms(phi0, block, dirichlet=True):
 
 def test_coarse_arms_match_the_reference_walk(device):
     """``coarsen_clearance`` + ``coarse_arms`` = a plain-Python walk along every fine line (np.interp), on a field
-    with many crossings, thin walls and gaps, at block sizes 2 and 4."""
+    with many crossings, thin walls and gaps, at block sizes 2, 4 and 8, in both kernel forms."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kp
@@ -1025,20 +1025,26 @@ def test_coarse_arms_match_the_reference_walk(device):
     phi0[:, 13] = -0.2  # a one-cell wall ...
     phi0[10:12, 13] = 0.4  # ... with a gap
     fine = wp.array(phi0[None, None], dtype=float, device=device)
-    for block in (2, 4):
+    for block in (2, 4, 8):
         shape = (1, 1, ny // block, nx // block)
         level = fine
         for b in range(1, block.bit_length()):
             coarse = wp.zeros((1, 1, ny >> b, nx >> b), dtype=float, device=device)
             wp.launch(kp.coarsen_clearance, dim=coarse.shape, inputs=[level], outputs=[coarse], device=device)
             level = coarse
-        arms = wp.zeros(shape, dtype=wp.vec4, device=device)
-        wp.launch(kp.coarse_arms, dim=shape, inputs=[block, fine, level], outputs=[arms], device=device)
         phic_ref, arms_ref = reference_coarse_arms(phi0, block)
         np.testing.assert_allclose(level.numpy()[0, 0], phic_ref, rtol=1e-5, atol=1e-6)
-        got = arms.numpy()[0, 0]
-        np.testing.assert_allclose(got, arms_ref, rtol=1e-4, atol=1e-5)
-        assert np.any((got > 0) & (got < 1.5)) and np.any(got == 0.0) and np.any(got == 2.0)  # cuts, borders, links
+        for form in ("cells", "tiled"):  # a thread a coarse cell / a block a coarse cell (its lines shared)
+            arms = wp.zeros(shape, dtype=wp.vec4, device=device)
+            if form == "cells":
+                wp.launch(kp.coarse_arms, dim=shape, inputs=[block, fine, level], outputs=[arms], device=device)
+            else:
+                bd = 32 if wp.get_device(device).is_cuda else 3 * block  # the CPU: several lines a thread
+                wp.launch_tiled(kp.coarse_arms_tiled, dim=(1, 1, shape[2] * shape[3]), block_dim=bd,
+                                inputs=[block, fine, level], outputs=[arms], device=device)
+            got = arms.numpy()[0, 0]
+            np.testing.assert_allclose(got, arms_ref, rtol=1e-4, atol=1e-5)
+            assert np.any((got > 0) & (got < 1.5)) and np.any(got == 0.0) and np.any(got == 2.0)  # cut, border, link
 
 
 def test_crowded_map_converges_in_few_v_cycles(device):

@@ -156,6 +156,10 @@ _BLOCK_DIM = 256
 _SCATTER_LANES = 2048
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
 cells (their count is known on the device only)."""
+_ARMS_TILED_BLOCK = 16
+"""On CUDA, coarse levels whose cells are at least this many finest cells a side get their arms from
+``coarse_arms_tiled`` (a thread block a coarse cell sharing its 4 x block fine lines) instead of ``coarse_arms`` (a
+thread a cell, which would walk 4 block^2 samples one after another on the few threads of the coarsest levels)."""
 _NO_LOCK = contextlib.nullcontext()
 _CPU_TILE_LOCK = threading.Lock()
 """Tile kernels (block V-cycle, tile smoother) never run on two CPU threads at once (``cpu_threads``): two at once
@@ -812,8 +816,14 @@ class PoissonSafetyFunction:
         for li, (fine, coarse) in enumerate(zip(self._levels[:-1], self._levels[1:])):
             wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
                       outputs=[coarse.phi])
-            wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev,
-                      inputs=[2 << li, phi, coarse.phi], outputs=[coarse.arms])
+            block = 2 << li  # finest cells a side of a coarse cell
+            if dev.is_cuda and block >= _ARMS_TILED_BLOCK:
+                wp.launch_tiled(kpois.coarse_arms_tiled, dim=(n, K, coarse.ny * coarse.nx),
+                                block_dim=min(128, 4 * block), device=dev, inputs=[block, phi, coarse.phi],
+                                outputs=[coarse.arms])
+            else:
+                wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev,
+                          inputs=[block, phi, coarse.phi], outputs=[coarse.arms])
         if not dev.is_cuda:
             for lev in self._levels:  # plain-cell masks (read by the CPU row and slice kernels)
                 wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev,
