@@ -666,6 +666,29 @@ def arm_walk_frame(iy: int, ix: int, block: int, a: int):
 
 
 @wp.func
+def arm_needs_walk(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int, deep: float):
+    """0 where arm ``a`` of coarse cell (iy, ix) cannot cross a boundary: the cell and the neighbour (or the window
+    border) it points to are wholly on one side, which their mean phi shows when it is within a fraction of a
+    cell's share of the bound on |phi| (``deep``, see ``coarse_arms``); else 1."""
+    p = phi_c[w, k, iy, ix]
+    if wp.abs(p) < deep:
+        return 1
+    jy = iy
+    jx = ix
+    step = 2 * (a % 2) - 1
+    if a < 2:
+        jx = ix + step
+    else:
+        jy = iy + step
+    if jx < 0 or jy < 0 or jx >= phi_c.shape[3] or jy >= phi_c.shape[2]:
+        return 0
+    q = phi_c[w, k, jy, jx]
+    if wp.abs(q) >= deep and (q > 0.0) == (p > 0.0):
+        return 0
+    return 1
+
+
+@wp.func
 def coarse_arm_code(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int, total: float,
                     counted: float, found: float):
     """The stored arm (see ``ARM_LINK``) ``a`` (-x, +x, -y, +y) of coarse cell (iy, ix) from its fine lines'
@@ -700,6 +723,7 @@ def coarse_arm_code(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix:
 def coarse_arms(
     # In:
     block: int,
+    bound: float,
     phi0: wp.array4d(dtype=float),
     phi_c: wp.array4d(dtype=float),
     # Out:
@@ -711,22 +735,28 @@ def coarse_arms(
     separations, which the coarse phi alone cannot (with its mean thin gaps and obstacles vanish; pinning every
     cell the boundary crosses shrinks the coarse domains, and the coarse correction of their smooth modes falls
     short: ~0.3 residual reduction a V-cycle on the bench maps instead of ~0.15). Pinned cells (phi_c = 0) get
-    plain links (not read). One thread a coarse cell; ``coarse_arms_tiled`` is the same with a thread block a
-    cell (CUDA, large blocks). Launch over the coarse grid."""
+    plain links (not read). ``bound``: a bound on |phi0| (the lifting's clamp; 1e30 for a phi without one):
+    a cell whose mean is within 0.5 / block^2 of it is wholly on one side, and its arms towards a neighbour like it
+    (or the border) need no walk. One thread a coarse cell; ``coarse_arms_tiled`` is the same with a thread block
+    a cell (CUDA, large blocks). Launch over the coarse grid."""
     w, k, iy, ix = wp.tid()
     p = phi_c[w, k, iy, ix]
+    deep = bound * (1.0 - 0.5 / float(block * block))
     out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
     if p != 0.0:
         for a in range(4):
-            axis, step, start, across = arm_walk_frame(iy, ix, block, a)
-            total = float(0.0)
-            counted = float(0.0)
+            total = float(block)  # no walk: every line counts, none changes side
+            counted = float(block)
             found = float(0.0)
-            for j in range(block):
-                d, c, h = walk_line(phi0, w, k, axis, step, start, across + j, block, p > 0.0)
-                total += d
-                counted += float(c)
-                found += float(h)
+            if arm_needs_walk(phi_c, w, k, iy, ix, a, deep) == 1:
+                axis, step, start, across = arm_walk_frame(iy, ix, block, a)
+                total = float(0.0)
+                counted = float(0.0)
+                for j in range(block):
+                    d, c, h = walk_line(phi0, w, k, axis, step, start, across + j, block, p > 0.0)
+                    total += d
+                    counted += float(c)
+                    found += float(h)
             out[a] = coarse_arm_code(phi_c, w, k, iy, ix, a, total, counted, found)
     arms_out[w, k, iy, ix] = out
 
@@ -735,6 +765,7 @@ def coarse_arms(
 def coarse_arms_tiled(
     # In:
     block: int,
+    bound: float,
     phi0: wp.array4d(dtype=float),
     phi_c: wp.array4d(dtype=float),
     # Out:
@@ -749,14 +780,19 @@ def coarse_arms_tiled(
     iy = c // cnx
     ix = c - iy * cnx
     p = phi_c[w, k, iy, ix]
+    deep = bound * (1.0 - 0.5 / float(block * block))
     total = wp.vec4(0.0)
     counted = wp.vec4(0.0)
     found = wp.vec4(0.0)
     if p != 0.0:
         for t in range(lane, 4 * block, wp.block_dim()):
             a = t // block
-            axis, step, start, across = arm_walk_frame(iy, ix, block, a)
-            d, n, h = walk_line(phi0, w, k, axis, step, start, across + t - a * block, block, p > 0.0)
+            d = float(1.0)
+            n = int(1)
+            h = int(0)
+            if arm_needs_walk(phi_c, w, k, iy, ix, a, deep) == 1:
+                axis, step, start, across = arm_walk_frame(iy, ix, block, a)
+                d, n, h = walk_line(phi0, w, k, axis, step, start, across + t - a * block, block, p > 0.0)
             total[a] = total[a] + d
             counted[a] = counted[a] + float(n)
             found[a] = found[a] + float(h)

@@ -964,9 +964,10 @@ def reference_coarse_arms(phi0, block, dirichlet=True):
     """Plain-Python reference of ``coarse_arms`` for one slice: (coarse phi, arms [cy, cx, 4]) at ``block``."""
     ny, nx = phi0.shape
     cy, cx = ny // block, nx // block
-    blocks = phi0.reshape(cy, block, cx, block).astype(np.float64)
-    mean = blocks.mean(axis=(1, 3))
-    phic = np.where((blocks == 0).any(axis=(1, 3)), 0.0, mean)
+    phic = phi0.astype(np.float64)
+    for _ in range(block.bit_length() - 1):  # the mean of the four children, 0 (pinned) where one of them is
+        q = phic.reshape(phic.shape[0] // 2, 2, phic.shape[1] // 2, 2)
+        phic = np.where((q == 0).any(axis=(1, 3)), 0.0, q.mean(axis=(1, 3)))
     arms = np.empty((cy, cx, 4))
     for iy in range(cy):
         for ix in range(cx):
@@ -1020,7 +1021,10 @@ def test_coarse_arms_match_the_reference_walk(device):
 
     rng = np.random.default_rng(3)
     ny, nx = 24, 32
-    phi0 = (rng.normal(size=(ny, nx)) + 0.3).astype(np.float32)
+    clamp = 0.8  # as the lifting clamps phi: whole blocks at +-clamp take coarse_arms' no-walk path (bound = clamp)
+    phi0 = np.clip(rng.normal(size=(ny, nx)) * 2.0 + 0.3, -clamp, clamp).astype(np.float32)
+    phi0[16:, 20:] = clamp  # deep free blocks ...
+    phi0[:8, 24:] = -clamp  # ... and deep obstacle blocks
     phi0[5, 3] = 0.0  # a pinned fine cell pins its coarse cells
     phi0[:, 13] = -0.2  # a one-cell wall ...
     phi0[10:12, 13] = 0.4  # ... with a gap
@@ -1034,14 +1038,16 @@ def test_coarse_arms_match_the_reference_walk(device):
             level = coarse
         phic_ref, arms_ref = reference_coarse_arms(phi0, block)
         np.testing.assert_allclose(level.numpy()[0, 0], phic_ref, rtol=1e-5, atol=1e-6)
-        for form in ("cells", "tiled"):  # a thread a coarse cell / a block a coarse cell (its lines shared)
+        for form, bound in (("cells", 1e30), ("cells", clamp), ("tiled", 1e30), ("tiled", clamp)):
+            # a thread a coarse cell / a block a coarse cell (its lines shared); without and with the bound on |phi|
             arms = wp.zeros(shape, dtype=wp.vec4, device=device)
+            inputs = [block, bound, fine, level]
             if form == "cells":
-                wp.launch(kp.coarse_arms, dim=shape, inputs=[block, fine, level], outputs=[arms], device=device)
+                wp.launch(kp.coarse_arms, dim=shape, inputs=inputs, outputs=[arms], device=device)
             else:
                 bd = 32 if wp.get_device(device).is_cuda else 3 * block  # the CPU: several lines a thread
                 wp.launch_tiled(kp.coarse_arms_tiled, dim=(1, 1, shape[2] * shape[3]), block_dim=bd,
-                                inputs=[block, fine, level], outputs=[arms], device=device)
+                                inputs=inputs, outputs=[arms], device=device)
             got = arms.numpy()[0, 0]
             np.testing.assert_allclose(got, arms_ref, rtol=1e-4, atol=1e-5)
             assert np.any((got > 0) & (got < 1.5)) and np.any(got == 0.0) and np.any(got == 2.0)  # cut, border, link

@@ -813,17 +813,18 @@ class PoissonSafetyFunction:
                       outputs=[phi])
             if count > 0:
                 self._scatter(count)
+        bound = self.clamp_value if source == "occupancy" else 1e30  # |phi| <= the clamp from the lifting only
         for li, (fine, coarse) in enumerate(zip(self._levels[:-1], self._levels[1:])):
             wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
                       outputs=[coarse.phi])
             block = 2 << li  # finest cells a side of a coarse cell
+            inputs = [block, bound, phi, coarse.phi]
             if dev.is_cuda and block >= _ARMS_TILED_BLOCK:
                 wp.launch_tiled(kpois.coarse_arms_tiled, dim=(n, K, coarse.ny * coarse.nx),
-                                block_dim=min(128, 4 * block), device=dev, inputs=[block, phi, coarse.phi],
-                                outputs=[coarse.arms])
+                                block_dim=min(128, 4 * block), device=dev, inputs=inputs, outputs=[coarse.arms])
             else:
-                wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev,
-                          inputs=[block, phi, coarse.phi], outputs=[coarse.arms])
+                wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=inputs,
+                          outputs=[coarse.arms])
         if not dev.is_cuda:
             for lev in self._levels:  # plain-cell masks (read by the CPU row and slice kernels)
                 wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev,
