@@ -1,7 +1,7 @@
 """Poisson kernels: the Shortley-Weller system of eq. (Q Poisson) per orientation slice, and its solvers.
 
 The discrete system is documented in :mod:`layered_safety.poisson`. Grids are [world, k, iy, ix];
-phi (float32, metres) decides the operator; h, right-hand sides and residuals are float64 and use the
+phi (float32, metres) decides the finest level's operator (coarse levels: stored arms, ``coarse_arms``); h, right-hand sides and residuals are float64 and use the
 *scaled* rows (every row multiplied by res^2, so the regular stencil has unit weights):
 
     sum_a w_a (v_a - h_i) = b_i,    w_a = 2 / (s_a (s_minus + s_plus))  per axis,
@@ -43,7 +43,8 @@ def arm(p: float, inside: int, q: float, vq: wp.float64, dirichlet: int):
 def cut_cell_row(p: float, ql: float, qr: float, qd: float, qu: float, il: int, ir: int, id: int, iu: int,
                  ul: wp.float64, ur: wp.float64, ud: wp.float64, uu: wp.float64, dirichlet: int, s_min: wp.float64):
     """(W, S, pinned) of a cell with clearance p from its four neighbours' clearances q, inside-window flags i and
-    values u (-x, +x, -y, +y): the one place of the Shortley-Weller arithmetic (global arrays and block tiles)."""
+    values u (-x, +x, -y, +y): the finest level's arms from phi (``arm``), then ``sw_row`` (global arrays and
+    block tiles)."""
     if il == 1 and ir == 1 and id == 1 and iu == 1 and p != 0.0:
         # Fast path (most cells): all four neighbours inside the window on the same side, the plain 5-point row
         # (no divisions; the general formulas below give the same W = 4 and S).
@@ -77,10 +78,11 @@ def sw_row(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp.floa
 
 
 # Coarse levels store their arms (``coarse_arms``): one float per arm, -x, +x, -y, +y: ARM_LINK a plain link to the
-# neighbour (length 1, its value), a length in (0, 1] a cut (the value 0 at that distance), ARM_BORDER the window
-# border's arm (as ``arm`` outside the window).
+# neighbour (length 1, its value), a length in [0, 1] a cut (the value 0 at that distance; below ``s_min`` the
+# cell is pinned, as on the finest level), ARM_BORDER (negative) the window border's arm (as ``arm`` outside the
+# window).
 ARM_LINK = wp.constant(2.0)
-ARM_BORDER = wp.constant(0.0)
+ARM_BORDER = wp.constant(-1.0)
 
 
 @wp.func
@@ -88,7 +90,7 @@ def coarse_arm(code: float, vq: wp.float64, dirichlet: int):
     """(length, active, value at its end) of a stored coarse arm (see ``ARM_LINK``)."""
     if code > 1.5:
         return wp.float64(1.0), wp.float64(1.0), vq
-    if code > 0.0:
+    if code >= 0.0:
         return wp.float64(code), wp.float64(1.0), wp.float64(0.0)
     if dirichlet == 1:
         return wp.float64(0.5), wp.float64(1.0), wp.float64(0.0)
@@ -666,6 +668,16 @@ def arm_walk_frame(iy: int, ix: int, block: int, a: int):
 
 
 @wp.func
+def no_walk_depth(bound: float, block: int):
+    """|mean phi| from which a coarse cell of ``block`` x ``block`` finest cells, each with |phi| <= ``bound``, is
+    wholly on one side: one cell on the other side would pull the mean below bound (1 - 1 / block^2), and half of
+    that margin stays well above the float32 rounding of the means of means up to block 128 (beyond: no shortcut)."""
+    if block > 128:
+        return float(1.0e38)
+    return bound * (1.0 - 0.5 / float(block * block))
+
+
+@wp.func
 def arm_needs_walk(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int, deep: float):
     """0 where arm ``a`` of coarse cell (iy, ix) cannot cross a boundary: the cell and the neighbour (or the window
     border) it points to are wholly on one side, which their mean phi shows when it is within a fraction of a
@@ -736,12 +748,12 @@ def coarse_arms(
     cell the boundary crosses shrinks the coarse domains, and the coarse correction of their smooth modes falls
     short: ~0.3 residual reduction a V-cycle on the bench maps instead of ~0.15). Pinned cells (phi_c = 0) get
     plain links (not read). ``bound``: a bound on |phi0| (the lifting's clamp; 1e30 for a phi without one):
-    a cell whose mean is within 0.5 / block^2 of it is wholly on one side, and its arms towards a neighbour like it
-    (or the border) need no walk. One thread a coarse cell; ``coarse_arms_tiled`` is the same with a thread block
+    a cell whose mean is within 0.5 / block^2 of it is wholly on one side (``no_walk_depth``), and its arms
+    towards a neighbour like it (or the border) need no walk. One thread a coarse cell; ``coarse_arms_tiled`` is the same with a thread block
     a cell (CUDA, large blocks). Launch over the coarse grid."""
     w, k, iy, ix = wp.tid()
     p = phi_c[w, k, iy, ix]
-    deep = bound * (1.0 - 0.5 / float(block * block))
+    deep = no_walk_depth(bound, block)
     out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
     if p != 0.0:
         for a in range(4):
@@ -761,7 +773,7 @@ def coarse_arms(
     arms_out[w, k, iy, ix] = out
 
 
-@wp.kernel
+@wp.kernel(module="unique", enable_backward=False)
 def coarse_arms_tiled(
     # In:
     block: int,
@@ -773,14 +785,14 @@ def coarse_arms_tiled(
 ):
     """``coarse_arms`` with one thread block a coarse cell: its threads share the 4 x ``block`` fine lines, and
     block reductions (fixed order) add them up, so the few cells of the coarsest levels (``block`` up to 128 at
-    512 x 512) do not each walk 4 block^2 samples on one thread. Launch with ``wp.launch_tiled`` over
-    [w, k, coarse cells]."""
+    512 x 512) do not each walk 4 block^2 samples on one thread. Its own module: Warp builds a module for each
+    block size a tiled kernel is launched with. Launch with ``wp.launch_tiled`` over [w, k, coarse cells]."""
     w, k, c, lane = wp.tid()
     cnx = phi_c.shape[3]
     iy = c // cnx
     ix = c - iy * cnx
     p = phi_c[w, k, iy, ix]
-    deep = bound * (1.0 - 0.5 / float(block * block))
+    deep = no_walk_depth(bound, block)
     total = wp.vec4(0.0)
     counted = wp.vec4(0.0)
     found = wp.vec4(0.0)

@@ -1002,7 +1002,7 @@ def reference_coarse_arms(phi0, block, dirichlet=True):
                 s = float(np.mean(dists)) if dists else 1.0
                 jy, jx = iy + (step if axis == 0 else 0), ix + (step if axis == 1 else 0)
                 if not (0 <= jy < cy and 0 <= jx < cx):
-                    arms[iy, ix, a] = s if crossed and s < 0.5 else 0.0
+                    arms[iy, ix, a] = s if crossed and s < 0.5 else -1.0
                 elif crossed:
                     arms[iy, ix, a] = s
                 elif (phic[jy, jx] > 0) == (p > 0):
@@ -1050,7 +1050,7 @@ def test_coarse_arms_match_the_reference_walk(device):
                                 inputs=inputs, outputs=[arms], device=device)
             got = arms.numpy()[0, 0]
             np.testing.assert_allclose(got, arms_ref, rtol=1e-4, atol=1e-5)
-            assert np.any((got > 0) & (got < 1.5)) and np.any(got == 0.0) and np.any(got == 2.0)  # cut, border, link
+            assert np.any((got >= 0) & (got < 1.5)) and np.any(got == -1.0) and np.any(got == 2.0)  # cut, border, link
 
 
 def test_crowded_map_converges_in_few_v_cycles(device):
@@ -1063,3 +1063,24 @@ def test_crowded_map_converges_in_few_v_cycles(device):
         A, b = reference_system(phi[k], *reference_flux_forcing(phi[k])[:2])
         ref = spla.spsolve(A.tocsc(), b).reshape(phi[k].shape)
         assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-5
+
+
+def test_a_zero_length_coarse_cut_pins_the_cell_not_a_border_arm(device):
+    """A coarse cell whose lines all start on the boundary itself (mean of two opposite fine cells = 0, then the
+    other side at once) gets a cut of length 0, which pins it (below s_min), distinct from the border code."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    phi0 = np.full((8, 8), 0.5, dtype=np.float32)
+    phi0[0:4, 0:4] = [-1.0, -0.025, 0.025, 0.075]
+    fine = wp.array(phi0[None, None], dtype=float, device=device)
+    mid = wp.zeros((1, 1, 4, 4), dtype=float, device=device)
+    coarse = wp.zeros((1, 1, 2, 2), dtype=float, device=device)
+    wp.launch(kp.coarsen_clearance, dim=mid.shape, inputs=[fine], outputs=[mid], device=device)
+    wp.launch(kp.coarsen_clearance, dim=coarse.shape, inputs=[mid], outputs=[coarse], device=device)
+    arms = wp.zeros(coarse.shape, dtype=wp.vec4, device=device)
+    wp.launch(kp.coarse_arms, dim=coarse.shape, inputs=[4, 1e30, fine, coarse], outputs=[arms], device=device)
+    a = arms.numpy()[0, 0, 0, 0]
+    assert coarse.numpy()[0, 0, 0, 0] < 0 and a[1] == 0.0 and a[0] == -1.0  # +x: a zero cut; -x: the border
+    assert reference_coarse_arms(phi0, 4)[1][0, 0, 1] == 0.0

@@ -633,9 +633,10 @@ def _replay_ms(device, repeats, launch, kernel, args, kwargs, e0, e1) -> float:
 
 def profile_stages(device, nx: int, ny: int, num_theta: int, num_points: int, frames: int = 3,
                    clouds: list | None = None, bandwidth: float | None = None, replay: int = 20) -> dict:
-    """Device time per stage of a perception frame on CUDA, the median of ``frames`` uncaptured frames: each
-    launch's time inside a graph (``timed_launches`` with ``replay``; 0: events around each launch, which adds the
-    host's launch overhead to every launch), summed per stage. With ``bandwidth``, each stage's floor time
+    """Device time per stage of a perception frame on CUDA: each launch's time inside a graph, of one uncaptured
+    frame (``timed_launches`` with ``replay``), or with ``replay`` = 0 (and on the CPU) the median of ``frames``
+    frames with events around each launch (which adds the host's launch overhead to every launch), summed per
+    stage. With ``bandwidth``, each stage's floor time
     (``stage_bytes`` / bandwidth) and fraction of it."""
     from .config import MapConfig, PoissonConfig
     from .footprint import Footprint
@@ -650,7 +651,9 @@ def profile_stages(device, nx: int, ny: int, num_theta: int, num_points: int, fr
         pipe.update(*src.next())
     wp.synchronize_device(device)
     per_frame, launches = [], {}
-    for _ in range(frames):
+    # A replay changes the state (sweeps and corrections applied again, the map integrated again), so only one
+    # frame is profiled that way: its figures are already means of 2 x replay launches each.
+    for _ in range(1 if replay and device.is_cuda else frames):
         with timed_launches(device, lambda kernel, kwargs: _stage_of(kernel.key), replay=replay) as (ms, launches):
             m, f = pipe.update(*src.next())
         per_frame.append(ms)

@@ -576,8 +576,8 @@ class PoissonConfig:
     acceleration: str = "none"
     """Multigrid only: "none" (plain V-cycles) or "gcr" (restarted GCR(4), each iteration one V-cycle as
     preconditioner plus four launches and about 20 extra float64 passes over the finest grid; V-cycles to 1e-6
-    measured on the CPU: crowded 128 x 128 maps 11-29 -> 8-9, pipeline bench 10-13 -> 8-9; the CPU frame at
-    120 x 120 x 18 takes 223 instead of 208 ms, so it pays only where plain V-cycles are slow; not measured on CUDA)."""
+    measured on the CPU, 2026-12-13: bench sequence 6-7 -> 5-6, crowded 128 x 128 maps 6 -> 5, so it rarely pays
+    since the coarse levels keep the fine domains (before that: 10-29 -> 8-9))."""
 
     def __post_init__(self):
         _require(int(self.num_theta) == self.num_theta and self.num_theta >= 1,

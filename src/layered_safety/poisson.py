@@ -71,33 +71,34 @@ between obstacles to the smoother: ~0.3 residual reduction a cycle), 5 instead o
 128 x 128 test map (CPU, 2026-12-13). The residual is restricted by summing the four children (the coarse rows are scaled by
 (2 res)^2), the correction is prolonged bilinearly (cell-centred 9/16, 3/16, 3/16, 1/16, mirrored
 across the window border); the coarsest level gets 2 max(nx, ny) SOR sweeps, at most 4 when there are coarser
-levels than the grid itself (more do not lower the V-cycle count: measured on 120 x 120 x 18, whose coarsest level
-is 15 x 15, 4 to 30 sweeps all need 9-11 cycles). If two V-cycles in a row shrink the residual by less than x0.7, the solve
+levels than the grid itself (see ``_COARSEST_SWEEPS_MAX``). If two V-cycles in a row shrink the residual by less than x0.7, the solve
 continues with SOR and the diagnostics say ``fallback``. With ``acceleration="gcr"`` each "cycle" is one
 iteration of restarted GCR(4) with that V-cycle (from a zero guess) as right preconditioner: the update
 minimises ||b - A h|| over the last four preconditioned directions, per world (the mildly non-symmetric
-Shortley-Weller rows need no symmetry). It costs the V-cycle plus four launches and reaches the tolerance in
-8-9 cycles where plain V-cycles need 10-13 on the bench sequence and 11-29 on crowded random maps (CPU,
-measured); whether that pays on CUDA depends on what a V-cycle costs there (see the config field).
+Shortley-Weller rows need no symmetry). It costs the V-cycle plus four launches; with the coarse arms it
+saves about one cycle (5-6 instead of 6-7 on the bench sequence, 5 instead of 6 on crowded random maps, CPU,
+2026-12-13; before them 8-9 instead of 10-29).
 ``converged`` is True only when every world met the tolerance.
 
 Devices
 -------
-The same arithmetic runs in several kernel forms (one Shortley-Weller row, ``kernels.poisson.cut_cell_row``):
+The same arithmetic runs in several kernel forms (one Shortley-Weller row from its arms,
+``kernels.poisson.sw_row``; the arms from phi on the finest level, ``cut_cell_row``, stored on the coarse levels,
+``arms_row``):
 
 * the coarse end of the hierarchy, from the first level of at most ``_BLOCK_CELLS`` (1024) cells a slice down, is
   one *block V-cycle* per launch (``slice_vcycle_kernel``): one thread block per (world, slice) keeps all those
-  levels in global scratch arrays (in the SM's cache at these sizes) and runs their smoothing, restriction,
-  coarse clearances and prolongation itself, its passes separated by block barriers. A ``_BLOCK_CELLS`` of at
+  levels in global scratch arrays (in the SM's cache at these sizes; their phi and arms packed there once a
+  frame) and runs their smoothing, restriction and prolongation itself, its passes separated by block barriers. A ``_BLOCK_CELLS`` of at
   least the finest level's cells makes every V-cycle one launch, the residual norms and the full-multigrid
   start included; measured slower on an H100 (one block per slice leaves most of the GPU idle);
 * on CUDA the larger levels are relaxed by one thread per cell, two launches per red-black sweep, with the
   restriction, prolongation and residual norms (a block reduction) as launches of their own. The *tile smoother*
-  (``tile_smoother_kernel``, off by default, see ``_TILE_SMOOTHER``) does all the sweeps of a smoothing step in
-  one launch, each block relaxing a 16 x 16 tile with a halo of 2 sweeps + 1 cells, which gives exactly the
-  global red-black sweeps; its pre-smoothing launch also restricts the residual, its post-smoothing one adds
-  the prolonged correction first and (finest level) accumulates the residual norms: a V-cycle of 2 launches per
-  large level + 1 + the convergence check, instead of 10 per large level + 3;
+  (``tile_smoother_kernel``, off by default, see ``_TILE_SMOOTHER``) does all the sweeps of a smoothing step of
+  the finest level in one launch, each block relaxing a 16 x 16 tile with a halo of 2 sweeps + 1 cells, which
+  gives exactly the global red-black sweeps; its pre-smoothing launch also restricts the residual, its
+  post-smoothing one adds the prolonged correction first and accumulates the residual norms: 2 launches
+  instead of 10 + 2 for the finest level (coarse levels have stored arms, which its tiles do not load);
 * on the CPU, where Warp runs threads one after another, one thread per slice (all sweeps of a smoothing step in
   one launch) or per row, with a per-level mask of plain 5-point cells.
 
@@ -159,7 +160,8 @@ cells (their count is known on the device only)."""
 _ARMS_TILED_BLOCK = 16
 """On CUDA, coarse levels whose cells are at least this many finest cells a side get their arms from
 ``coarse_arms_tiled`` (a thread block a coarse cell sharing its 4 x block fine lines) instead of ``coarse_arms`` (a
-thread a cell, which would walk 4 block^2 samples one after another on the few threads of the coarsest levels)."""
+thread a cell, which would walk 4 block^2 samples one after another on the few threads of the coarsest levels),
+with 128 threads a block (one block size: Warp builds the kernel's module once per size)."""
 _NO_LOCK = contextlib.nullcontext()
 _CPU_TILE_LOCK = threading.Lock()
 """Tile kernels (block V-cycle, tile smoother) never run on two CPU threads at once (``cpu_threads``): two at once
@@ -173,18 +175,19 @@ the kernel needs 128 registers a thread, and a block has 65536)."""
 _TILE_SHARED_BYTES = 48 * 1024
 """The tile smoother is used only where its shared memory (``tile_shared_bytes``) fits this."""
 _TILE_SMOOTHER = "never"
-"""Where the levels above the block level are smoothed by ``kernels.poisson.tile_smoother_kernel`` (see
-``_vcycle``): "cuda" (CUDA devices), "always" (also the CPU: tests) or "never". Off by default: on an H100
+"""Where the finest level (when it is above the block level) is smoothed by ``kernels.poisson.tile_smoother_kernel``
+(see ``_vcycle``): "cuda" (CUDA devices), "always" (also the CPU: tests) or "never". Off by default: on an H100
 (2026-12-13, benchmarks/RESULTS.md) the per-cell sweep launches were faster (4.7 vs 7.4 ms a frame at
 120 x 120 x 18, 13.7 vs 35.5 ms at 256 x 256 x 32), measured before the plain-cell fast path of
-``cut_cell_row`` removed most of the tile kernel's divisions; not re-measured since."""
+``cut_cell_row`` removed most of the tile kernel's divisions and before it served only the finest level; not
+re-measured since."""
 _COARSEST_SWEEPS_PER_CELL = 2
 """SOR sweeps on the coarsest level per cell of its larger side."""
 _COARSEST_SWEEPS_MAX = 4
-"""... but at most this many in a V-cycle of two or more levels: more do not lower the V-cycle count (bench
-sequence on the CPU, 8 frames: 120 x 120 x 18 needs the same 10-11 V-cycles a frame with 4 as with 8, 2 need up to
-13; 256 x 256 x 32 the same 11-13 with 8, 4 or 2; 2026-12-13), and on CUDA the coarsest level's sweeps are
-passes of the block V-cycle one after another."""
+"""... but at most this many in a V-cycle of two or more levels (on CUDA the coarsest level's sweeps are passes of
+the block V-cycle one after another). Bench sequence on the CPU, 2026-12-13, coarse arms: 120 x 120 x 18 (coarsest
+15 x 15) needs 6-7 V-cycles a frame with 4, 6 with 8 or 16; 256 x 256 x 32 (coarsest 4 x 4) 6-7 with 4 or 8.
+(With the former coarse rule 4, 8 and 30 all needed 10-11.)"""
 _GCR_RESTART = 4
 """Stored search directions of ``acceleration="gcr"`` (GCR(m) restarts after m iterations; measured on the crowded
 128 x 128 maps: m = 2, 4, 8, 16 need 8-9, 7-8, 7-8, 7 iterations)."""
@@ -343,8 +346,7 @@ class PoissonSafetyFunction:
         limit = _BLOCK_CELLS["cuda" if dev.is_cuda else "cpu"]
         self._block_level = next((i for i, lev in enumerate(self._levels) if lev.nx * lev.ny <= limit), None)
         # Levels above the block level are smoothed by per-cell launches (two per sweep; the CPU: one thread per
-        # slice) or, on CUDA, by the tile smoother (kernels.poisson.tile_smoother_kernel: the same sweeps in one
-        # launch per smoothing step, the prolongation fused into the post-smoothing one).
+        # slice); the finest may be smoothed by the tile smoother instead (below).
         self._tile_smoother = _TILE_SMOOTHER == "always" or (_TILE_SMOOTHER == "cuda" and dev.is_cuda)
         if tile_shared_bytes(max(cfg.pre_smooth, cfg.post_smooth), _TILE) > _TILE_SHARED_BYTES:
             self._tile_smoother = False  # too many sweeps for one block's shared memory: per-cell sweeps
@@ -803,8 +805,9 @@ class PoissonSafetyFunction:
             getattr(self, method)(*args)
 
     def _lift_slices(self, source: str, count: int) -> None:
-        """Clearance (occupancy: initial value and the boundary sweep over ``count`` lanes), coarse clearances,
-        plain-cell masks (CPU) and the region statistics."""
+        """Clearance (occupancy: initial value and the boundary sweep over ``count`` lanes), the coarse levels'
+        phi and stored arms, plain-cell masks (CPU), the block V-cycle's levels packed into its scratch and the
+        region statistics."""
         cfg, mc, dev, n = self.config, self.map_config, self.device, self.nworld
         K, nx, ny, res = cfg.num_theta, mc.nx, mc.ny, mc.resolution
         phi = self._levels[0].phi
@@ -821,7 +824,7 @@ class PoissonSafetyFunction:
             inputs = [block, bound, phi, coarse.phi]
             if dev.is_cuda and block >= _ARMS_TILED_BLOCK:
                 wp.launch_tiled(kpois.coarse_arms_tiled, dim=(n, K, coarse.ny * coarse.nx),
-                                block_dim=min(128, 4 * block), device=dev, inputs=inputs, outputs=[coarse.arms])
+                                block_dim=128, device=dev, inputs=inputs, outputs=[coarse.arms])
             else:
                 wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=inputs,
                           outputs=[coarse.arms])
