@@ -548,12 +548,18 @@ def _stage_of(kernel_key: str) -> str:
 
 def stage_bytes(nx: int, ny: int, num_theta: int, num_points: int, sweeps: int, cycles: int) -> dict:
     """Bytes each stage must move at least (float32 maps and phi, float64 h; see :func:`poisson_bytes`):
-    mapping (cloud + six map grids), lifting (read M_hat, write phi on every level), forcing (read phi, write b),
+    mapping (cloud + six map grids), lifting (read M_hat, write phi on every level, the coarse arms), forcing (read phi, write b),
     solve (the passes of the solver at minimal traffic), derivatives (read h, h_prev, dh/dt_prev; write dh/dt
     and the packed 8-double derivative record)."""
     c, ck = nx * ny, nx * ny * num_theta
     solve = poisson_bytes(nx, ny, num_theta, sweeps, cycles)["algorithm"] - poisson_bytes(nx, ny, num_theta, 0, 0)["once"]
-    return {"mapping": mapping_bytes(num_points, nx, ny), "lifting": int(4 * c + 4 * ck * 4 / 3),
+    coarse, lx, ly = 0, nx, ny  # coarse levels as the solver builds them (PoissonConfig.min_coarse_cells = 4)
+    while lx % 2 == 0 and ly % 2 == 0 and lx // 2 >= 4 and ly // 2 >= 4:
+        lx, ly, coarse = lx // 2, ly // 2, coarse + 1
+    # lifting: read M_hat, write phi on every level; the coarse arms read the finest phi once a coarse level and
+    # write 16 B a coarse cell (~1/3 of the cells)
+    lifting = 4 * c + 4 * ck * 4 / 3 + 4 * ck * coarse + 16 * ck / 3
+    return {"mapping": mapping_bytes(num_points, nx, ny), "lifting": int(lifting),
             "forcing": 12 * ck, "solve": int(solve), "derivatives": (8 * 4 + 8 * 2 + 64) * ck}
 
 
