@@ -2,7 +2,8 @@
 
     python benchmarks/plot_latency.py [OUT.png]
 
-CPU: `layered-safety bench` records; H100: the A/B run of ab_poisson_cuda.py (its per-cell-sweep variant is
+CPU: `layered-safety bench` records (first session; fourth session: "coarse arms", the multigrid whose coarse rows
+are measured on the finest phi); H100: the A/B run of ab_poisson_cuda.py (its per-cell-sweep variant is
 the solver's default now, "base" the code at the session's start) and the bench run of the same call, made
 while the tile smoother was the CUDA default (see benchmarks/RESULTS.md).
 """
@@ -19,6 +20,8 @@ AB_SERIES = {"sweeps": "multigrid", "base": "multigrid, session start 5c3bc17"}
 def records():
     recs = [r for r in json.load(open(os.path.join(DATA, "cpu_2026-12-13_bench.json")))["records"]
             if r["stage"] == "pipeline"]
+    recs += [dict(r, solver="multigrid, coarse arms") for r in
+             json.load(open(os.path.join(DATA, "cpu_2026-12-13_s4_bench.json")))["records"] if r["stage"] == "pipeline"]
     for r in json.load(open(os.path.join(DATA, "h100_2026-12-13_bench_tile_smoother.json")))["records"]:
         if r["stage"] == "pipeline":
             recs.append(dict(r, solver="multigrid, tile smoother"))
