@@ -20,6 +20,7 @@ STATUS_INVALID = wp.constant(2)
 @wp.kernel
 def derivatives(
     # In:
+    lanes: int,
     resolution: float,
     dtheta: float,
     stencil_cells: int,
@@ -30,31 +31,33 @@ def derivatives(
 ):
     """Pack h, dh/dt and their derivatives: x, y by central differences over ``stencil_cells`` cells
     (one-sided at the window edge), theta by the periodic central difference across the seam.
-    Launch over [w, k, iy, ix]."""
-    w, k, iy, ix = wp.tid()
-    nk = u.shape[1]
-    ny = u.shape[2]
-    nx = u.shape[3]
-    x0 = wp.max(ix - stencil_cells, 0)
-    x1 = wp.min(ix + stencil_cells, nx - 1)
-    y0 = wp.max(iy - stencil_cells, 0)
-    y1 = wp.min(iy + stencil_cells, ny - 1)
-    km = (k + nk - 1) % nk
-    kp = (k + 1) % nk
-    sx = wp.float64(float(x1 - x0) * resolution)
-    sy = wp.float64(float(y1 - y0) * resolution)
-    st = wp.float64(2.0 * dtheta)
-    out = vec8()
-    out[0] = float(u[w, k, iy, ix])
-    out[1] = float((u[w, k, iy, x1] - u[w, k, iy, x0]) / sx)
-    out[2] = float((u[w, k, y1, ix] - u[w, k, y0, ix]) / sy)
-    out[4] = float(dhdt[w, k, iy, ix])
-    out[5] = float((dhdt[w, k, iy, x1] - dhdt[w, k, iy, x0]) / sx)
-    out[6] = float((dhdt[w, k, y1, ix] - dhdt[w, k, y0, ix]) / sy)
-    if nk > 1:
-        out[3] = float((u[w, kp, iy, ix] - u[w, km, iy, ix]) / st)
-        out[7] = float((dhdt[w, kp, iy, ix] - dhdt[w, km, iy, ix]) / st)
-    field_out[w, k, iy, ix] = out
+    Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
+    thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
+    w, k, iy, lane = wp.tid()
+    for ix in range(lane, field_out.shape[3], lanes):
+        nk = u.shape[1]
+        ny = u.shape[2]
+        nx = u.shape[3]
+        x0 = wp.max(ix - stencil_cells, 0)
+        x1 = wp.min(ix + stencil_cells, nx - 1)
+        y0 = wp.max(iy - stencil_cells, 0)
+        y1 = wp.min(iy + stencil_cells, ny - 1)
+        km = (k + nk - 1) % nk
+        kp = (k + 1) % nk
+        sx = wp.float64(float(x1 - x0) * resolution)
+        sy = wp.float64(float(y1 - y0) * resolution)
+        st = wp.float64(2.0 * dtheta)
+        out = vec8()
+        out[0] = float(u[w, k, iy, ix])
+        out[1] = float((u[w, k, iy, x1] - u[w, k, iy, x0]) / sx)
+        out[2] = float((u[w, k, y1, ix] - u[w, k, y0, ix]) / sy)
+        out[4] = float(dhdt[w, k, iy, ix])
+        out[5] = float((dhdt[w, k, iy, x1] - dhdt[w, k, iy, x0]) / sx)
+        out[6] = float((dhdt[w, k, y1, ix] - dhdt[w, k, y0, ix]) / sy)
+        if nk > 1:
+            out[3] = float((u[w, kp, iy, ix] - u[w, km, iy, ix]) / st)
+            out[7] = float((dhdt[w, kp, iy, ix] - dhdt[w, km, iy, ix]) / st)
+        field_out[w, k, iy, ix] = out
 
 
 @wp.func

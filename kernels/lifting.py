@@ -49,6 +49,7 @@ def sd_polygon(verts: wp.array2d(dtype=wp.vec2), k: int, n: int, q: wp.vec2):
 @wp.kernel
 def init_clearance(
     # In:
+    lanes: int,
     resolution: float,
     clamp_value: float,
     occupancy: wp.array3d(dtype=float),
@@ -56,12 +57,14 @@ def init_clearance(
     phi_out: wp.array4d(dtype=float),
 ):
     """Start every slice at the clamp value; occupied cells (> 0.5, or NaN: conservative) at -res/sqrt(2)
-    (their own disc). Launch over [w, k, iy, ix]."""
-    w, k, iy, ix = wp.tid()
-    v = clamp_value
-    if not (occupancy[w, iy, ix] <= 0.5):  # NaN counts as occupied
-        v = -0.70710678 * resolution
-    phi_out[w, k, iy, ix] = v
+    (their own disc). Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
+    thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
+    w, k, iy, lane = wp.tid()
+    for ix in range(lane, phi_out.shape[3], lanes):
+        v = clamp_value
+        if not (occupancy[w, iy, ix] <= 0.5):  # NaN counts as occupied
+            v = -0.70710678 * resolution
+        phi_out[w, k, iy, ix] = v
 
 
 @wp.kernel

@@ -273,6 +273,7 @@ def sweep_slices(
 @wp.kernel
 def mark_regular(
     # In:
+    lanes: int,
     phi: wp.array4d(dtype=float),
     arms: wp.array4d(dtype=wp.vec4),
     use_arms: int,
@@ -281,21 +282,22 @@ def mark_regular(
 ):
     """1 where the cell's row is the plain 5-point one: its four neighbours inside the window and on its side
     (coarse levels, ``use_arms`` = 1: its four stored arms plain links) and phi != 0."""
-    w, k, iy, ix = wp.tid()
-    ny = phi.shape[2]
-    nx = phi.shape[3]
-    r = wp.uint8(0)
-    p = phi[w, k, iy, ix]
-    if use_arms == 1:
-        a = arms[w, k, iy, ix]
-        if p != 0.0 and a[0] > 1.5 and a[1] > 1.5 and a[2] > 1.5 and a[3] > 1.5:
-            r = wp.uint8(1)
-    elif ix > 0 and iy > 0 and ix < nx - 1 and iy < ny - 1 and p != 0.0:
-        pos = p > 0.0
-        if ((phi[w, k, iy, ix - 1] > 0.0) == pos and (phi[w, k, iy, ix + 1] > 0.0) == pos
-                and (phi[w, k, iy - 1, ix] > 0.0) == pos and (phi[w, k, iy + 1, ix] > 0.0) == pos):
-            r = wp.uint8(1)
-    regular_out[w, k, iy, ix] = r
+    w, k, iy, lane = wp.tid()
+    for ix in range(lane, regular_out.shape[3], lanes):
+        ny = phi.shape[2]
+        nx = phi.shape[3]
+        r = wp.uint8(0)
+        p = phi[w, k, iy, ix]
+        if use_arms == 1:
+            a = arms[w, k, iy, ix]
+            if p != 0.0 and a[0] > 1.5 and a[1] > 1.5 and a[2] > 1.5 and a[3] > 1.5:
+                r = wp.uint8(1)
+        elif ix > 0 and iy > 0 and ix < nx - 1 and iy < ny - 1 and p != 0.0:
+            pos = p > 0.0
+            if ((phi[w, k, iy, ix - 1] > 0.0) == pos and (phi[w, k, iy, ix + 1] > 0.0) == pos
+                    and (phi[w, k, iy - 1, ix] > 0.0) == pos and (phi[w, k, iy + 1, ix] > 0.0) == pos):
+                r = wp.uint8(1)
+        regular_out[w, k, iy, ix] = r
 
 
 @wp.kernel
@@ -1007,6 +1009,7 @@ def compute_forcing(
 @wp.kernel
 def assemble_rhs(
     # In:
+    lanes: int,
     resolution: float,
     s_min: wp.float64,
     phi: wp.array4d(dtype=float),
@@ -1017,15 +1020,17 @@ def assemble_rhs(
     scratch_out: wp.array4d(dtype=wp.float64),
 ):
     """b_i = res^2 f(sign phi_i), 0 on pinned cells. ``scratch_out`` is any zeroed h-shaped array (the
-    stencil reads it but only its pinned flag is used). Launch over [w, k, iy, ix]."""
-    w, k, iy, ix = wp.tid()
-    W, S, pinned = stencil_fine(phi, scratch_out, w, k, iy, ix, dirichlet[w, k], s_min)
-    f = forcing[w, k, 1]
-    if phi[w, k, iy, ix] > 0.0:
-        f = forcing[w, k, 0]
-    if pinned == 1:
-        f = wp.float64(0.0)
-    rhs_out[w, k, iy, ix] = wp.float64(resolution) * wp.float64(resolution) * f
+    stencil reads it but only its pinned flag is used). Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
+    thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
+    w, k, iy, lane = wp.tid()
+    for ix in range(lane, rhs_out.shape[3], lanes):
+        W, S, pinned = stencil_fine(phi, scratch_out, w, k, iy, ix, dirichlet[w, k], s_min)
+        f = forcing[w, k, 1]
+        if phi[w, k, iy, ix] > 0.0:
+            f = forcing[w, k, 0]
+        if pinned == 1:
+            f = wp.float64(0.0)
+        rhs_out[w, k, iy, ix] = wp.float64(resolution) * wp.float64(resolution) * f
 
 
 @wp.kernel
@@ -1137,6 +1142,7 @@ def start_solve(
 @wp.kernel
 def shift_initial_guess(
     # In:
+    lanes: int,
     u_prev: wp.array4d(dtype=wp.float64),
     phi: wp.array4d(dtype=float),
     forcing: wp.array3d(dtype=wp.float64),
@@ -1147,26 +1153,29 @@ def shift_initial_guess(
 ):
     """Initial guess: the previous solution on the same world cells (window shift in whole cells), scaled by
     f_new / f_old of the cell's region (h is linear in f, and the flux forcing changes a little every frame),
-    0 for cells that entered the window or without a warm start. Launch over [w, k, iy, ix]."""
-    w, k, iy, ix = wp.tid()
-    v = wp.float64(0.0)
-    if frame[w, FRAME_WARM] == wp.float64(1.0):
-        sx = ix + int(frame[w, FRAME_SHIFT_X])
-        sy = iy + int(frame[w, FRAME_SHIFT_Y])
-        if sx >= 0 and sy >= 0 and sx < u_prev.shape[3] and sy < u_prev.shape[2]:
-            v = u_prev[w, k, sy, sx]
-            region = 1
-            if phi[w, k, iy, ix] > 0.0:
-                region = 0
-            old = forcing_prev[w, k, region]
-            if old != wp.float64(0.0):
-                v = v * forcing[w, k, region] / old
-    u_out[w, k, iy, ix] = v
+    0 for cells that entered the window or without a warm start. Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
+    thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
+    w, k, iy, lane = wp.tid()
+    for ix in range(lane, u_out.shape[3], lanes):
+        v = wp.float64(0.0)
+        if frame[w, FRAME_WARM] == wp.float64(1.0):
+            sx = ix + int(frame[w, FRAME_SHIFT_X])
+            sy = iy + int(frame[w, FRAME_SHIFT_Y])
+            if sx >= 0 and sy >= 0 and sx < u_prev.shape[3] and sy < u_prev.shape[2]:
+                v = u_prev[w, k, sy, sx]
+                region = 1
+                if phi[w, k, iy, ix] > 0.0:
+                    region = 0
+                old = forcing_prev[w, k, region]
+                if old != wp.float64(0.0):
+                    v = v * forcing[w, k, region] / old
+        u_out[w, k, iy, ix] = v
 
 
 @wp.kernel
 def time_derivative(
     # In:
+    lanes: int,
     u: wp.array4d(dtype=wp.float64),
     u_prev: wp.array4d(dtype=wp.float64),
     dhdt_prev: wp.array4d(dtype=wp.float64),
@@ -1176,17 +1185,19 @@ def time_derivative(
 ):
     """dh/dt = (h0 - h_-1) / (t0 - t_-1) on the same world cells (eq. extrapolation), low-passed as
     d = d_prev + alpha (raw - d_prev) (alpha = 1: off). First frame and cells new to the window: 0.
-    Launch over [w, k, iy, ix]."""
-    w, k, iy, ix = wp.tid()
-    d = wp.float64(0.0)
-    if frame[w, FRAME_HAS_PREV] == wp.float64(1.0):
-        sx = ix + int(frame[w, FRAME_SHIFT_X])
-        sy = iy + int(frame[w, FRAME_SHIFT_Y])
-        if sx >= 0 and sy >= 0 and sx < u_prev.shape[3] and sy < u_prev.shape[2]:
-            raw = (u[w, k, iy, ix] - u_prev[w, k, sy, sx]) / frame[w, FRAME_DT]
-            old = dhdt_prev[w, k, sy, sx]
-            d = old + frame[w, FRAME_ALPHA] * (raw - old)
-    dhdt_out[w, k, iy, ix] = d
+    Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
+    thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
+    w, k, iy, lane = wp.tid()
+    for ix in range(lane, dhdt_out.shape[3], lanes):
+        d = wp.float64(0.0)
+        if frame[w, FRAME_HAS_PREV] == wp.float64(1.0):
+            sx = ix + int(frame[w, FRAME_SHIFT_X])
+            sy = iy + int(frame[w, FRAME_SHIFT_Y])
+            if sx >= 0 and sy >= 0 and sx < u_prev.shape[3] and sy < u_prev.shape[2]:
+                raw = (u[w, k, iy, ix] - u_prev[w, k, sy, sx]) / frame[w, FRAME_DT]
+                old = dhdt_prev[w, k, sy, sx]
+                d = old + frame[w, FRAME_ALPHA] * (raw - old)
+        dhdt_out[w, k, iy, ix] = d
 
 
 # ---------------------------------------------------------------------------------------------------------------

@@ -837,7 +837,8 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
         r2, b2 = wp.zeros(n, dtype=wp.float64, device=device), wp.zeros(n, dtype=wp.float64, device=device)
         stats = wp.zeros((n, K, 6), dtype=float, device=device)
         if form == "rows":
-            wp.launch(kp.mark_regular, dim=top.phi.shape, device=device, inputs=[top.phi, psf._no_arms, 0], outputs=[top.regular])
+            wp.launch(kp.mark_regular, dim=top.phi.shape, device=device, inputs=[top.phi.shape[3], top.phi,
+                                                                                psf._no_arms, 0], outputs=[top.regular])
             wp.launch(kp.residual_norms, dim=(n, K, top.ny), device=device,
                       inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, top.regular], outputs=[r2, b2])
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])

@@ -794,8 +794,10 @@ class PoissonSafetyFunction:
 
         # dh/dt and the packed derivatives (these read neighbouring slices: all slices at once).
         self._per_slices("_dhdt_slices")
-        wp.launch(kfield.derivatives, dim=grid, device=dev,
-                  inputs=[res, self.period / K, cfg.gradient_stencil, self._u, self._dhdt], outputs=[self._field])
+        lanes = self._lanes(nx)
+        wp.launch(kfield.derivatives, dim=(n, K, ny, lanes), device=dev,
+                  inputs=[lanes, res, self.period / K, cfg.gradient_stencil, self._u, self._dhdt],
+                  outputs=[self._field])
 
     # The per-slice parts of a frame (run by each CPU thread on its own slices with ``cpu_threads``).
     def _per_slices(self, method: str, *args) -> None:
@@ -812,8 +814,9 @@ class PoissonSafetyFunction:
         K, nx, ny, res = cfg.num_theta, mc.nx, mc.ny, mc.resolution
         phi = self._levels[0].phi
         if source == "occupancy":
-            wp.launch(klift.init_clearance, dim=(n, K, ny, nx), device=dev, inputs=[res, self.clamp_value, self._occ],
-                      outputs=[phi])
+            lanes = self._lanes(nx)
+            wp.launch(klift.init_clearance, dim=(n, K, ny, lanes), device=dev,
+                      inputs=[lanes, res, self.clamp_value, self._occ], outputs=[phi])
             if count > 0:
                 self._scatter(count)
         bound = self.clamp_value if source == "occupancy" else 1e30  # |phi| <= the clamp from the lifting only
@@ -830,8 +833,8 @@ class PoissonSafetyFunction:
                           outputs=[coarse.arms])
         if not dev.is_cuda:
             for lev in self._levels:  # plain-cell masks (read by the CPU row and slice kernels)
-                wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lev.nx), device=dev,
-                          inputs=[lev.phi, *self._arms(lev)], outputs=[lev.regular])
+                wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, 1), device=dev,
+                          inputs=[1, lev.phi, *self._arms(lev)], outputs=[lev.regular])
         if self._block_level is not None:  # the block V-cycle's levels, packed into its scratch
             offset = 0
             for lev in self._levels[self._block_level:]:
@@ -852,19 +855,21 @@ class PoissonSafetyFunction:
         """Right-hand side and the initial guess (the previous solution shifted, rescaled per region)."""
         cfg, dev, n = self.config, self.device, self.nworld
         top = self._levels[0]
-        grid = (n, cfg.num_theta, top.ny, top.nx)
+        lanes = self._lanes(top.nx)
+        grid = (n, cfg.num_theta, top.ny, lanes)
         top.r.zero_()
         wp.launch(kpois.assemble_rhs, dim=grid, device=dev,
-                  inputs=[self.map_config.resolution, wp.float64(cfg.min_fraction), top.phi, self._forcing,
+                  inputs=[lanes, self.map_config.resolution, wp.float64(cfg.min_fraction), top.phi, self._forcing,
                           self._dirichlet], outputs=[top.rhs, top.r])
         wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
-                  inputs=[self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
+                  inputs=[lanes, self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
                   outputs=[top.u])
 
     def _dhdt_slices(self) -> None:
         top = self._levels[0]
-        wp.launch(kpois.time_derivative, dim=(self.nworld, self.config.num_theta, top.ny, top.nx), device=self.device,
-                  inputs=[top.u, self._u_prev, self._dhdt_prev, self._frame],
+        lanes = self._lanes(top.nx)
+        wp.launch(kpois.time_derivative, dim=(self.nworld, self.config.num_theta, top.ny, lanes), device=self.device,
+                  inputs=[lanes, top.u, self._u_prev, self._dhdt_prev, self._frame],
                   outputs=[self._dhdt])
 
     def _scatter(self, count: int) -> None:
@@ -899,6 +904,11 @@ class PoissonSafetyFunction:
         for li in range(bottom - 1, -1, -1):
             self._prolong(li)
             self._vcycle(li, norms=li == 0 and self._fused_norms)
+
+    def _lanes(self, nx: int) -> int:
+        """Threads per row of the element-wise kernels: a thread a cell on CUDA, a thread a row on the CPU (Warp's
+        cost per CPU thread is several times a cell's: 3.0 vs 0.66 ms for a 120 x 120 x 18 pass, measured)."""
+        return nx if self.device.is_cuda else 1
 
     def _arms(self, lev: _Level) -> tuple:
         """(arms, use_arms) of a level for the kernels (``kernels.poisson.stencil``)."""
