@@ -749,7 +749,7 @@ def coarse_arms(
     separations, which the coarse phi alone cannot (with its mean thin gaps and obstacles vanish; pinning every
     cell the boundary crosses shrinks the coarse domains, and the coarse correction of their smooth modes falls
     short: ~0.3 residual reduction a V-cycle on the bench maps instead of ~0.15). Pinned cells (phi_c = 0) get
-    plain links (not read). ``bound``: a bound on |phi0| (the lifting's clamp; 1e30 for a phi without one):
+    plain links (not read). ``bound``: a bound on |phi0| (the lifting's clamp; inf for a phi without one):
     a cell whose mean is within 0.5 / block^2 of it is wholly on one side (``no_walk_depth``), and its arms
     towards a neighbour like it (or the border) need no walk. One thread a coarse cell; ``coarse_arms_tiled`` is the same with a thread block
     a cell (CUDA, large blocks). Launch over the coarse grid."""

@@ -819,7 +819,7 @@ class PoissonSafetyFunction:
                       inputs=[lanes, res, self.clamp_value, self._occ], outputs=[phi])
             if count > 0:
                 self._scatter(count)
-        bound = self.clamp_value if source == "occupancy" else 1e30  # |phi| <= the clamp from the lifting only
+        bound = self.clamp_value if source == "occupancy" else math.inf  # |phi| <= the clamp from the lifting only
         for li, (fine, coarse) in enumerate(zip(self._levels[:-1], self._levels[1:])):
             wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
                       outputs=[coarse.phi])
