@@ -680,13 +680,9 @@ def no_walk_depth(bound: float, block: int):
 
 
 @wp.func
-def arm_needs_walk(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int, deep: float):
-    """0 where arm ``a`` of coarse cell (iy, ix) cannot cross a boundary: the cell and the neighbour (or the window
-    border) it points to are wholly on one side, which their mean phi shows when it is within a fraction of a
-    cell's share of the bound on |phi| (``deep``, see ``coarse_arms``); else 1."""
-    p = phi_c[w, k, iy, ix]
-    if wp.abs(p) < deep:
-        return 1
+def arm_neighbour(phi_c: wp.array4d(dtype=float), iy: int, ix: int, a: int):
+    """(jy, jx, inside) of the coarse cell arm ``a`` (-x, +x, -y, +y) of cell (iy, ix) points to; ``inside`` 0: the
+    window border."""
     jy = iy
     jx = ix
     step = 2 * (a % 2) - 1
@@ -694,7 +690,22 @@ def arm_needs_walk(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: 
         jx = ix + step
     else:
         jy = iy + step
+    inside = 1
     if jx < 0 or jy < 0 or jx >= phi_c.shape[3] or jy >= phi_c.shape[2]:
+        inside = 0
+    return jy, jx, inside
+
+
+@wp.func
+def arm_needs_walk(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int, deep: float):
+    """0 where arm ``a`` of coarse cell (iy, ix) cannot cross a boundary: the cell and the neighbour (or the window
+    border) it points to are wholly on one side, which their mean phi shows when it is within a fraction of a
+    cell's share of the bound on |phi| (``deep``, see ``coarse_arms``); else 1."""
+    p = phi_c[w, k, iy, ix]
+    if wp.abs(p) < deep:
+        return 1
+    jy, jx, inside = arm_neighbour(phi_c, iy, ix, a)
+    if inside == 0:
         return 0
     q = phi_c[w, k, jy, jx]
     if wp.abs(q) >= deep and (q > 0.0) == (p > 0.0):
@@ -714,14 +725,8 @@ def coarse_arm_code(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix:
     s = float(1.0)
     if counted > 0.0:
         s = total / counted
-    jy = iy
-    jx = ix
-    step = 2 * (a % 2) - 1
-    if a < 2:
-        jx = ix + step
-    else:
-        jy = iy + step
-    if jx < 0 or jy < 0 or jx >= phi_c.shape[3] or jy >= phi_c.shape[2]:
+    jy, jx, inside = arm_neighbour(phi_c, iy, ix, a)
+    if inside == 0:
         if found > 0.0 and s < 0.5:
             return s
         return ARM_BORDER

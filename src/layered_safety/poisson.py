@@ -350,18 +350,17 @@ class PoissonSafetyFunction:
         self._tile_smoother = _TILE_SMOOTHER == "always" or (_TILE_SMOOTHER == "cuda" and dev.is_cuda)
         if tile_shared_bytes(max(cfg.pre_smooth, cfg.post_smooth), _TILE) > _TILE_SHARED_BYTES:
             self._tile_smoother = False  # too many sweeps for one block's shared memory: per-cell sweeps
-        if self._tile_smoother:  # the kernels exist from here on (they load at their first, uncaptured launch)
-            kpois.tile_smoother_kernel(cfg.pre_smooth, _TILE)
-            kpois.tile_smoother_kernel(cfg.post_smooth, _TILE)
         # The tile smoother serves the finest level only (its tiles take the arms from phi; coarse levels have
         # stored arms), and only where the finest level is not in the block V-cycle.
         last_smoothed = len(self._levels) - 1 if self._block_level is None else self._block_level
         self._tile_smoother = self._tile_smoother and last_smoothed > 0
-        if self._tile_smoother:
+        if self._tile_smoother:  # the kernels exist from here on (they load at their first, uncaptured launch)
+            kpois.tile_smoother_kernel(cfg.pre_smooth, _TILE)
+            kpois.tile_smoother_kernel(cfg.post_smooth, _TILE)
             self._levels[0].u2 = wp.zeros((n, K, ny, nx), dtype=wp.float64, device=dev)
         # The finest level's post-smoothing launch accumulates the residual norms of a V-cycle too (per-tile
         # partials, added in a fixed order by reduce_norms).
-        self._fused_norms = self._tile_smoother and last_smoothed > 0
+        self._fused_norms = self._tile_smoother
         tiles0 = -(-ny // _TILE) * -(-nx // _TILE)
         self._tile_norm_parts = wp.zeros((n, K * tiles0, 2), dtype=wp.float64, device=dev)
         self._block_kernel = None
