@@ -4,6 +4,7 @@ Variants of the committed code, switched at run time through module knobs (no fi
   default    as committed: per-cell sweep launches on the large levels, the coarse end as one block V-cycle
   percell    per-cell launches on every level (no block V-cycle)
   g4k, g16k  the block V-cycle from the first level of <= 4096 / 16384 cells a slice (default: 1024)
+  b64, b256  ... of <= 64 / 256 cells a slice (more levels as per-cell launches)
   gall       every level in the block V-cycle: one launch per V-cycle (256 threads a block); gall512 / gall1024:
              512 / 1024 threads (1024 is the default block size)
   t256, t512 the block V-cycle with 256 / 512 threads a block (its launch bound: 255 / 128 registers a thread
@@ -40,6 +41,8 @@ wp.config.log_level = wp.LOG_WARNING
 TILE = {"_TILE_SMOOTHER": "cuda"}
 VARIANTS = {"default": {},
             "percell": {"_BLOCK_CELLS": {"cuda": 0, "cpu": 0}},
+            "b64": {"_BLOCK_CELLS": {"cuda": 64, "cpu": 64}},
+            "b256": {"_BLOCK_CELLS": {"cuda": 256, "cpu": 256}},
             "g4k": {"_BLOCK_CELLS": {"cuda": 4096, "cpu": 4096}},
             "g16k": {"_BLOCK_CELLS": {"cuda": 16384, "cpu": 16384}},
             "gall": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 256},
