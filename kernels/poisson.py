@@ -1212,77 +1212,55 @@ def time_derivative(
 
 
 @wp.func
-def tile_cut_cell(q: Any, u: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int, s_min: wp.float64):
-    """``stencil`` of the cell at ``slot`` of a level stored row-major in the 1-D arrays or tiles ``q`` (clearance) and
-    ``u`` (values), ``nx`` x ``ny`` cells, (iy, ix) its coordinates."""
-    p = q[slot]
+def row_weights(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp.float64, ar: wp.float64,
+                vr: wp.float64, sd: wp.float64, ad: wp.float64, vd: wp.float64, su: wp.float64, au: wp.float64,
+                vu: wp.float64, s_min: wp.float64):
+    """``sw_row``'s row as data: (the weights of the four neighbours' values, -x, +x, -y, +y; W), from arms whose
+    value ``v`` is 1 for a plain link and 0 for a cut or border arm (whose end value is 0). W = 0: pinned (as
+    ``arms_row``, a row without active arms too). ``packed_sum`` then gives ``sw_row``'s S with the same
+    operations in the same order."""
+    two = wp.float64(2.0)
     zero = wp.float64(0.0)
-    ql = p
-    qr = p
-    qd = p
-    qu = p
-    ul = zero
-    ur = zero
-    ud = zero
-    uu = zero
-    il = 0
-    ir = 0
-    id = 0
-    iu = 0
-    if ix > 0:
-        ql = q[slot - 1]
-        ul = u[slot - 1]
-        il = 1
-    if ix < nx - 1:
-        qr = q[slot + 1]
-        ur = u[slot + 1]
-        ir = 1
-    if iy > 0:
-        qd = q[slot - nx]
-        ud = u[slot - nx]
-        id = 1
-    if iy < ny - 1:
-        qu = q[slot + nx]
-        uu = u[slot + nx]
-        iu = 1
-    return cut_cell_row(p, ql, qr, qd, qu, il, ir, id, iu, ul, ur, ud, uu, dirichlet, s_min)
+    wl = al * two / (sl * (sl + sr))
+    wr = ar * two / (sr * (sl + sr))
+    wd = ad * two / (sd * (sd + su))
+    wu = au * two / (su * (sd + su))
+    W = wl + wr + wd + wu
+    smin = wp.min(wp.min(sl, sr), wp.min(sd, su))
+    if smin < s_min or p == 0.0 or W == zero:
+        return wp.vec4d(zero, zero, zero, zero), zero
+    return wp.vec4d(wl * vl, wr * vr, wd * vd, wu * vu), W
 
 
 @wp.func
-def tile_arms_cell(q: Any, a: Any, u: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int,
-                   s_min: wp.float64):
-    """``stencil`` of a coarse cell (stored arms ``a``, see ``arms_row``) on 1-D level storage (``tile_cut_cell``)."""
+def packed_sum(R: wp.array(dtype=wp.vec4d), U: wp.array(dtype=wp.float64), slot: int, nx: int):
+    """S of the packed row at ``slot`` of a level stored row-major (``nx`` cells a row) in the 1-D arrays: only
+    linked neighbours are read (a link never leaves the window)."""
+    c = R[slot]
     zero = wp.float64(0.0)
     ul = zero
     ur = zero
     ud = zero
     uu = zero
-    if ix > 0:
-        ul = u[slot - 1]
-    if ix < nx - 1:
-        ur = u[slot + 1]
-    if iy > 0:
-        ud = u[slot - nx]
-    if iy < ny - 1:
-        uu = u[slot + nx]
-    return arms_row(q[slot], a[slot], ul, ur, ud, uu, dirichlet, s_min)
+    if c[0] != zero:
+        ul = U[slot - 1]
+    if c[1] != zero:
+        ur = U[slot + 1]
+    if c[2] != zero:
+        ud = U[slot - nx]
+    if c[3] != zero:
+        uu = U[slot + nx]
+    return c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu
 
 
 @wp.func
-def level_cell(q: Any, a: Any, u: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int,
-               s_min: wp.float64, arms_on: int):
-    """``stencil`` on 1-D level storage: from the stored arms (``arms_on`` = 1, coarse levels) or from phi."""
-    if arms_on == 1:
-        return tile_arms_cell(q, a, u, slot, nx, ny, iy, ix, dirichlet, s_min)
-    return tile_cut_cell(q, u, slot, nx, ny, iy, ix, dirichlet, s_min)
-
-
-@wp.func
-def tile_residual(q: Any, a: Any, u: Any, b: Any, slot: int, nx: int, ny: int, iy: int, ix: int, dirichlet: int,
-                  s_min: wp.float64, arms_on: int):
-    """``cell_residual`` on 1-D level storage (``level_cell``)."""
-    W, S, pinned = level_cell(q, a, u, slot, nx, ny, iy, ix, dirichlet, s_min, arms_on)
-    return row_residual(W, S, pinned, u[slot], b[slot])
+def packed_residual(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
+                    B: wp.array(dtype=wp.float64), slot: int, nx: int):
+    """``row_residual`` of the packed row at ``slot`` (``packed_sum``; W = ``D[slot]``, 0: pinned)."""
+    W = D[slot]
+    if W == wp.float64(0.0):
+        return -U[slot]
+    return B[slot] - (packed_sum(R, U, slot, nx) - W * U[slot])
 
 
 @wp.func
@@ -1330,47 +1308,55 @@ def block_barrier(flag: Any):
 
 
 @wp.func
-def slice_smooth(Q: wp.array(dtype=float), A: wp.array(dtype=wp.vec4), U: wp.array(dtype=wp.float64),
-                 B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, arms_on: int, sweeps: int,
-                 om: wp.float64, d: int, s_min: wp.float64, lane: int, bd: int, flag: Any):
-    """``sweeps`` red-black SOR sweeps of the level at ``loff`` (``sweep``'s arithmetic and colours)."""
-    hx = (lnx + 1) // 2
-    half = hx * lny
-    for _s in range(sweeps):
-        for color in range(2):
-            for h in range(lane, half, bd):
-                iy = h // hx
-                ix = 2 * (h - iy * hx) + (iy + color) % 2
-                if ix < lnx:
-                    slot = loff + iy * lnx + ix
-                    W, S, pinned = level_cell(Q, A, U, slot, lnx, lny, iy, ix, d, s_min, arms_on)
-                    v = wp.float64(0.0)
-                    if pinned == 0:
-                        v = U[slot]
-                        v = v + om * ((S - B[slot]) / W - v)
-                    U[slot] = v
-            block_barrier(flag)
+def packed_relax(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
+                 B: wp.array(dtype=wp.float64), slot: int, nx: int, om: wp.float64):
+    """SOR update of the packed row at ``slot`` in place (``relax_cell``'s arithmetic; W = 0: pinned, u = 0)."""
+    W = D[slot]
+    if W == wp.float64(0.0):
+        U[slot] = W
+    else:
+        old = U[slot]
+        U[slot] = old + om * ((packed_sum(R, U, slot, nx) - B[slot]) / W - old)
 
 
 @wp.func
-def slice_restrict(Q: wp.array(dtype=float), A: wp.array(dtype=wp.vec4), U: wp.array(dtype=wp.float64),
-                   B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, arms_on: int, d: int,
-                   s_min: wp.float64, lane: int, bd: int, flag: Any):
+def slice_smooth(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
+                 B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, sweeps: int, om: wp.float64,
+                 lane: int, bd: int, flag: Any):
+    """``sweeps`` red-black SOR sweeps of the level at ``loff`` (``sweep``'s arithmetic and colours) on its packed
+    rows."""
+    hx = (lnx + 1) // 2
+    half = hx * lny
+    for _s in range(2 * sweeps):
+        color = _s % 2
+        for h in range(lane, half, bd):
+            iy = h // hx
+            ix = 2 * (h - iy * hx) + (iy + color) % 2
+            if ix < lnx:
+                packed_relax(R, D, U, B, loff + iy * lnx + ix, lnx, om)
+        block_barrier(flag)
+
+
+@wp.func
+def packed_restrict_cell(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
+                         B: wp.array(dtype=wp.float64), f: int, nx: int, c: int):
+    """Coarse cell ``c``'s right-hand side = the sum of the residuals of its 2 x 2 fine cells (the first at ``f``), its
+    u = 0."""
+    B[c] = (packed_residual(R, D, U, B, f, nx) + packed_residual(R, D, U, B, f + 1, nx)
+            + packed_residual(R, D, U, B, f + nx, nx) + packed_residual(R, D, U, B, f + nx + 1, nx))
+    U[c] = wp.float64(0.0)
+
+
+@wp.func
+def slice_restrict(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
+                   B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, lane: int, bd: int, flag: Any):
     """The residual of the level at ``loff`` restricted to the next (``restrict_residual``), whose u becomes 0."""
     cnx = lnx >> 1
     ncell = cnx * (lny >> 1)
     coff = loff + lnx * lny
     for c in range(lane, ncell, bd):
         cy = c // cnx
-        cx = c - cy * cnx
-        fy = 2 * cy
-        fx = 2 * cx
-        f = loff + fy * lnx + fx
-        B[coff + c] = (tile_residual(Q, A, U, B, f, lnx, lny, fy, fx, d, s_min, arms_on)
-                       + tile_residual(Q, A, U, B, f + 1, lnx, lny, fy, fx + 1, d, s_min, arms_on)
-                       + tile_residual(Q, A, U, B, f + lnx, lnx, lny, fy + 1, fx, d, s_min, arms_on)
-                       + tile_residual(Q, A, U, B, f + lnx + 1, lnx, lny, fy + 1, fx + 1, d, s_min, arms_on))
-        U[coff + c] = wp.float64(0.0)
+        packed_restrict_cell(R, D, U, B, loff + 2 * cy * lnx + 2 * (c - cy * cnx), lnx, coff + c)
     block_barrier(flag)
 
 
@@ -1390,20 +1376,73 @@ def slice_prolong(U: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, 
 def pack_block_level(
     # In:
     offset: int,
+    s_min: wp.float64,
     phi: wp.array4d(dtype=float),
     arms: wp.array4d(dtype=wp.vec4),
     use_arms: int,
+    dirichlet: wp.array2d(dtype=int),
     # Out:
-    q_out: wp.array3d(dtype=float),
-    a_out: wp.array3d(dtype=wp.vec4),
+    rows_out: wp.array3d(dtype=wp.vec4d),
+    diag_out: wp.array3d(dtype=wp.float64),
 ):
-    """One level's phi and stored arms (``use_arms`` = 0: none, the finest level) into the block V-cycle's scratch at
-    ``offset`` (``slice_vcycle_kernel``), once a frame. Launch over the level's [w, k, iy, ix]."""
+    """One level's rows into the block V-cycle's scratch at ``offset`` (``slice_vcycle_kernel``), once a frame, after
+    the forcing (the border's rows depend on ``dirichlet``): the weights of the four neighbours and W
+    (``row_weights``; 0: pinned), from the stored arms (``use_arms`` = 1, a coarse level; ``arms_row``) or from phi
+    (0, the finest level; ``cut_cell_row``), so the kernel's passes never rebuild a row. Launch over the level's
+    [w, k, iy, ix]."""
     w, k, iy, ix = wp.tid()
-    c = offset + iy * phi.shape[3] + ix
-    q_out[w, k, c] = phi[w, k, iy, ix]
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    d = dirichlet[w, k]
+    p = phi[w, k, iy, ix]
+    one = wp.float64(1.0)
+    sl = one
+    al = one
+    vl = one
+    sr = one
+    ar = one
+    vr = one
+    sd = one
+    ad = one
+    vd = one
+    su = one
+    au = one
+    vu = one
     if use_arms == 1:
-        a_out[w, k, c] = arms[w, k, iy, ix]
+        a = arms[w, k, iy, ix]
+        sl, al, vl = coarse_arm(a[0], one, d)
+        sr, ar, vr = coarse_arm(a[1], one, d)
+        sd, ad, vd = coarse_arm(a[2], one, d)
+        su, au, vu = coarse_arm(a[3], one, d)
+    else:
+        ql = p
+        qr = p
+        qd = p
+        qu = p
+        il = 0
+        ir = 0
+        id = 0
+        iu = 0
+        if ix > 0:
+            ql = phi[w, k, iy, ix - 1]
+            il = 1
+        if ix < nx - 1:
+            qr = phi[w, k, iy, ix + 1]
+            ir = 1
+        if iy > 0:
+            qd = phi[w, k, iy - 1, ix]
+            id = 1
+        if iy < ny - 1:
+            qu = phi[w, k, iy + 1, ix]
+            iu = 1
+        sl, al, vl = arm(p, il, ql, one, d)
+        sr, ar, vr = arm(p, ir, qr, one, d)
+        sd, ad, vd = arm(p, id, qd, one, d)
+        su, au, vu = arm(p, iu, qu, one, d)
+    c = offset + iy * nx + ix
+    weights, W = row_weights(p, sl, al, vl, sr, ar, vr, sd, ad, vd, su, au, vu, s_min)
+    rows_out[w, k, c] = weights
+    diag_out[w, k, c] = W
 
 
 _SLICE_VCYCLE_KERNELS = {}
@@ -1412,11 +1451,12 @@ _SLICE_VCYCLE_KERNELS = {}
 def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
     """The kernel running ``cycles`` V-cycles (the solver launches one a time) over ``levels`` levels whose finest is
     ``nx0`` x ``ny0`` (each coarser one half as large on both axes): the same smoothing, restriction and
-    prolongation as the per-level kernels, every level in global scratch arrays (``q_s``/``a_s``/``u_s``/``b_s``:
-    [w, k, cells of all levels], row-major level after level), phi and the stored arms of the levels packed there
-    once a frame (``pack_block_level``); ``first_level`` is the block level's index in the hierarchy (0: its
-    finest level takes its arms from phi, as the finest level of the hierarchy does). The block level can be any
-    level, the finest included: then one launch is a whole V-cycle of a slice.
+    prolongation as the per-level kernels, every level in global scratch arrays (``r_s``/``d_s``/``u_s``/``b_s``:
+    [w, k, cells of all levels], row-major level after level), the levels' rows packed there once a frame
+    (``pack_block_level``: the neighbours' weights and W, so no pass rebuilds a row from arms or phi, which kept
+    the kernel's registers within the 64 a thread that 1024 threads allow; built from rows, the kernel spilled ~2
+    KB a thread). The block level can be any level, the finest included: then one launch is a whole V-cycle of a
+    slice.
     One thread block per (world, slice); the passes are separated by block barriers, so no two threads ever race:
     a colour's cells only read the other colour, the restriction and the prolongation only read the level they do
     not write. ``fmg`` = 1: instead of the V-cycles from the guess, the full-multigrid start of
@@ -1441,14 +1481,12 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
         smooth_omega: wp.float64,
         coarse_omega: wp.float64,
         correction_scale: wp.float64,
-        s_min: wp.float64,
         norms: int,
-        first_level: int,
         rhs: wp.array4d(dtype=wp.float64),
         dirichlet: wp.array2d(dtype=int),
         active: wp.array(dtype=int),
-        q_s: wp.array3d(dtype=float),
-        a_s: wp.array3d(dtype=wp.vec4),
+        r_s: wp.array3d(dtype=wp.vec4d),
+        d_s: wp.array3d(dtype=wp.float64),
         u_s: wp.array3d(dtype=wp.float64),
         b_s: wp.array3d(dtype=wp.float64),
         # Out:
@@ -1461,12 +1499,11 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
                 wp.tile_store(norm_parts_out[w, k], wp.tile_zeros(shape=2, dtype=wp.float64))
             return
         bd = wp.block_dim()
-        d = dirichlet[w, k]
-        gs = ghost_sign(d)
+        gs = ghost_sign(dirichlet[w, k])
         zero = wp.float64(0.0)
         flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
-        Q = q_s[w, k]
-        A = a_s[w, k]
+        R = r_s[w, k]
+        D = d_s[w, k]
         U = u_s[w, k]
         B = b_s[w, k]
         n0 = NX0 * NY0
@@ -1479,18 +1516,12 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
             U[c] = u0
             B[c] = rhs[w, k, iy, ix]
         block_barrier(flag)
-        arms0 = int(0)  # the block level's rows: stored arms unless it is the finest level
-        if first_level > 0:
-            arms0 = 1
         passes = cycles
         if fmg == 1:  # b (u = 0: the residual) restricted down to the coarsest level, then one V-cycle a level
             passes = LEVELS
             off = int(0)
             for lev in range(LEVELS - 1):
-                arms_f = arms0
-                if lev > 0:
-                    arms_f = 1
-                slice_restrict(Q, A, U, B, off, NX0 >> lev, NY0 >> lev, arms_f, d, s_min, lane, bd, flag)
+                slice_restrict(R, D, U, B, off, NX0 >> lev, NY0 >> lev, lane, bd, flag)
                 off += (NX0 >> lev) * (NY0 >> lev)
         for p in range(passes):
             top = int(0)
@@ -1509,21 +1540,15 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
                     lev = top + 2 * (depth - 1) - step
                 lnx = NX0 >> lev
                 lny = NY0 >> lev
-                arms_on = arms0
-                if lev > 0:
-                    arms_on = 1
                 if step >= depth:  # back up one level; u += the prolonged correction of the level below
                     loff -= lnx * lny
                     slice_prolong(U, loff, lnx, lny, correction_scale, gs, lane, bd, flag)
-                    slice_smooth(Q, A, U, B, loff, lnx, lny, arms_on, post_smooth, smooth_omega, d, s_min, lane, bd,
-                                 flag)
+                    slice_smooth(R, D, U, B, loff, lnx, lny, post_smooth, smooth_omega, lane, bd, flag)
                 elif step == depth - 1:
-                    slice_smooth(Q, A, U, B, loff, lnx, lny, arms_on, coarse_sweeps, coarse_omega, d, s_min, lane,
-                                 bd, flag)
+                    slice_smooth(R, D, U, B, loff, lnx, lny, coarse_sweeps, coarse_omega, lane, bd, flag)
                 else:
-                    slice_smooth(Q, A, U, B, loff, lnx, lny, arms_on, pre_smooth, smooth_omega, d, s_min, lane, bd,
-                                 flag)
-                    slice_restrict(Q, A, U, B, loff, lnx, lny, arms_on, d, s_min, lane, bd, flag)
+                    slice_smooth(R, D, U, B, loff, lnx, lny, pre_smooth, smooth_omega, lane, bd, flag)
+                    slice_restrict(R, D, U, B, loff, lnx, lny, lane, bd, flag)
                     loff += lnx * lny
         r2 = zero
         b2 = zero
@@ -1532,7 +1557,7 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
             ix = c - iy * NX0
             u_out[w, k, iy, ix] = U[c]
             if norms == 1:
-                r = tile_residual(Q, A, U, B, c, NX0, NY0, iy, ix, d, s_min, arms0)
+                r = packed_residual(R, D, U, B, c, NX0)
                 r2 += r * r
                 b2 += B[c] * B[c]
         if norms == 1:  # this slice's sums; reduce_norms adds the slices in a fixed order

@@ -371,8 +371,8 @@ class PoissonSafetyFunction:
             cells = sum(lev.nx * lev.ny for lev in self._levels[self._block_level:])
             self._slice_block_dim = _SLICE_BLOCK_DIM  # the kernel's launch bound: launches use this one
             self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, self._slice_block_dim)
-            self._block_scratch = (wp.zeros((n, K, cells), dtype=float, device=dev),
-                                   wp.zeros((n, K, cells), dtype=wp.vec4, device=dev),
+            self._block_scratch = (wp.zeros((n, K, cells), dtype=wp.vec4d, device=dev),
+                                   wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev))
             # A block level that is the finest: each V-cycle is one launch, which writes the norms' per-slice
@@ -807,8 +807,7 @@ class PoissonSafetyFunction:
 
     def _lift_slices(self, source: str, count: int) -> None:
         """Clearance (occupancy: initial value and the boundary sweep over ``count`` lanes), the coarse levels'
-        phi and stored arms, plain-cell masks (CPU), the block V-cycle's levels packed into its scratch and the
-        region statistics."""
+        phi and stored arms, plain-cell masks (CPU) and the region statistics."""
         cfg, mc, dev, n = self.config, self.map_config, self.device, self.nworld
         K, nx, ny, res = cfg.num_theta, mc.nx, mc.ny, mc.resolution
         phi = self._levels[0].phi
@@ -834,13 +833,6 @@ class PoissonSafetyFunction:
             for lev in self._levels:  # plain-cell masks (read by the CPU row and slice kernels)
                 wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, 1), device=dev,
                           inputs=[1, lev.phi, *self._arms(lev)], outputs=[lev.regular])
-        if self._block_level is not None:  # the block V-cycle's levels, packed into its scratch
-            offset = 0
-            for lev in self._levels[self._block_level:]:
-                wp.launch(kpois.pack_block_level, dim=(n, K, lev.ny, lev.nx), device=dev,
-                          inputs=[offset, lev.phi, *self._arms(lev)],
-                          outputs=[self._block_scratch[0], self._block_scratch[1]])
-                offset += lev.nx * lev.ny
         if dev.is_cuda:
             blocks = -(-nx * ny // _BLOCK_DIM)
             wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, blocks), block_dim=_BLOCK_DIM,
@@ -851,7 +843,8 @@ class PoissonSafetyFunction:
             wp.launch(kpois.measure_regions, dim=(n, K, ny), device=dev, inputs=[res, phi], outputs=[self._stats])
 
     def _rhs_slices(self) -> None:
-        """Right-hand side and the initial guess (the previous solution shifted, rescaled per region)."""
+        """Right-hand side, the initial guess (the previous solution shifted, rescaled per region) and the block
+        V-cycle's rows (after the forcing: the border's rows depend on its Dirichlet flag)."""
         cfg, dev, n = self.config, self.device, self.nworld
         top = self._levels[0]
         lanes = self._lanes(top.nx)
@@ -863,6 +856,13 @@ class PoissonSafetyFunction:
         wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
                   inputs=[lanes, self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
                   outputs=[top.u])
+        if self._block_level is not None:  # the block V-cycle's levels' rows, packed into its scratch
+            offset = 0
+            for lev in self._levels[self._block_level:]:
+                wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
+                          inputs=[offset, wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev), self._dirichlet],
+                          outputs=[self._block_scratch[0], self._block_scratch[1]])
+                offset += lev.nx * lev.ny
 
     def _dhdt_slices(self) -> None:
         top = self._levels[0]
@@ -1069,8 +1069,7 @@ class PoissonSafetyFunction:
                             device=self.device,
                             inputs=[1, int(fmg), cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
                                     wp.float64(self._smooth_omega), wp.float64(last.omega),
-                                    wp.float64(self._correction_scale), wp.float64(cfg.min_fraction), int(norms),
-                                    li, lev.rhs, self._dirichlet, self._active, *self._block_scratch],
+                                    wp.float64(self._correction_scale), int(norms), lev.rhs, self._dirichlet, self._active, *self._block_scratch],
                             outputs=[lev.u, self._slice_norm_parts])
             if norms:
                 wp.launch_tiled(kpois.reduce_norms, dim=(self.nworld,), block_dim=_BLOCK_DIM, device=self.device,
