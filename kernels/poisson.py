@@ -1372,6 +1372,20 @@ def slice_prolong(U: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, 
     block_barrier(flag)
 
 
+@wp.func
+def slice_level_step(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
+                     B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, prolong: int, sweeps: int,
+                     om: wp.float64, restrict: int, scale: wp.float64, gs: wp.float64, lane: int, bd: int, flag: Any):
+    """One step of a V-cycle on the level at ``loff``: with ``prolong`` u += the prolonged correction of the next
+    level first, then ``sweeps`` sweeps, then with ``restrict`` the residual restricted to the next level (one
+    place for all the block V-cycle's passes, so the kernel inlines each once)."""
+    if prolong == 1:
+        slice_prolong(U, loff, lnx, lny, scale, gs, lane, bd, flag)
+    slice_smooth(R, D, U, B, loff, lnx, lny, sweeps, om, lane, bd, flag)
+    if restrict == 1:
+        slice_restrict(R, D, U, B, loff, lnx, lny, lane, bd, flag)
+
+
 @wp.kernel
 def pack_block_level(
     # In:
@@ -1521,34 +1535,43 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
             passes = LEVELS
             off = int(0)
             for lev in range(LEVELS - 1):
-                slice_restrict(R, D, U, B, off, NX0 >> lev, NY0 >> lev, lane, bd, flag)
+                slice_level_step(R, D, U, B, off, NX0 >> lev, NY0 >> lev, 0, 0, smooth_omega, 1, correction_scale,
+                                 gs, lane, bd, flag)
                 off += (NX0 >> lev) * (NY0 >> lev)
         for p in range(passes):
             top = int(0)
-            toff = int(0)
-            if fmg == 1:
+            loff = int(0)
+            if fmg == 1:  # from level top; its u is 0, the coarser level's solution is prolonged first
                 top = LEVELS - 1 - p
                 for m in range(top):
-                    toff += (NX0 >> m) * (NY0 >> m)
-                if top < LEVELS - 1:  # the coarser level's solution, prolonged (this level's u is 0)
-                    slice_prolong(U, toff, NX0 >> top, NY0 >> top, correction_scale, gs, lane, bd, flag)
+                    loff += (NX0 >> m) * (NY0 >> m)
             depth = LEVELS - top
-            loff = toff
             for step in range(2 * depth - 1):
+                # down (pre-smoothing, restriction), the coarsest level (its sweeps), up (prolongation, post-smoothing)
                 lev = top + step
+                up = int(0)
                 if step >= depth:
                     lev = top + 2 * (depth - 1) - step
+                    up = 1
                 lnx = NX0 >> lev
                 lny = NY0 >> lev
-                if step >= depth:  # back up one level; u += the prolonged correction of the level below
+                prolong = up
+                sweeps = post_smooth
+                om = smooth_omega
+                restrict = int(0)
+                if up == 1:
                     loff -= lnx * lny
-                    slice_prolong(U, loff, lnx, lny, correction_scale, gs, lane, bd, flag)
-                    slice_smooth(R, D, U, B, loff, lnx, lny, post_smooth, smooth_omega, lane, bd, flag)
                 elif step == depth - 1:
-                    slice_smooth(R, D, U, B, loff, lnx, lny, coarse_sweeps, coarse_omega, lane, bd, flag)
+                    sweeps = coarse_sweeps
+                    om = coarse_omega
                 else:
-                    slice_smooth(R, D, U, B, loff, lnx, lny, pre_smooth, smooth_omega, lane, bd, flag)
-                    slice_restrict(R, D, U, B, loff, lnx, lny, lane, bd, flag)
+                    sweeps = pre_smooth
+                    restrict = 1
+                    if step == 0 and fmg == 1 and top < LEVELS - 1:
+                        prolong = 1
+                slice_level_step(R, D, U, B, loff, lnx, lny, prolong, sweeps, om, restrict, correction_scale, gs,
+                                 lane, bd, flag)
+                if restrict == 1:
                     loff += lnx * lny
         r2 = zero
         b2 = zero
