@@ -457,12 +457,12 @@ def restrict_residual(
     level's (see ``stencil``; ``regular`` is not read). Launch over the coarse grid."""
     w, k, iy, ix = wp.tid()
     d = dirichlet[w, k]
-    fy = 2 * iy
-    fx = 2 * ix
-    rhs_coarse_out[w, k, iy, ix] = (cell_residual(s_min, phi, arms, use_arms, u, rhs, d, w, k, fy, fx)
-                                    + cell_residual(s_min, phi, arms, use_arms, u, rhs, d, w, k, fy, fx + 1)
-                                    + cell_residual(s_min, phi, arms, use_arms, u, rhs, d, w, k, fy + 1, fx)
-                                    + cell_residual(s_min, phi, arms, use_arms, u, rhs, d, w, k, fy + 1, fx + 1))
+    r = wp.float64(0.0)
+    # The children one after another in a loop Warp does not unroll (its bound is not a constant): one inlined
+    # residual instead of four, 98 registers a thread instead of 176 (sm_90), so twice the blocks fit an SM.
+    for q in range(4 + 0 * d):
+        r += cell_residual(s_min, phi, arms, use_arms, u, rhs, d, w, k, 2 * iy + q // 2, 2 * ix + q % 2)
+    rhs_coarse_out[w, k, iy, ix] = r
     u_coarse_out[w, k, iy, ix] = wp.float64(0.0)
 
 

@@ -565,6 +565,53 @@ def _solved(device, n=(76, 52), K=3, seed=21):
     return psf
 
 
+def test_cell_kernels_match_the_row_kernels(device):
+    """The per-cell CUDA forms (``sweep``, ``restrict_residual``, ``prolong_add``) against the row forms the CPU
+    runs (``sweep_slices``, ``restrict_residual_rows``, ``prolong_add_rows``, the plain-cell mask left at 0 so that
+    every cell takes the general row) on every level, on whichever device the test runs: the cell forms run only on
+    CUDA inside the solver, so this is where the CPU checks them."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kpois
+
+    psf = _solved(device)
+    n, K = psf.nworld, psf.config.num_theta
+    s_min = wp.float64(psf.config.min_fraction)
+    rng = np.random.default_rng(3)
+    for lev, coarse in zip(psf._levels[:-1], psf._levels[1:]):
+        plain = wp.zeros(lev.u.shape, dtype=wp.uint8, device=device)  # no plain-cell shortcut
+        u0 = rng.normal(size=lev.u.shape)
+        args = [s_min, lev.phi, *psf._arms(lev)]
+        out = []
+        for cells in (True, False):
+            u = wp.array(u0, dtype=wp.float64, device=device)
+            rc = wp.zeros(coarse.u.shape, dtype=wp.float64, device=device)
+            uc = wp.full(coarse.u.shape, 7.0, dtype=wp.float64, device=device)
+            if cells:
+                wp.launch(kpois.restrict_residual, dim=rc.shape, device=device,
+                          inputs=[*args, u, lev.rhs, psf._dirichlet, plain], outputs=[rc, uc])
+                for color in (0, 1):
+                    wp.launch(kpois.sweep, dim=(n, K, lev.ny, (lev.nx + 1) // 2), device=device,
+                              inputs=[color, wp.float64(1.2), *args, lev.rhs, psf._dirichlet, psf._active],
+                              outputs=[u])
+            else:
+                wp.launch(kpois.restrict_residual_rows, dim=rc.shape[:3], device=device,
+                          inputs=[*args, u, lev.rhs, psf._dirichlet, plain], outputs=[rc, uc])
+                wp.launch(kpois.sweep_slices, dim=(n, K), device=device,
+                          inputs=[1, wp.float64(1.2), *args, lev.rhs, psf._dirichlet, psf._active, plain],
+                          outputs=[u])
+            e = wp.array(rc.numpy() * 0.5, dtype=wp.float64, device=device)  # a coarse correction to prolong
+            wp.launch(kpois.prolong_add if cells else kpois.prolong_add_rows,
+                      dim=(n, K, lev.ny, lev.nx) if cells else (n, K, lev.ny), device=device,
+                      inputs=[wp.float64(0.9), e, psf._dirichlet, psf._active], outputs=[u])
+            out.append((rc.numpy(), uc.numpy(), u.numpy()))
+        (rc_a, uc_a, u_a), (rc_b, uc_b, u_b) = out
+        assert np.abs(rc_b).max() > 0 and not np.allclose(u_b, u0)  # a real residual and a real sweep
+        assert np.allclose(rc_a, rc_b, rtol=0, atol=1e-12 * np.abs(rc_b).max())
+        assert np.all(uc_a == 0) and np.all(uc_b == 0)
+        assert np.allclose(u_a, u_b, rtol=0, atol=1e-12 * np.abs(u_b).max())
+
+
 @pytest.mark.parametrize("sweeps,tile", [(1, 16), (2, 16), (3, 16), (2, 8), (4, 32)])
 @pytest.mark.parametrize("with_correction", [False, True])
 def test_tile_smoother_gives_the_global_red_black_sweeps(device, sweeps, tile, with_correction, monkeypatch):
