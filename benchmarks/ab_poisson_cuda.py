@@ -13,6 +13,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
   gcr        PoissonConfig(acceleration="gcr"): each cycle one GCR(4) iteration preconditioned by the V-cycle
   s11, s12   1 + 1 / 1 + 2 smoothing sweeps
   s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
+  tol3, tol9 tolerance 1e-3 / 1e-9 instead of 1e-6: fewer / more V-cycles, so the frame's cost per V-cycle is the
+             slope between them
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
              ~51 KB of shared memory, above the 48 KB gate: falls back to per-cell sweeps unless
@@ -55,6 +57,8 @@ VARIANTS = {"default": {},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
+            "tol3": {"config": {"tolerance": 1e-3}},
+            "tol9": {"config": {"tolerance": 1e-9}},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},
             "tile_s3": {**TILE, "config": {"pre_smooth": 3, "post_smooth": 3}},
             "tile_t32": {**TILE, "_TILE": 32, "_TILE_BLOCK_DIM": 512}}

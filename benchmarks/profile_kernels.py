@@ -51,7 +51,8 @@ def main():
             wp.synchronize_device(device)
             by_kernel = lambda kernel, kwargs: kernel.key.split("__locals__")[-1] + str(kwargs.get("dim", ""))  # noqa: E731
             s = time.perf_counter()
-            with timed_launches(device, by_kernel, replay=replay) as (acc, cnt):
+            with timed_launches(device, by_kernel, replay=replay,
+                                before_replay=lambda: pipe.poisson._active.fill_(1)) as (acc, cnt):
                 _, field = pipe.update(cl[0], frame_pose(4), 0.25)
                 wp.synchronize_device(device)
                 wall = time.perf_counter() - s
@@ -59,7 +60,7 @@ def main():
         print(f"== {size}x{size}x{K} {label}: frame graph {np.median(graph):.3f} ms (median); kernels ({how}) "
               f"{sum(acc.values()):.3f} ms in {sum(cnt.values())} launches, cycles {field.diagnostics.cycles}, "
               f"uncaptured wall {wall * 1e3:.1f} ms")
-        for key, ms in sorted(acc.items(), key=lambda x: -x[1])[:16]:
+        for key, ms in sorted(acc.items(), key=lambda x: -x[1])[:int(os.environ.get("PROFILE_TOP", "24"))]:
             print(f"  {ms:8.3f} ms {cnt[key]:4d}x {ms / cnt[key] * 1e3:8.1f} us  {key}")
 
 

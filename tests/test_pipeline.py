@@ -172,6 +172,13 @@ def test_timed_launches_counts_every_launch_and_replays_each_in_a_graph(device):
             wp.launch(_add_one, dim=5, inputs=[a], device=device)
     assert count == {"add": 2} and ms["add"] > 0.0
     np.testing.assert_array_equal(a.numpy(), 2 + 2 * 2 * repeats)
+    # before_replay runs before each of the two replays of each launch (none without replays), outside the graph.
+    calls = []
+    with timed_launches(device, lambda kernel, kwargs: "add", replay=repeats,
+                        before_replay=lambda: (calls.append(1), a.zero_())) as (ms, count):
+        wp.launch(_add_one, dim=5, inputs=[a], device=device)
+    assert len(calls) == (2 if repeats else 0)
+    np.testing.assert_array_equal(a.numpy(), repeats if repeats else 2 + 2 * 2 * repeats + 1)
 
 
 def test_stage_profile_puts_every_launch_of_a_frame_in_a_stage(device):

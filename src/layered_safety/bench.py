@@ -569,7 +569,7 @@ of a replay (a memset in the timed graph), so that repeating them stays in bound
 
 
 @contextlib.contextmanager
-def timed_launches(device, key_of, replay: int = 0):
+def timed_launches(device, key_of, replay: int = 0, before_replay=None):
     """Inside the block every ``wp.launch`` / ``wp.launch_tiled`` on ``device`` is timed: yields ``(ms, count)``,
     dicts summing milliseconds and launches per ``key_of(kernel, launch_kwargs)``.
 
@@ -580,7 +580,8 @@ def timed_launches(device, key_of, replay: int = 0):
     timed (CUDA events around it), so ``ms`` gets its device time inside a graph, launch gap included, as in the
     frame's own graph; ``ms`` is filled at the end of the block. The replays run on the state the block left (they
     change it: use it for timing only); the data-dependent work of a kernel is then that of the block's last
-    state, and copies (``wp.copy``) are not counted."""
+    state, and copies (``wp.copy``) are not counted. ``before_replay``: called before each replay of each launch
+    (e.g. to mark a solver's worlds active again, since a converged world's kernels return at once)."""
     device = wp.get_device(device)
     replay = replay if device.is_cuda else 0
     if device.is_cuda:
@@ -618,20 +619,24 @@ def timed_launches(device, key_of, replay: int = 0):
         for name, orig in originals.items():
             setattr(wp, name, orig)
     for orig, kernel, args, kwargs, key in recorded:
-        ms[key] = ms.get(key, 0.0) + _replay_ms(device, replay, orig, kernel, args, kwargs, e0, e1)
+        ms[key] = ms.get(key, 0.0) + _replay_ms(device, replay, orig, kernel, args, kwargs, e0, e1, before_replay)
 
 
-def _replay_ms(device, repeats, launch, kernel, args, kwargs, e0, e1) -> float:
-    """Device time of one launch inside a graph, milliseconds: the mean of ``repeats`` captured launches."""
+def _replay_ms(device, repeats, launch, kernel, args, kwargs, e0, e1, before=None) -> float:
+    """Device time of one launch inside a graph, milliseconds: the mean of ``repeats`` captured launches
+    (``before()``, if given, runs before each replay, outside the timed region)."""
     zero = any(kernel.key.startswith(n) for n in _REPLAY_ZERO_FIRST_OUTPUT)
     with wp.ScopedCapture(device=device) as capture:
         for _ in range(repeats):
             if zero:
                 kwargs["outputs"][0].zero_()
             launch(kernel, *args, **kwargs)
-    wp.capture_launch(capture.graph)
-    device.stream.record_event(e0)
-    wp.capture_launch(capture.graph)
+    for timed in (False, True):
+        if before is not None:
+            before()
+        if timed:
+            device.stream.record_event(e0)
+        wp.capture_launch(capture.graph)
     device.stream.record_event(e1)
     wp.synchronize_event(e1)
     return wp.get_event_elapsed_time(e0, e1) / repeats
@@ -660,7 +665,9 @@ def profile_stages(device, nx: int, ny: int, num_theta: int, num_points: int, fr
     # A replay changes the state (sweeps and corrections applied again, the map integrated again), so only one
     # frame is profiled that way: its figures are already means of 2 x replay launches each.
     for _ in range(1 if replay and device.is_cuda else frames):
-        with timed_launches(device, lambda kernel, kwargs: _stage_of(kernel.key), replay=replay) as (ms, launches):
+        # Each replay starts with every world active: a converged world's solver kernels return at once.
+        with timed_launches(device, lambda kernel, kwargs: _stage_of(kernel.key), replay=replay,
+                            before_replay=lambda: pipe.poisson._active.fill_(1)) as (ms, launches):
             m, f = pipe.update(*src.next())
         per_frame.append(ms)
     d = f.diagnostics
