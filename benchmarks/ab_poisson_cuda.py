@@ -13,6 +13,7 @@ Variants of the committed code, switched at run time through module knobs (no fi
   gcr        PoissonConfig(acceleration="gcr"): each cycle one GCR(4) iteration preconditioned by the V-cycle
   s11, s12   1 + 1 / 1 + 2 smoothing sweeps
   s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
+  c2, c3     2 / 3 V-cycles (each with its norms and check) per iteration of the convergence loop
   tol3, tol9 tolerance 1e-3 / 1e-9 instead of 1e-6: fewer / more V-cycles, so the frame's cost per V-cycle is the
              slope between them
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
@@ -57,6 +58,8 @@ VARIANTS = {"default": {},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
+            "c2": {"_CYCLES_PER_CHECK": 2},
+            "c3": {"_CYCLES_PER_CHECK": 3},
             "tol3": {"config": {"tolerance": 1e-3}},
             "tol9": {"config": {"tolerance": 1e-9}},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},

@@ -1061,7 +1061,10 @@ def check_convergence(
     then the loop state [continue, mode (1 multigrid, 0 SOR), sweeps, cycles, fallback, slow cycles].
     Multigrid falls back to SOR after ``slow_limit`` cycles in a row that shrink the worst residual by less than
     ``slow_ratio`` (or grow it).
-    Launch with dim 1."""
+    Does nothing once the loop has ended (``state_out[0]`` = 0: a chunk of several cycles, see
+    ``poisson._CYCLES_PER_CHECK``). Launch with dim 1."""
+    if state_out[0] == 0:
+        return
     nw = r2.shape[0]
     mode = state_out[1]
     if mode == 1:

@@ -565,6 +565,28 @@ def _solved(device, n=(76, 52), K=3, seed=21):
     return psf
 
 
+@pytest.mark.parametrize("cfg", [{}, {"acceleration": "gcr"}, {"solver": "sor"}])
+def test_several_cycles_per_check_give_the_same_solve(device, monkeypatch, cfg):
+    """``_CYCLES_PER_CHECK`` > 1 (several V-cycles a loop iteration): the same h, V-cycles and sweeps as one a
+    check; the cycles after convergence change nothing (the check is then a no-op, the solver kernels return)."""
+    import layered_safety.poisson as P
+
+    runs = []
+    for chunk in (1, 3):
+        monkeypatch.setattr(P, "_CYCLES_PER_CHECK", chunk)
+        mc = ls.MapConfig(size_cells=(64, 48), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
+                                       device=device, nworld=2)
+        rng = np.random.default_rng(5)
+        maps = np.stack([random_map(rng, 64, blobs=3 + 5 * w)[:48, :64] for w in range(2)]).astype(np.float32)
+        fields = psf.update_batch(maps, np.zeros((2, 2)), 0.0)
+        runs.append([(f.values.numpy().copy(), f.diagnostics.cycles, f.diagnostics.sweeps, f.converged,
+                      f.diagnostics.residual) for f in fields])
+    for a, b in zip(*runs):
+        assert a[1:] == b[1:] and a[3]
+        np.testing.assert_array_equal(a[0], b[0])
+
+
 def test_cell_kernels_match_the_row_kernels(device):
     """The per-cell CUDA forms (``sweep``, ``restrict_residual``, ``prolong_add``) against the row forms the CPU
     runs (``sweep_slices``, ``restrict_residual_rows``, ``prolong_add_rows``, the plain-cell mask left at 0 so that

@@ -142,6 +142,10 @@ _SLOW_RATIO = 0.7
 """A V-cycle that shrinks the residual by less than this factor counts as slow ..."""
 _SLOW_LIMIT = 2
 """... and this many slow cycles in a row switch the solve to SOR."""
+_CYCLES_PER_CHECK = 1
+"""V-cycles (each with its residual norms and check) per iteration of the convergence loop's
+``capture_while``: more amortise the loop's conditional node over several cycles, at the cost of up to this many
+minus one no-op cycles after convergence."""
 _BLOCK_CELLS = {"cuda": 1024, "cpu": 1024}
 """By device kind: the coarse end of the hierarchy, from the first level of at most this many cells per slice
 down, runs as one block V-cycle per launch, one thread block per (world, slice). A value at least the finest
@@ -937,6 +941,13 @@ class PoissonSafetyFunction:
                   outputs=[lev.u])
 
     def _solve_chunk(self) -> None:
+        """The body of the convergence loop: ``_CYCLES_PER_CHECK`` times a V-cycle (or an SOR chunk), the residual
+        norms and the check (which does nothing once the loop has ended, so the chunk's later cycles are then
+        no-ops: every solver kernel returns at once for a converged world)."""
+        for _ in range(_CYCLES_PER_CHECK):
+            self._solve_step()
+
+    def _solve_step(self) -> None:
         cfg = self.config
         wp.capture_if(self._mode, on_true=self._vcycle_top if self._gcr is None else self._gcr_step,
                       on_false=self._sor_chunk)
