@@ -233,6 +233,148 @@ def sweep(
     relax_cell(omega, s_min, phi, arms, use_arms, rhs, dirichlet[w, k], u_out, w, k, iy, ix)
 
 
+@wp.func
+def packed_relax_cell(rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=wp.float64),
+                      rhs: wp.array4d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int,
+                      ix: int, old: wp.float64, omega: wp.float64):
+    """``relax_cell`` of a finest-level cell from its packed row (``row_weights``; W = 0: pinned)."""
+    slot = iy * u.shape[3] + ix
+    W = diag[w, k, slot]
+    if W == wp.float64(0.0):
+        u[w, k, iy, ix] = W
+        return
+    c = rows[w, k, slot]
+    zero = wp.float64(0.0)
+    ul = zero
+    ur = zero
+    ud = zero
+    uu = zero
+    if c[0] != zero:
+        ul = u[w, k, iy, ix - 1]
+    if c[1] != zero:
+        ur = u[w, k, iy, ix + 1]
+    if c[2] != zero:
+        ud = u[w, k, iy - 1, ix]
+    if c[3] != zero:
+        uu = u[w, k, iy + 1, ix]
+    S = c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu
+    u[w, k, iy, ix] = old + omega * ((S - rhs[w, k, iy, ix]) / W - old)
+
+
+@wp.func
+def packed_cell_residual(regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dtype=wp.vec4d),
+                         diag: wp.array3d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64),
+                         rhs: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int):
+    """``fine_residual`` of a finest-level cell from its plain-cell mask and packed row (``sweep_packed``)."""
+    if regular[w, k, iy, ix] == wp.uint8(1):
+        return plain_residual(u, rhs, w, k, iy, ix)
+    slot = iy * u.shape[3] + ix
+    W = diag[w, k, slot]
+    if W == wp.float64(0.0):
+        return -u[w, k, iy, ix]
+    c = rows[w, k, slot]
+    zero = wp.float64(0.0)
+    ul = zero
+    ur = zero
+    ud = zero
+    uu = zero
+    if c[0] != zero:
+        ul = u[w, k, iy, ix - 1]
+    if c[1] != zero:
+        ur = u[w, k, iy, ix + 1]
+    if c[2] != zero:
+        ud = u[w, k, iy - 1, ix]
+    if c[3] != zero:
+        uu = u[w, k, iy + 1, ix]
+    return rhs[w, k, iy, ix] - (c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu - W * u[w, k, iy, ix])
+
+
+@wp.kernel
+def residual_norms_packed(
+    # In:
+    regular: wp.array4d(dtype=wp.uint8),
+    rows: wp.array3d(dtype=wp.vec4d),
+    diag: wp.array3d(dtype=wp.float64),
+    u: wp.array4d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    # Out:
+    parts_out: wp.array3d(dtype=wp.float64),
+):
+    """``residual_norms_cells`` from the finest level's packed rows (``sweep_packed``)."""
+    w, blk, lane = wp.tid()
+    K = u.shape[1]
+    ny = u.shape[2]
+    nx = u.shape[3]
+    i = blk * wp.block_dim() + lane
+    r2 = wp.float64(0.0)
+    b2 = wp.float64(0.0)
+    if i < K * ny * nx:
+        k = i // (ny * nx)
+        rem = i - k * ny * nx
+        iy = rem // nx
+        ix = rem - iy * nx
+        b = rhs[w, k, iy, ix]
+        r = packed_cell_residual(regular, rows, diag, u, rhs, w, k, iy, ix)
+        r2 = r * r
+        b2 = b * b
+    wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
+    wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(b2)), offset=1)
+
+
+@wp.kernel
+def restrict_residual_packed(
+    # In:
+    regular: wp.array4d(dtype=wp.uint8),
+    rows: wp.array3d(dtype=wp.vec4d),
+    diag: wp.array3d(dtype=wp.float64),
+    u: wp.array4d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    # Out:
+    rhs_coarse_out: wp.array4d(dtype=wp.float64),
+    u_coarse_out: wp.array4d(dtype=wp.float64),
+):
+    """``restrict_residual`` of the finest level from its packed rows (``sweep_packed``). Launch over the coarse
+    grid."""
+    w, k, iy, ix = wp.tid()
+    r = wp.float64(0.0)
+    for q in range(4 + 0 * ix):  # not unrolled (see restrict_residual)
+        r += packed_cell_residual(regular, rows, diag, u, rhs, w, k, 2 * iy + q // 2, 2 * ix + q % 2)
+    rhs_coarse_out[w, k, iy, ix] = r
+    u_coarse_out[w, k, iy, ix] = wp.float64(0.0)
+
+
+@wp.kernel
+def sweep_packed(
+    # In:
+    color: int,
+    omega: wp.float64,
+    regular: wp.array4d(dtype=wp.uint8),
+    rows: wp.array3d(dtype=wp.vec4d),
+    diag: wp.array3d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    active: wp.array(dtype=int),
+    # Out:
+    u_out: wp.array4d(dtype=wp.float64),
+):
+    """``sweep`` of the finest level on CUDA from its plain-cell mask and its packed rows (``pack_block_level``
+    into [w, k, iy * nx + ix], once a frame): a plain cell reads one byte and its five values, any other its
+    packed row, so no thread rebuilds a cut-cell row from phi (divisions on every cut cell, every half sweep,
+    and the registers of both row forms). The same values as ``sweep``. Launch over [w, k, iy, half row]."""
+    w, k, iy, jx = wp.tid()
+    if active[w] == 0:
+        return
+    nx = u_out.shape[3]
+    ix = 2 * jx + ((iy + color) % 2)
+    if ix >= nx:
+        return
+    old = u_out[w, k, iy, ix]
+    if regular[w, k, iy, ix] == wp.uint8(1):
+        S = u_out[w, k, iy, ix - 1] + u_out[w, k, iy, ix + 1] + u_out[w, k, iy - 1, ix] + u_out[w, k, iy + 1, ix]
+        u_out[w, k, iy, ix] = old + omega * ((S - rhs[w, k, iy, ix]) / wp.float64(4.0) - old)
+    else:
+        packed_relax_cell(rows, diag, rhs, u_out, w, k, iy, ix, old, omega)
+
+
 @wp.kernel
 def sweep_slices(
     # In:

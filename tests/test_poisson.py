@@ -634,6 +634,78 @@ def test_cell_kernels_match_the_row_kernels(device):
         assert np.allclose(u_a, u_b, rtol=0, atol=1e-12 * np.abs(u_b).max())
 
 
+def test_packed_sweep_is_the_sweep_of_the_finest_level(device):
+    """``sweep_packed`` (CUDA's finest-level sweep: the plain-cell mask and the rows ``pack_block_level`` packs
+    once a frame) gives ``sweep``'s values, on a map with cut cells, pinned cells and both borders."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kpois
+
+    for border in ("dirichlet", "neumann"):
+        nx, ny = 76, 52
+        occ = random_map(np.random.default_rng(8), nx)[:ny, :nx]
+        mc = ls.MapConfig(size_cells=(nx, ny), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3, border=border),
+                                       device=device)
+        psf.solve(occ, (0.0, 0.0))
+        psf._active.fill_(1)
+        top, n, K = psf._levels[0], psf.nworld, psf.config.num_theta
+        phi = top.phi.numpy()
+        phi[0, 1, 20, 30] = 0.0  # a pinned cell (phi = 0)
+        top.phi.assign(phi)
+        s_min = wp.float64(psf.config.min_fraction)
+        rows = wp.zeros((n, K, nx * ny), dtype=wp.vec4d, device=device)
+        diag = wp.zeros((n, K, nx * ny), dtype=wp.float64, device=device)
+        plain = wp.zeros(top.u.shape, dtype=wp.uint8, device=device)
+        wp.launch(kpois.pack_block_level, dim=(n, K, ny, nx), device=device,
+                  inputs=[0, s_min, top.phi, *psf._arms(top), psf._dirichlet], outputs=[rows, diag])
+        wp.launch(kpois.mark_regular, dim=(n, K, ny, nx), device=device, inputs=[nx, top.phi, *psf._arms(top)],
+                  outputs=[plain])
+        d = diag.numpy()
+        assert (d == 0).any() and ((d > 0) & (d != 4)).any() and plain.numpy().any()  # pinned, cut and plain rows
+        u0 = np.random.default_rng(1).normal(size=top.u.shape)
+        out = []
+        for packed in (False, True):
+            u = wp.array(u0, dtype=wp.float64, device=device)
+            for color in (0, 1, 0, 1):
+                if packed:
+                    wp.launch(kpois.sweep_packed, dim=(n, K, ny, (nx + 1) // 2), device=device,
+                              inputs=[color, wp.float64(1.3), plain, rows, diag, top.rhs, psf._active], outputs=[u])
+                else:
+                    wp.launch(kpois.sweep, dim=(n, K, ny, (nx + 1) // 2), device=device,
+                              inputs=[color, wp.float64(1.3), s_min, top.phi, *psf._arms(top), top.rhs,
+                                      psf._dirichlet, psf._active], outputs=[u])
+            out.append(u.numpy())
+        assert not np.allclose(out[0], u0)
+        np.testing.assert_allclose(out[1], out[0], rtol=0, atol=1e-13 * np.abs(out[0]).max())
+        # The residual's two other packed forms: the norms' block partials and the restriction.
+        u = wp.array(u0, dtype=wp.float64, device=device)
+        bd = 256 if wp.get_device(device).is_cuda else 1  # Warp runs blocks of one thread on the CPU
+        blocks = -(-K * ny * nx // bd)
+        coarse = psf._levels[1]
+        res = []
+        for packed in (False, True):
+            parts = wp.zeros((n, blocks, 2), dtype=wp.float64, device=device)
+            rc = wp.zeros(coarse.u.shape, dtype=wp.float64, device=device)
+            uc = wp.full(coarse.u.shape, 3.0, dtype=wp.float64, device=device)
+            if packed:
+                wp.launch_tiled(kpois.residual_norms_packed, dim=(n, blocks), block_dim=bd, device=device,
+                                inputs=[plain, rows, diag, u, top.rhs], outputs=[parts])
+                wp.launch(kpois.restrict_residual_packed, dim=rc.shape, device=device,
+                          inputs=[plain, rows, diag, u, top.rhs], outputs=[rc, uc])
+            else:
+                wp.launch_tiled(kpois.residual_norms_cells, dim=(n, blocks), block_dim=bd, device=device,
+                                inputs=[s_min, top.phi, u, top.rhs, psf._dirichlet], outputs=[parts])
+                wp.launch(kpois.restrict_residual, dim=rc.shape, device=device,
+                          inputs=[s_min, top.phi, *psf._arms(top), u, top.rhs, psf._dirichlet, plain],
+                          outputs=[rc, uc])
+            res.append((parts.numpy().sum(axis=1), rc.numpy(), uc.numpy()))
+        (pa, ra, ua), (pb, rb, ub) = res
+        assert pa[0, 0] > 0 and np.abs(ra).max() > 0 and np.all(ua == 0) and np.all(ub == 0)
+        np.testing.assert_allclose(pb, pa, rtol=1e-12)
+        np.testing.assert_allclose(rb, ra, rtol=0, atol=1e-12 * np.abs(ra).max())
+
+
 @pytest.mark.parametrize("sweeps,tile", [(1, 16), (2, 16), (3, 16), (2, 8), (4, 32)])
 @pytest.mark.parametrize("with_correction", [False, True])
 def test_tile_smoother_gives_the_global_red_black_sweeps(device, sweeps, tile, with_correction, monkeypatch):

@@ -367,6 +367,9 @@ class PoissonSafetyFunction:
         self._fused_norms = self._tile_smoother
         tiles0 = -(-ny // _TILE) * -(-nx // _TILE)
         self._tile_norm_parts = wp.zeros((n, K * tiles0, 2), dtype=wp.float64, device=dev)
+        # CUDA: the finest level's rows packed once a frame (pack_block_level) with its plain-cell mask, for its
+        # sweeps (sweep_packed), unless the finest level is in the block V-cycle or the tile smoother.
+        self._rows0 = None
         self._block_kernel = None
         self._block_scratch = None
         if self._block_level is not None:
@@ -383,6 +386,9 @@ class PoissonSafetyFunction:
             # partial sums too (added in a fixed order by reduce_norms).
             self._fused_norms = self._fused_norms or self._block_level == 0
             self._slice_norm_parts = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
+        if dev.is_cuda and self._block_level != 0 and not self._tile_smoother:
+            self._rows0 = (wp.zeros((n, K, nx * ny), dtype=wp.vec4d, device=dev),
+                           wp.zeros((n, K, nx * ny), dtype=wp.float64, device=dev))
         shape = (n, K, ny, nx)
         self._u_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._dhdt = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -860,6 +866,12 @@ class PoissonSafetyFunction:
         wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
                   inputs=[lanes, self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
                   outputs=[top.u])
+        if self._rows0 is not None:  # the finest level's rows and plain-cell mask (sweep_packed)
+            wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, top.ny, top.nx), device=dev,
+                      inputs=[0, wp.float64(cfg.min_fraction), top.phi, *self._arms(top), self._dirichlet],
+                      outputs=[self._rows0[0], self._rows0[1]])
+            wp.launch(kpois.mark_regular, dim=(n, cfg.num_theta, top.ny, lanes), device=dev,
+                      inputs=[lanes, top.phi, *self._arms(top)], outputs=[top.regular])
         if self._block_level is not None:  # the block V-cycle's levels' rows, packed into its scratch
             offset = 0
             for lev in self._levels[self._block_level:]:
@@ -924,7 +936,10 @@ class PoissonSafetyFunction:
         n, K, dev = self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         u = fine.u if u is None else u
-        if dev.is_cuda:
+        if self._rows0 is not None and fine.phi is self._levels[0].phi:  # the finest level's packed rows
+            wp.launch(kpois.restrict_residual_packed, dim=(n, K, coarse.ny, coarse.nx), device=dev,
+                      inputs=[fine.regular, *self._rows0, u, fine.rhs], outputs=[coarse.rhs, coarse.u])
+        elif dev.is_cuda:
             wp.launch(kpois.restrict_residual, dim=(n, K, coarse.ny, coarse.nx), device=dev,
                       inputs=[s_min, fine.phi, *self._arms(fine), u, fine.rhs, self._dirichlet, fine.regular],
                       outputs=[coarse.rhs, coarse.u])
@@ -975,9 +990,12 @@ class PoissonSafetyFunction:
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         if dev.is_cuda:
-            wp.launch_tiled(kpois.residual_norms_cells, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM,
-                            device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet],
-                            outputs=[self._norm_parts])
+            if self._rows0 is not None:  # the finest level's packed rows
+                kernel, inputs = kpois.residual_norms_packed, [top.regular, *self._rows0, top.u, top.rhs]
+            else:
+                kernel, inputs = kpois.residual_norms_cells, [s_min, top.phi, top.u, top.rhs, self._dirichlet]
+            wp.launch_tiled(kernel, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM, device=dev,
+                            inputs=inputs, outputs=[self._norm_parts])
             wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=dev,
                             inputs=[self._norm_parts], outputs=[self._r2, self._b2])
         else:
@@ -1001,6 +1019,13 @@ class PoissonSafetyFunction:
                       inputs=[sweeps, om, s_min, level.phi, *self._arms(level), level.rhs, self._dirichlet,
                               self._active, level.regular],
                       outputs=[level.u])
+            return
+        if self._rows0 is not None and level.phi is self._levels[0].phi:  # the finest level (or GCR's copy of it)
+            for _ in range(sweeps):
+                for color in (0, 1):
+                    wp.launch(kpois.sweep_packed, dim=dim, device=dev,
+                              inputs=[color, om, level.regular, *self._rows0, level.rhs, self._active],
+                              outputs=[level.u])
             return
         for _ in range(sweeps):
             for color in (0, 1):
