@@ -634,9 +634,12 @@ def test_cell_kernels_match_the_row_kernels(device):
         assert np.allclose(u_a, u_b, rtol=0, atol=1e-12 * np.abs(u_b).max())
 
 
-def test_packed_sweep_is_the_sweep_of_the_finest_level(device):
-    """``sweep_packed`` (CUDA's finest-level sweep: the plain-cell mask and the rows ``pack_block_level`` packs
-    once a frame) gives ``sweep``'s values, on a map with cut cells, pinned cells and both borders."""
+@pytest.mark.parametrize("li", [0, 1])
+def test_packed_kernels_are_the_row_kernels(device, li):
+    """``sweep_packed``, ``residual_norms_packed`` and ``restrict_residual_packed`` (CUDA's per-cell levels: the
+    plain-cell mask and the rows ``pack_block_level`` packs once a frame) give the values of ``sweep``,
+    ``residual_norms_cells`` and ``restrict_residual``, which rebuild the rows from phi (the finest level, li = 0)
+    or the stored arms (li = 1), on a map with cut cells, pinned cells and both borders."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kpois
@@ -649,9 +652,10 @@ def test_packed_sweep_is_the_sweep_of_the_finest_level(device):
                                        device=device)
         psf.solve(occ, (0.0, 0.0))
         psf._active.fill_(1)
-        top, n, K = psf._levels[0], psf.nworld, psf.config.num_theta
+        top, n, K = psf._levels[li], psf.nworld, psf.config.num_theta
+        nx, ny = top.nx, top.ny
         phi = top.phi.numpy()
-        phi[0, 1, 20, 30] = 0.0  # a pinned cell (phi = 0)
+        phi[0, 1, 10, 15] = 0.0  # a pinned cell (phi = 0)
         top.phi.assign(phi)
         s_min = wp.float64(psf.config.min_fraction)
         rows = wp.zeros((n, K, nx * ny), dtype=wp.vec4d, device=device)
@@ -682,7 +686,7 @@ def test_packed_sweep_is_the_sweep_of_the_finest_level(device):
         u = wp.array(u0, dtype=wp.float64, device=device)
         bd = 256 if wp.get_device(device).is_cuda else 1  # Warp runs blocks of one thread on the CPU
         blocks = -(-K * ny * nx // bd)
-        coarse = psf._levels[1]
+        coarse = psf._levels[li + 1]
         res = []
         for packed in (False, True):
             parts = wp.zeros((n, blocks, 2), dtype=wp.float64, device=device)
@@ -701,8 +705,9 @@ def test_packed_sweep_is_the_sweep_of_the_finest_level(device):
                           outputs=[rc, uc])
             res.append((parts.numpy().sum(axis=1), rc.numpy(), uc.numpy()))
         (pa, ra, ua), (pb, rb, ub) = res
-        assert pa[0, 0] > 0 and np.abs(ra).max() > 0 and np.all(ua == 0) and np.all(ub == 0)
-        np.testing.assert_allclose(pb, pa, rtol=1e-12)
+        assert pb[0, 0] > 0 and np.abs(ra).max() > 0 and np.all(ua == 0) and np.all(ub == 0)
+        if li == 0:  # residual_norms_cells serves the finest level only
+            np.testing.assert_allclose(pb, pa, rtol=1e-12)
         np.testing.assert_allclose(rb, ra, rtol=0, atol=1e-12 * np.abs(ra).max())
 
 

@@ -210,6 +210,7 @@ class _Level:
     regular: wp.array = None
     u2: wp.array = None  # the tile smoother's second buffer (the finest level, when it is used)
     arms: wp.array = None  # coarse levels: the stored arms of their rows (kernels.poisson.coarse_arms)
+    packed: tuple | None = None  # CUDA, per-cell levels: (rows, W) packed once a frame (kernels.poisson.sweep_packed)
 
 
 def tile_shared_bytes(sweeps: int, tile: int) -> int:
@@ -367,9 +368,6 @@ class PoissonSafetyFunction:
         self._fused_norms = self._tile_smoother
         tiles0 = -(-ny // _TILE) * -(-nx // _TILE)
         self._tile_norm_parts = wp.zeros((n, K * tiles0, 2), dtype=wp.float64, device=dev)
-        # CUDA: the finest level's rows packed once a frame (pack_block_level) with its plain-cell mask, for its
-        # sweeps (sweep_packed), unless the finest level is in the block V-cycle or the tile smoother.
-        self._rows0 = None
         self._block_kernel = None
         self._block_scratch = None
         if self._block_level is not None:
@@ -386,9 +384,15 @@ class PoissonSafetyFunction:
             # partial sums too (added in a fixed order by reduce_norms).
             self._fused_norms = self._fused_norms or self._block_level == 0
             self._slice_norm_parts = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
-        if dev.is_cuda and self._block_level != 0 and not self._tile_smoother:
-            self._rows0 = (wp.zeros((n, K, nx * ny), dtype=wp.vec4d, device=dev),
-                           wp.zeros((n, K, nx * ny), dtype=wp.float64, device=dev))
+        # CUDA: the levels relaxed by per-cell launches get their rows packed once a frame (pack_block_level)
+        # beside their plain-cell masks, for their sweeps, residuals and restriction (sweep_packed, ...): no pass
+        # rebuilds a cut-cell row from phi or arms (the finest level not under the tile smoother, which reads phi).
+        if dev.is_cuda:
+            for li, lev in enumerate(self._levels[:len(self._levels) if self._block_level is None
+                                                  else self._block_level]):
+                if li > 0 or not self._tile_smoother:
+                    lev.packed = (wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.vec4d, device=dev),
+                                  wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.float64, device=dev))
         shape = (n, K, ny, nx)
         self._u_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._dhdt = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -866,12 +870,13 @@ class PoissonSafetyFunction:
         wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
                   inputs=[lanes, self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
                   outputs=[top.u])
-        if self._rows0 is not None:  # the finest level's rows and plain-cell mask (sweep_packed)
-            wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, top.ny, top.nx), device=dev,
-                      inputs=[0, wp.float64(cfg.min_fraction), top.phi, *self._arms(top), self._dirichlet],
-                      outputs=[self._rows0[0], self._rows0[1]])
-            wp.launch(kpois.mark_regular, dim=(n, cfg.num_theta, top.ny, lanes), device=dev,
-                      inputs=[lanes, top.phi, *self._arms(top)], outputs=[top.regular])
+        for lev in self._levels:  # packed rows and plain-cell masks of the per-cell levels (CUDA, sweep_packed)
+            if lev.packed is not None:
+                wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
+                          inputs=[0, wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev), self._dirichlet],
+                          outputs=list(lev.packed))
+                wp.launch(kpois.mark_regular, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
+                          inputs=[lev.nx, lev.phi, *self._arms(lev)], outputs=[lev.regular])
         if self._block_level is not None:  # the block V-cycle's levels' rows, packed into its scratch
             offset = 0
             for lev in self._levels[self._block_level:]:
@@ -936,9 +941,9 @@ class PoissonSafetyFunction:
         n, K, dev = self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         u = fine.u if u is None else u
-        if self._rows0 is not None and fine.phi is self._levels[0].phi:  # the finest level's packed rows
+        if fine.packed is not None:
             wp.launch(kpois.restrict_residual_packed, dim=(n, K, coarse.ny, coarse.nx), device=dev,
-                      inputs=[fine.regular, *self._rows0, u, fine.rhs], outputs=[coarse.rhs, coarse.u])
+                      inputs=[fine.regular, *fine.packed, u, fine.rhs], outputs=[coarse.rhs, coarse.u])
         elif dev.is_cuda:
             wp.launch(kpois.restrict_residual, dim=(n, K, coarse.ny, coarse.nx), device=dev,
                       inputs=[s_min, fine.phi, *self._arms(fine), u, fine.rhs, self._dirichlet, fine.regular],
@@ -990,8 +995,8 @@ class PoissonSafetyFunction:
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         if dev.is_cuda:
-            if self._rows0 is not None:  # the finest level's packed rows
-                kernel, inputs = kpois.residual_norms_packed, [top.regular, *self._rows0, top.u, top.rhs]
+            if top.packed is not None:
+                kernel, inputs = kpois.residual_norms_packed, [top.regular, *top.packed, top.u, top.rhs]
             else:
                 kernel, inputs = kpois.residual_norms_cells, [s_min, top.phi, top.u, top.rhs, self._dirichlet]
             wp.launch_tiled(kernel, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM, device=dev,
@@ -1020,11 +1025,11 @@ class PoissonSafetyFunction:
                               self._active, level.regular],
                       outputs=[level.u])
             return
-        if self._rows0 is not None and level.phi is self._levels[0].phi:  # the finest level (or GCR's copy of it)
+        if level.packed is not None:
             for _ in range(sweeps):
                 for color in (0, 1):
                     wp.launch(kpois.sweep_packed, dim=dim, device=dev,
-                              inputs=[color, om, level.regular, *self._rows0, level.rhs, self._active],
+                              inputs=[color, om, level.regular, *level.packed, level.rhs, self._active],
                               outputs=[level.u])
             return
         for _ in range(sweeps):
@@ -1132,7 +1137,8 @@ class PoissonSafetyFunction:
             "ap": wp.zeros((m * n, K, top.ny, top.nx), dtype=wp.float64, device=dev),
             "dots": dots, "dots_flat": dots.reshape(n * (m + 2)),
             # u2 (the tile smoother's scratch within one V-cycle) is shared with the finest level.
-            "level": _Level(top.nx, top.ny, top.resolution, top.phi, z, r, None, top.omega, top.regular, top.u2),
+            "level": _Level(top.nx, top.ny, top.resolution, top.phi, z, r, None, top.omega, top.regular, top.u2,
+                            packed=top.packed),
         }
         self._gcr_cycles0 = 0
 
