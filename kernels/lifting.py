@@ -163,7 +163,9 @@ def sweep_boundary_cell(resolution: float, clamp_value: float, num_vertices: int
             if cx < i0 or cx > i1:
                 q = wp.vec2(px - (float(cx) + 0.5) * resolution, qy)
                 v = wp.max(sd_polygon(verts, k, num_vertices, q) - radius - disc, -clamp_value)
-            if v < clamp_value:
+            # A plain read first: phi only decreases, so a stale read can only let an atomic through that was not
+            # needed, never skip one; most candidates are not the minimum, and a float atomic_min is a CAS loop.
+            if v < clamp_value and v < phi_out[w, k, cy, cx]:
                 wp.atomic_min(phi_out, w, k, cy, cx, v)
 
 

@@ -901,25 +901,53 @@ def coarse_arms(
     towards a neighbour like it (or the border) need no walk. One thread a coarse cell; ``coarse_arms_tiled`` is the same with a thread block
     a cell (CUDA, large blocks). Launch over the coarse grid."""
     w, k, iy, ix = wp.tid()
-    p = phi_c[w, k, iy, ix]
     deep = no_walk_depth(bound, block)
     out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
-    if p != 0.0:
-        for a in range(4):
-            total = float(block)  # no walk: every line counts, none changes side
-            counted = float(block)
-            found = float(0.0)
-            if arm_needs_walk(phi_c, w, k, iy, ix, a, deep) == 1:
-                axis, step, start, across = arm_walk_frame(iy, ix, block, a)
-                total = float(0.0)
-                counted = float(0.0)
-                for j in range(block):
-                    d, c, h = walk_line(phi0, w, k, axis, step, start, across + j, block, p > 0.0)
-                    total += d
-                    counted += float(c)
-                    found += float(h)
-            out[a] = coarse_arm_code(phi_c, w, k, iy, ix, a, total, counted, found)
+    for a in range(4):
+        out[a] = walked_arm(block, deep, phi0, phi_c, w, k, iy, ix, a)
     arms_out[w, k, iy, ix] = out
+
+
+@wp.func
+def walked_arm(block: int, deep: float, phi0: wp.array4d(dtype=float), phi_c: wp.array4d(dtype=float), w: int,
+               k: int, iy: int, ix: int, a: int):
+    """Arm ``a`` of coarse cell (iy, ix) (``coarse_arms``): its ``block`` fine lines walked, unless it needs no
+    walk; a pinned cell's arms are plain links."""
+    p = phi_c[w, k, iy, ix]
+    if p == 0.0:
+        return ARM_LINK
+    total = float(block)  # no walk: every line counts, none changes side
+    counted = float(block)
+    found = float(0.0)
+    if arm_needs_walk(phi_c, w, k, iy, ix, a, deep) == 1:
+        axis, step, start, across = arm_walk_frame(iy, ix, block, a)
+        total = float(0.0)
+        counted = float(0.0)
+        for j in range(block):
+            d, c, h = walk_line(phi0, w, k, axis, step, start, across + j, block, p > 0.0)
+            total += d
+            counted += float(c)
+            found += float(h)
+    return coarse_arm_code(phi_c, w, k, iy, ix, a, total, counted, found)
+
+
+@wp.kernel
+def coarse_arms_split(
+    # In:
+    block: int,
+    bound: float,
+    phi0: wp.array4d(dtype=float),
+    phi_c: wp.array4d(dtype=float),
+    # Out:
+    arms_out: wp.array4d(dtype=float),
+):
+    """``coarse_arms`` with a thread per arm (CUDA, middle blocks: four times the threads, each walking a quarter of
+    a cell's lines): ``arms_out`` is the level's arms seen as floats, [w, k, iy, 4 ix + a] (the same memory as
+    the vec4 array). Launch over [w, k, iy, 4 x coarse nx]."""
+    w, k, iy, t = wp.tid()
+    ix = t // 4
+    a = t - 4 * ix
+    arms_out[w, k, iy, t] = walked_arm(block, no_walk_depth(bound, block), phi0, phi_c, w, k, iy, ix, a)
 
 
 @wp.kernel(module="unique", enable_backward=False)

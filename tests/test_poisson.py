@@ -1161,7 +1161,7 @@ def reference_coarse_arms(phi0, block, dirichlet=True):
 
 def test_coarse_arms_match_the_reference_walk(device):
     """``coarsen_clearance`` + ``coarse_arms`` = a plain-Python walk along every fine line (np.interp), on a field
-    with many crossings, thin walls and gaps, at block sizes 2, 4 and 8, in both kernel forms."""
+    with many crossings, thin walls and gaps, at block sizes 2, 4 and 8, in the three kernel forms."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kp
@@ -1185,12 +1185,17 @@ def test_coarse_arms_match_the_reference_walk(device):
             level = coarse
         phic_ref, arms_ref = reference_coarse_arms(phi0, block)
         np.testing.assert_allclose(level.numpy()[0, 0], phic_ref, rtol=1e-5, atol=1e-6)
-        for form, bound in (("cells", 1e30), ("cells", clamp), ("tiled", 1e30), ("tiled", clamp)):
-            # a thread a coarse cell / a block a coarse cell (its lines shared); without and with the bound on |phi|
+        for form, bound in (("cells", 1e30), ("cells", clamp), ("split", 1e30), ("split", clamp), ("tiled", 1e30),
+                            ("tiled", clamp)):
+            # a thread a coarse cell / a thread an arm (into the float view of the same memory) / a block a coarse
+            # cell (its lines shared); without and with the bound on |phi|
             arms = wp.zeros(shape, dtype=wp.vec4, device=device)
             inputs = [block, bound, fine, level]
             if form == "cells":
                 wp.launch(kp.coarse_arms, dim=shape, inputs=inputs, outputs=[arms], device=device)
+            elif form == "split":
+                flat = wp.array(ptr=arms.ptr, dtype=float, shape=(*shape[:3], 4 * shape[3]), device=device)
+                wp.launch(kp.coarse_arms_split, dim=flat.shape, inputs=inputs, outputs=[flat], device=device)
             else:
                 bd = 32 if wp.get_device(device).is_cuda else 3 * block  # the CPU: several lines a thread
                 wp.launch_tiled(kp.coarse_arms_tiled, dim=(1, 1, shape[2] * shape[3]), block_dim=bd,

@@ -166,6 +166,9 @@ _ARMS_TILED_BLOCK = 16
 ``coarse_arms_tiled`` (a thread block a coarse cell sharing its 4 x block fine lines) instead of ``coarse_arms`` (a
 thread a cell, which would walk 4 block^2 samples one after another on the few threads of the coarsest levels),
 with 128 threads a block (one block size: Warp builds the kernel's module once per size)."""
+_ARMS_SPLIT_BLOCK = 4
+"""On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
+arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
 _NO_LOCK = contextlib.nullcontext()
 _CPU_TILE_LOCK = threading.Lock()
 """Tile kernels (block V-cycle, tile smoother) never run on two CPU threads at once (``cpu_threads``): two at once
@@ -210,6 +213,7 @@ class _Level:
     regular: wp.array = None
     u2: wp.array = None  # the tile smoother's second buffer (the finest level, when it is used)
     arms: wp.array = None  # coarse levels: the stored arms of their rows (kernels.poisson.coarse_arms)
+    arms_flat: wp.array = None  # CUDA: the same memory as floats [w, k, iy, 4 ix + arm] (coarse_arms_split)
     packed: tuple | None = None  # CUDA, per-cell levels: (rows, W) packed once a frame (kernels.poisson.sweep_packed)
 
 
@@ -340,6 +344,8 @@ class PoissonSafetyFunction:
             lev.regular = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.uint8, device=dev)
         for lev in self._levels[1:]:
             lev.arms = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.vec4, device=dev)
+            if dev.is_cuda:  # a view of the same memory (lev.arms owns it)
+                lev.arms_flat = wp.array(ptr=lev.arms.ptr, dtype=float, shape=(n, K, lev.ny, 4 * lev.nx), device=dev)
         self._no_arms = wp.zeros((1, 1, 1, 1), dtype=wp.vec4, device=dev)  # the finest level's (not read)
         top = self._levels[0]
         self._phi, self._u = top.phi, top.u
@@ -840,6 +846,9 @@ class PoissonSafetyFunction:
             if dev.is_cuda and block >= _ARMS_TILED_BLOCK:
                 wp.launch_tiled(kpois.coarse_arms_tiled, dim=(n, K, coarse.ny * coarse.nx),
                                 block_dim=128, device=dev, inputs=inputs, outputs=[coarse.arms])
+            elif dev.is_cuda and block >= _ARMS_SPLIT_BLOCK:
+                wp.launch(kpois.coarse_arms_split, dim=(n, K, coarse.ny, 4 * coarse.nx), device=dev, inputs=inputs,
+                          outputs=[coarse.arms_flat])
             else:
                 wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=inputs,
                           outputs=[coarse.arms])
