@@ -84,16 +84,19 @@ Devices
 -------
 The same arithmetic runs in several kernel forms (one Shortley-Weller row from its arms,
 ``kernels.poisson.sw_row``; the arms from phi on the finest level, ``cut_cell_row``, stored on the coarse levels,
-``arms_row``):
+``arms_row``; or the row itself packed once a frame, after the forcing: the four neighbours' weights and W,
+``pack_block_level`` / ``row_weights``, so that no pass rebuilds a cut cell's row):
 
 * the coarse end of the hierarchy, from the first level of at most ``_BLOCK_CELLS`` (1024) cells a slice down, is
   one *block V-cycle* per launch (``slice_vcycle_kernel``): one thread block per (world, slice) keeps all those
-  levels in global scratch arrays (in the SM's cache at these sizes; their phi and arms packed there once a
+  levels in global scratch arrays (in the SM's cache at these sizes; their packed rows written there once a
   frame) and runs their smoothing, restriction and prolongation itself, its passes separated by block barriers. A ``_BLOCK_CELLS`` of at
   least the finest level's cells makes every V-cycle one launch, the residual norms and the full-multigrid
   start included; measured slower on an H100 (one block per slice leaves most of the GPU idle);
 * on CUDA the larger levels are relaxed by one thread per cell, two launches per red-black sweep, with the
-  restriction, prolongation and residual norms (a block reduction) as launches of their own. The *tile smoother*
+  restriction, prolongation and residual norms (a block reduction) as launches of their own, all reading the
+  level's plain-cell mask and packed rows (``sweep_packed``, ``restrict_residual_packed``,
+  ``residual_norms_packed``; ``_Level.packed``): a plain cell reads one byte and its five values. The *tile smoother*
   (``tile_smoother_kernel``, off by default, see ``_TILE_SMOOTHER``) does all the sweeps of a smoothing step of
   the finest level in one launch, each block relaxing a 16 x 16 tile with a halo of 2 sweeps + 1 cells, which
   gives exactly the global red-black sweeps; its pre-smoothing launch also restricts the residual, its
@@ -155,7 +158,9 @@ _SLICE_BLOCK_DIM = 1024
 keeps to 64 registers a thread; 256 would leave it its ~255). On an H100 (2026-12-13, benchmarks/RESULTS.md) 1024
 threads with the levels in global scratch beat the former shared-memory kernel with 256: 3.85 -> 3.46 ms a frame
 at 120 x 120 x 18, 13.11 -> 12.99 ms at 256 x 256 x 32 (same run). On the CPU (where Warp runs a block as one
-thread) global scratch instead of shared memory is ~2 % slower (210 vs 206 ms a frame)."""
+thread) global scratch instead of shared memory is ~2 % slower (210 vs 206 ms a frame). On packed rows (fifth
+session, H100, same run) 1024 / 512 / 256 threads make no difference: 1.807 / 1.786 / 1.801 ms a frame at 120^2,
+6.91 / 6.85 / 6.86 ms at 256^2 (the kernel is 26 us a launch either way)."""
 _BLOCK_DIM = 256
 """Threads per block of the reductions on CUDA (residual norms, region statistics, GCR's dot products)."""
 _SCATTER_LANES = 2048
