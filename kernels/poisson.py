@@ -290,38 +290,6 @@ def packed_cell_residual(regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(d
 
 
 @wp.kernel
-def residual_norms_packed(
-    # In:
-    regular: wp.array4d(dtype=wp.uint8),
-    rows: wp.array3d(dtype=wp.vec4d),
-    diag: wp.array3d(dtype=wp.float64),
-    u: wp.array4d(dtype=wp.float64),
-    rhs: wp.array4d(dtype=wp.float64),
-    # Out:
-    parts_out: wp.array3d(dtype=wp.float64),
-):
-    """``residual_norms_cells`` from the finest level's packed rows (``sweep_packed``)."""
-    w, blk, lane = wp.tid()
-    K = u.shape[1]
-    ny = u.shape[2]
-    nx = u.shape[3]
-    i = blk * wp.block_dim() + lane
-    r2 = wp.float64(0.0)
-    b2 = wp.float64(0.0)
-    if i < K * ny * nx:
-        k = i // (ny * nx)
-        rem = i - k * ny * nx
-        iy = rem // nx
-        ix = rem - iy * nx
-        b = rhs[w, k, iy, ix]
-        r = packed_cell_residual(regular, rows, diag, u, rhs, w, k, iy, ix)
-        r2 = r * r
-        b2 = b * b
-    wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
-    wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(b2)), offset=1)
-
-
-@wp.kernel
 def restrict_residual_packed(
     # In:
     regular: wp.array4d(dtype=wp.uint8),

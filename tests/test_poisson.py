@@ -634,12 +634,49 @@ def test_cell_kernels_match_the_row_kernels(device):
         assert np.allclose(u_a, u_b, rtol=0, atol=1e-12 * np.abs(u_b).max())
 
 
+@pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0}])
+def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
+    """Whole solves (two worlds, a cold and a warm frame, the full-multigrid start, GCR's copy of the finest level)
+    with every per-cell level on packed rows (``_PACKED_ROWS``, CUDA's default, switched on here for the CPU too):
+    the same V-cycles and sweeps, the same h to rounding, as the rows built in every pass; and spsolve's h."""
+    import layered_safety.poisson as P
+
+    runs = []
+    for packed in (False, True):
+        monkeypatch.setattr(P, "_PACKED_ROWS", {"cuda": packed, "cpu": packed})
+        monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})  # two per-cell levels above the block one
+        mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
+                                       device=device, nworld=2)
+        assert psf._block_level >= 2
+        assert sum(lev.packed is not None for lev in psf._levels) == (psf._block_level if packed else 0)
+        rng = np.random.default_rng(9)
+        maps = np.stack([random_map(rng, 72, blobs=3 + 4 * w)[:56, :72] for w in range(2)]).astype(np.float32)
+        frames = []
+        for t in range(2):
+            if t:
+                maps[0, 5:9, 5:12] = 1.0
+            fields = psf.update_batch(maps, np.zeros((2, 2)), 0.1 * t)
+            frames.append([(f.values.numpy().copy(), f.diagnostics.cycles, f.diagnostics.sweeps, f.converged)
+                           for f in fields])
+        runs.append((frames, psf._phi.numpy()))
+    for fa, fb in zip(runs[0][0], runs[1][0]):
+        for a, b in zip(fa, fb):
+            assert a[1:] == b[1:] and a[3]
+            assert np.max(np.abs(a[0] - b[0])) <= 1e-10 * np.max(np.abs(a[0]))
+    phi, h = runs[1][1], runs[1][0][-1][1][0]
+    dirichlet = cfg.get("border", "dirichlet") == "dirichlet"
+    A, b = reference_system(phi[1, 0], *reference_flux_forcing(phi[1, 0], dirichlet)[:2], dirichlet)
+    ref = spla.spsolve(A.tocsc(), b).reshape(phi[1, 0].shape)
+    assert np.linalg.norm(h[0] - ref) / np.linalg.norm(ref) <= 1e-4
+
+
 @pytest.mark.parametrize("li", [0, 1])
 def test_packed_kernels_are_the_row_kernels(device, li):
-    """``sweep_packed``, ``residual_norms_packed`` and ``restrict_residual_packed`` (CUDA's per-cell levels: the
-    plain-cell mask and the rows ``pack_block_level`` packs once a frame) give the values of ``sweep``,
-    ``residual_norms_cells`` and ``restrict_residual``, which rebuild the rows from phi (the finest level, li = 0)
-    or the stored arms (li = 1), on a map with cut cells, pinned cells and both borders."""
+    """``sweep_packed`` and ``restrict_residual_packed`` (CUDA's per-cell levels: the plain-cell mask and the rows
+    ``pack_block_level`` packs once a frame) give the values of ``sweep`` and ``restrict_residual``, which rebuild
+    the rows from phi (the finest level, li = 0) or the stored arms (li = 1), on a map with cut cells, pinned
+    cells and both borders."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kpois
@@ -682,32 +719,23 @@ def test_packed_kernels_are_the_row_kernels(device, li):
             out.append(u.numpy())
         assert not np.allclose(out[0], u0)
         np.testing.assert_allclose(out[1], out[0], rtol=0, atol=1e-13 * np.abs(out[0]).max())
-        # The residual's two other packed forms: the norms' block partials and the restriction.
+        # The restriction from the packed rows.
         u = wp.array(u0, dtype=wp.float64, device=device)
-        bd = 256 if wp.get_device(device).is_cuda else 1  # Warp runs blocks of one thread on the CPU
-        blocks = -(-K * ny * nx // bd)
         coarse = psf._levels[li + 1]
         res = []
         for packed in (False, True):
-            parts = wp.zeros((n, blocks, 2), dtype=wp.float64, device=device)
             rc = wp.zeros(coarse.u.shape, dtype=wp.float64, device=device)
             uc = wp.full(coarse.u.shape, 3.0, dtype=wp.float64, device=device)
             if packed:
-                wp.launch_tiled(kpois.residual_norms_packed, dim=(n, blocks), block_dim=bd, device=device,
-                                inputs=[plain, rows, diag, u, top.rhs], outputs=[parts])
                 wp.launch(kpois.restrict_residual_packed, dim=rc.shape, device=device,
                           inputs=[plain, rows, diag, u, top.rhs], outputs=[rc, uc])
             else:
-                wp.launch_tiled(kpois.residual_norms_cells, dim=(n, blocks), block_dim=bd, device=device,
-                                inputs=[s_min, top.phi, u, top.rhs, psf._dirichlet], outputs=[parts])
                 wp.launch(kpois.restrict_residual, dim=rc.shape, device=device,
                           inputs=[s_min, top.phi, *psf._arms(top), u, top.rhs, psf._dirichlet, plain],
                           outputs=[rc, uc])
-            res.append((parts.numpy().sum(axis=1), rc.numpy(), uc.numpy()))
-        (pa, ra, ua), (pb, rb, ub) = res
-        assert pb[0, 0] > 0 and np.abs(ra).max() > 0 and np.all(ua == 0) and np.all(ub == 0)
-        if li == 0:  # residual_norms_cells serves the finest level only
-            np.testing.assert_allclose(pb, pa, rtol=1e-12)
+            res.append((rc.numpy(), uc.numpy()))
+        (ra, ua), (rb, ub) = res
+        assert np.abs(ra).max() > 0 and np.all(ua == 0) and np.all(ub == 0)
         np.testing.assert_allclose(rb, ra, rtol=0, atol=1e-12 * np.abs(ra).max())
 
 

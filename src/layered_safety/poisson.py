@@ -94,9 +94,10 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   least the finest level's cells makes every V-cycle one launch, the residual norms and the full-multigrid
   start included; measured slower on an H100 (one block per slice leaves most of the GPU idle);
 * on CUDA the larger levels are relaxed by one thread per cell, two launches per red-black sweep, with the
-  restriction, prolongation and residual norms (a block reduction) as launches of their own, all reading the
-  level's plain-cell mask and packed rows (``sweep_packed``, ``restrict_residual_packed``,
-  ``residual_norms_packed``; ``_Level.packed``): a plain cell reads one byte and its five values. The *tile smoother*
+  restriction, prolongation and residual norms (a block reduction) as launches of their own; the sweeps and the
+  restriction read the level's plain-cell mask and packed rows (``sweep_packed``, ``restrict_residual_packed``;
+  ``_Level.packed``, ``_PACKED_ROWS``): a plain cell reads one byte and its five values. The residual norms that
+  decide convergence are built from phi, independently of the packed rows. The *tile smoother*
   (``tile_smoother_kernel``, off by default, see ``_TILE_SMOOTHER``) does all the sweeps of a smoothing step of
   the finest level in one launch, each block relaxing a 16 x 16 tile with a halo of 2 sweeps + 1 cells, which
   gives exactly the global red-black sweeps; its pre-smoothing launch also restricts the residual, its
@@ -171,6 +172,10 @@ _ARMS_TILED_BLOCK = 16
 ``coarse_arms_tiled`` (a thread block a coarse cell sharing its 4 x block fine lines) instead of ``coarse_arms`` (a
 thread a cell, which would walk 4 block^2 samples one after another on the few threads of the coarsest levels),
 with 128 threads a block (one block size: Warp builds the kernel's module once per size)."""
+_PACKED_ROWS = {"cuda": True, "cpu": False}
+"""By device kind: levels relaxed by per-cell launches sweep and restrict on rows packed once a frame
+(``_Level.packed``). Off on the CPU, whose row kernels read the plain-cell mask and build only the other rows
+(the tests switch it on there to run the CUDA wiring on the CPU)."""
 _ARMS_SPLIT_BLOCK = 4
 """On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
 arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
@@ -219,7 +224,7 @@ class _Level:
     u2: wp.array = None  # the tile smoother's second buffer (the finest level, when it is used)
     arms: wp.array = None  # coarse levels: the stored arms of their rows (kernels.poisson.coarse_arms)
     arms_flat: wp.array = None  # CUDA: the same memory as floats [w, k, iy, 4 ix + arm] (coarse_arms_split)
-    packed: tuple | None = None  # CUDA, per-cell levels: (rows, W) packed once a frame (kernels.poisson.sweep_packed)
+    packed: tuple | None = None  # per-cell levels (_PACKED_ROWS): (rows, W) packed once a frame (kpois.sweep_packed)
 
 
 def tile_shared_bytes(sweeps: int, tile: int) -> int:
@@ -395,10 +400,12 @@ class PoissonSafetyFunction:
             # partial sums too (added in a fixed order by reduce_norms).
             self._fused_norms = self._fused_norms or self._block_level == 0
             self._slice_norm_parts = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
-        # CUDA: the levels relaxed by per-cell launches get their rows packed once a frame (pack_block_level)
-        # beside their plain-cell masks, for their sweeps, residuals and restriction (sweep_packed, ...): no pass
-        # rebuilds a cut-cell row from phi or arms (the finest level not under the tile smoother, which reads phi).
-        if dev.is_cuda:
+        # The levels relaxed by per-cell launches get their rows packed once a frame (pack_block_level) beside
+        # their plain-cell masks, for their sweeps and restriction (sweep_packed, restrict_residual_packed): no
+        # pass rebuilds a cut-cell row from phi or arms (the finest level not under the tile smoother, which reads
+        # phi). The residual norms that certify convergence stay on the rows built from phi (residual_norms_cells),
+        # so packed rows change how fast a solve converges, never what counts as converged.
+        if _PACKED_ROWS["cuda" if dev.is_cuda else "cpu"]:
             for li, lev in enumerate(self._levels[:len(self._levels) if self._block_level is None
                                                   else self._block_level]):
                 if li > 0 or not self._tile_smoother:
@@ -884,13 +891,14 @@ class PoissonSafetyFunction:
         wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
                   inputs=[lanes, self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
                   outputs=[top.u])
-        for lev in self._levels:  # packed rows and plain-cell masks of the per-cell levels (CUDA, sweep_packed)
+        for lev in self._levels:  # packed rows of the per-cell levels (sweep_packed), and on CUDA their masks
             if lev.packed is not None:
                 wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
                           inputs=[0, wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev), self._dirichlet],
                           outputs=list(lev.packed))
-                wp.launch(kpois.mark_regular, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
-                          inputs=[lev.nx, lev.phi, *self._arms(lev)], outputs=[lev.regular])
+                if dev.is_cuda:  # (the CPU marks every level's plain cells with the lifting)
+                    wp.launch(kpois.mark_regular, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
+                              inputs=[lev.nx, lev.phi, *self._arms(lev)], outputs=[lev.regular])
         if self._block_level is not None:  # the block V-cycle's levels' rows, packed into its scratch
             offset = 0
             for lev in self._levels[self._block_level:]:
@@ -1009,12 +1017,9 @@ class PoissonSafetyFunction:
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         if dev.is_cuda:
-            if top.packed is not None:
-                kernel, inputs = kpois.residual_norms_packed, [top.regular, *top.packed, top.u, top.rhs]
-            else:
-                kernel, inputs = kpois.residual_norms_cells, [s_min, top.phi, top.u, top.rhs, self._dirichlet]
-            wp.launch_tiled(kernel, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM, device=dev,
-                            inputs=inputs, outputs=[self._norm_parts])
+            wp.launch_tiled(kpois.residual_norms_cells, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM,
+                            device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet],
+                            outputs=[self._norm_parts])
             wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=dev,
                             inputs=[self._norm_parts], outputs=[self._r2, self._b2])
         else:
@@ -1031,6 +1036,13 @@ class PoissonSafetyFunction:
         om = wp.float64(omega)
         if sweeps <= 0:
             return
+        if level.packed is not None:  # one thread a cell on its packed rows, two launches a sweep
+            for _ in range(sweeps):
+                for color in (0, 1):
+                    wp.launch(kpois.sweep_packed, dim=dim, device=dev,
+                              inputs=[color, om, level.regular, *level.packed, level.rhs, self._active],
+                              outputs=[level.u])
+            return
         # CPU: one thread per slice (threads run in sequence anyway, launches cost more than cells); CUDA: one
         # thread per cell, two launches per sweep.
         if not dev.is_cuda:
@@ -1038,13 +1050,6 @@ class PoissonSafetyFunction:
                       inputs=[sweeps, om, s_min, level.phi, *self._arms(level), level.rhs, self._dirichlet,
                               self._active, level.regular],
                       outputs=[level.u])
-            return
-        if level.packed is not None:
-            for _ in range(sweeps):
-                for color in (0, 1):
-                    wp.launch(kpois.sweep_packed, dim=dim, device=dev,
-                              inputs=[color, om, level.regular, *level.packed, level.rhs, self._active],
-                              outputs=[level.u])
             return
         for _ in range(sweeps):
             for color in (0, 1):
