@@ -13,6 +13,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
   gcr        PoissonConfig(acceleration="gcr"): each cycle one GCR(4) iteration preconditioned by the V-cycle
   s11, s12   1 + 1 / 1 + 2 smoothing sweeps
   s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
+  unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
+             (default: packed on CUDA only, poisson._PACKED_ROWS)
   split2, nosplit  coarse arms by a thread an arm from cells of 2 finest cells a side / never (default 4)
   arms8, arms4  coarse arms by the tiled kernel from coarse cells of 8 / 4 finest cells a side (default 16)
   c2, c3     2 / 3 V-cycles (each with its norms and check) per iteration of the convergence loop
@@ -60,6 +62,8 @@ VARIANTS = {"default": {},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
+            "unpacked": {"_PACKED_ROWS": {"cuda": False, "cpu": False}},
+            "packed": {"_PACKED_ROWS": {"cuda": True, "cpu": True}},
             "split2": {"_ARMS_SPLIT_BLOCK": 2},
             "nosplit": {"_ARMS_SPLIT_BLOCK": 1 << 30},
             "arms8": {"_ARMS_TILED_BLOCK": 8},
