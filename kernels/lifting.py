@@ -90,79 +90,54 @@ def compact_boundary(
     cells_out[w, slot] = wp.vec2i(ix, iy)
 
 
-@wp.func
-def row_interval(edges: wp.array2d(dtype=wp.vec3), verts: wp.array2d(dtype=wp.vec2), k: int, n: int, kind: int,
-                 qy: float, offset: float):
-    """Interval [lo, hi] of q_x on the row q_y where q lies in the footprint polygon offset by ``offset``
-    (kind 1: a convex polygon, each half-plane n.q <= d moved by offset; kind 2: one vertex, the disc of
-    radius ``offset`` around it). lo > hi: empty."""
-    lo = float(-1.0e30)
-    hi = float(1.0e30)
-    if kind == 2:
-        v = verts[k, 0]
-        dy = qy - v[1]
-        if offset < 0.0 or wp.abs(dy) > offset:
-            return float(1.0), float(-1.0)
-        half = wp.sqrt(offset * offset - dy * dy)
-        return v[0] - half, v[0] + half
-    for e in range(n):
-        h = edges[k, e]
-        rhs = h[2] + offset - h[1] * qy
-        if wp.abs(h[0]) < 1.0e-9:
-            if rhs < 0.0:
-                return float(1.0), float(-1.0)
-        elif h[0] > 0.0:
-            hi = wp.min(hi, rhs / h[0])
-        else:
-            lo = wp.max(lo, rhs / h[0])
-    return lo, hi
+@wp.kernel
+def footprint_table(
+    # In:
+    resolution: float,
+    clamp_value: float,
+    num_vertices: int,
+    radius: float,
+    verts: wp.array2d(dtype=wp.vec2),
+    d0: wp.vec2i,
+    # Out:
+    table_out: wp.array3d(dtype=float),
+):
+    """What one occupied cell contributes to the clearance of a cell at lattice offset d = p - c (cells) in slice
+    k, once per instance: clamp(sd_F(R^T d res) - radius - res/sqrt(2), -clamp, clamp). Cell centres lie on one
+    lattice, so the boundary sweep's every candidate value is an entry of this table (``scatter_boundary``).
+    ``table_out[k, ty, tx]`` is offset d = (tx + d0[0], ty + d0[1]). Launch over the table's [k, ty, tx]."""
+    k, ty, tx = wp.tid()
+    q = wp.vec2(float(tx + d0[0]) * resolution, float(ty + d0[1]) * resolution)
+    v = sd_polygon(verts, k, num_vertices, q) - radius - 0.70710678 * resolution
+    table_out[k, ty, tx] = wp.clamp(v, -clamp_value, clamp_value)
 
 
 @wp.func
-def sweep_boundary_cell(resolution: float, clamp_value: float, num_vertices: int, radius: float, kind: int,
-                        inner_offset: float, outer_offset: float, verts: wp.array2d(dtype=wp.vec2),
-                        edges: wp.array2d(dtype=wp.vec3), bbox: wp.array(dtype=wp.vec4),
-                        cells: wp.array2d(dtype=wp.vec2i), split_rows: int, w: int, k: int, i: int, r: int,
-                        phi_out: wp.array4d(dtype=float)):
-    """``scatter_boundary``'s work for boundary cell i of world w in slice k (row r of its box only when
-    ``split_rows`` is 1)."""
+def sweep_boundary_cell(clamp_value: float, table: wp.array3d(dtype=float), spans: wp.array2d(dtype=wp.vec2i),
+                        d0: wp.vec2i, cells: wp.array2d(dtype=wp.vec2i), split_rows: int, w: int, k: int, i: int,
+                        r: int, phi_out: wp.array4d(dtype=float)):
+    """``scatter_boundary``'s work for boundary cell i of world w in slice k (table row r only when
+    ``split_rows`` is 1): phi(c) = min(phi(c), table[p - c]) over the table's entries below the clamp (``spans``:
+    their first and last column in each row)."""
     ny = phi_out.shape[2]
     nx = phi_out.shape[3]
     cell = cells[w, i]
-    px = (float(cell[0]) + 0.5) * resolution
-    py = (float(cell[1]) + 0.5) * resolution
-    b = bbox[k]
-    # c in p - box  <=>  c_x in [px - xmax, px - xmin]
-    x0 = wp.max(int(wp.ceil((px - b[1]) / resolution - 0.5)), 0)
-    x1 = wp.min(int(wp.floor((px - b[0]) / resolution - 0.5)), nx - 1)
-    y0 = wp.max(int(wp.ceil((py - b[3]) / resolution - 0.5)), 0)
-    y1 = wp.min(int(wp.floor((py - b[2]) / resolution - 0.5)), ny - 1)
-    disc = 0.70710678 * resolution
+    r0 = int(0)
+    r1 = table.shape[1] - 1
     if split_rows == 1:
-        y0 = y0 + r
-        y1 = wp.min(y1, y0)
-    for cy in range(y0, y1 + 1):
-        qy = py - (float(cy) + 0.5) * resolution
-        a0 = x0
-        a1 = x1
-        i0 = 1
-        i1 = 0
-        if kind != 0:
-            lo, hi = row_interval(edges, verts, k, num_vertices, kind, qy, outer_offset)
-            if lo > hi:
-                continue
-            # q_x = px - c_x in [lo, hi]  <=>  c_x in [px - hi, px - lo]
-            a0 = wp.max(a0, int(wp.ceil((px - hi) / resolution - 0.5)))
-            a1 = wp.min(a1, int(wp.floor((px - lo) / resolution - 0.5)))
-            ilo, ihi = row_interval(edges, verts, k, num_vertices, kind, qy, inner_offset)
-            if ilo <= ihi:
-                i0 = int(wp.ceil((px - ihi) / resolution - 0.5))
-                i1 = int(wp.floor((px - ilo) / resolution - 0.5))
-        for cx in range(a0, a1 + 1):
-            v = -clamp_value
-            if cx < i0 or cx > i1:
-                q = wp.vec2(px - (float(cx) + 0.5) * resolution, qy)
-                v = wp.max(sd_polygon(verts, k, num_vertices, q) - radius - disc, -clamp_value)
+        r0 = r
+        r1 = r
+    for ty in range(r0, r1 + 1):
+        cy = cell[1] - (ty + d0[1])
+        if cy < 0 or cy >= ny:
+            continue
+        span = spans[k, ty]
+        # c_x = p_x - (tx + d0[0]) inside the window
+        a0 = wp.max(span[0], cell[0] - d0[0] - (nx - 1))
+        a1 = wp.min(span[1], cell[0] - d0[0])
+        for tx in range(a0, a1 + 1):
+            cx = cell[0] - (tx + d0[0])
+            v = table[k, ty, tx]
             # A plain read first: phi only decreases, so a stale read can only let an atomic through that was not
             # needed, never skip one; most candidates are not the minimum, and a float atomic_min is a CAS loop.
             if v < clamp_value and v < phi_out[w, k, cy, cx]:
@@ -172,16 +147,10 @@ def sweep_boundary_cell(resolution: float, clamp_value: float, num_vertices: int
 @wp.kernel
 def scatter_boundary(
     # In:
-    resolution: float,
     clamp_value: float,
-    num_vertices: int,
-    radius: float,
-    kind: int,
-    inner_offset: float,
-    outer_offset: float,
-    verts: wp.array2d(dtype=wp.vec2),
-    edges: wp.array2d(dtype=wp.vec3),
-    bbox: wp.array(dtype=wp.vec4),
+    table: wp.array3d(dtype=float),
+    spans: wp.array2d(dtype=wp.vec2i),
+    d0: wp.vec2i,
     count: wp.array(dtype=int),
     cells: wp.array2d(dtype=wp.vec2i),
     split_rows: int,
@@ -190,18 +159,15 @@ def scatter_boundary(
     phi_out: wp.array4d(dtype=float),
 ):
     """phi_k(c) = min(phi_k(c), clamp(sd_F(R^T (p - c)) - res/sqrt(2), -clamp, clamp)) over the cells c near
-    the rotated footprint around boundary cell p. ``bbox[k]`` = (xmin, xmax, ymin, ymax) of R(theta_k) F grown
-    by the clamp reach. For convex footprints (``kind`` 1 polygon, 2 disc), each row is cut to the interval
-    where the value can be below the clamp (``outer_offset``), and cells deeper inside than the clamp
-    (``inner_offset``) get -clamp without evaluating sd_F; ``kind`` 0 evaluates the whole box.
-    Launch over [w, k, lanes, rows]: lane i takes boundary cells i, i + lanes, ... below ``count[w]`` (so a
-    launch sized on the host serves any count; ``lanes`` is the launch's third dimension). ``split_rows`` 1: thread r does row y0 + r of each box only
-    (rows >= the box height in cells; the GPU form: many short threads); 0: every row (rows = 1; the CPU form).
-    The minimum does not depend on the split."""
+    boundary cell p: the values come from ``footprint_table`` (p - c is a lattice offset), only its entries below
+    the clamp are visited (``spans``), so the sweep evaluates no signed distance. Launch over [w, k, lanes, rows]:
+    lane i takes boundary cells i, i + lanes, ... below ``count[w]`` (so a launch sized on the host serves any
+    count; ``lanes`` is the launch's third dimension). ``split_rows`` 1: thread r does table row r of each cell
+    only (rows = the table's rows; the GPU form: many short threads); 0: every row (rows = 1; the CPU form). The
+    minimum does not depend on the split."""
     w, k, lane, r = wp.tid()
     for i in range(lane, count[w], lanes):
-        sweep_boundary_cell(resolution, clamp_value, num_vertices, radius, kind, inner_offset, outer_offset, verts,
-                            edges, bbox, cells, split_rows, w, k, i, r, phi_out)
+        sweep_boundary_cell(clamp_value, table, spans, d0, cells, split_rows, w, k, i, r, phi_out)
 
 
 @wp.kernel

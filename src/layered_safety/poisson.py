@@ -234,13 +234,6 @@ def tile_shared_bytes(sweeps: int, tile: int) -> int:
     return 20 * ((tile + 4 * sweeps + 2) ** 2 + 1) + 8 * (tile * tile + 1) + 128
 
 
-def _is_convex(v: np.ndarray) -> bool:
-    """Counter-clockwise polygon (n >= 3) with no reflex vertex."""
-    e = np.roll(v, -1, axis=0) - v
-    cross = e[:, 0] * np.roll(e[:, 1], -1) - e[:, 1] * np.roll(e[:, 0], -1)
-    return bool(np.all(cross >= -1e-12))
-
-
 class PoissonSafetyFunction:
     """h(x, y, theta) from occupancy maps for ``nworld`` robots or simulated worlds at once.
 
@@ -288,30 +281,25 @@ class PoissonSafetyFunction:
                          rot[:, :, 1].min(1) - reach, rot[:, :, 1].max(1) + reach], axis=1).astype(np.float32)
         self._num_vertices = nv
         self._verts = wp.array(rot, dtype=wp.vec2, device=dev)
-        # Row intervals for convex footprints (see kernels/lifting.scatter_boundary).
-        disc = res / math.sqrt(2.0)
-        self._outer_offset = self.clamp_value + footprint.radius + disc
-        edges = np.zeros((K, max(nv, 1), 3), dtype=np.float32)
-        if nv == 1:
-            self._kind, self._inner_offset = 2, footprint.radius + disc - self.clamp_value
-        elif nv >= 3 and _is_convex(footprint.vertex_array):
-            self._kind, self._inner_offset = 1, -max(self.clamp_value - footprint.radius - disc, 0.0)
-            for k in range(K):
-                v = rot[k].astype(np.float64)
-                e = np.roll(v, -1, axis=0) - v
-                normal = np.stack([e[:, 1], -e[:, 0]], axis=1)  # outward for counter-clockwise vertices
-                normal /= np.linalg.norm(normal, axis=1, keepdims=True)
-                edges[k, :, :2] = normal
-                edges[k, :, 2] = np.sum(normal * v, axis=1)
-        else:
-            self._kind, self._inner_offset = 0, 0.0
-        self._edges = wp.array(edges, dtype=wp.vec3, device=dev)
-        self._bbox = wp.array(bbox, dtype=wp.vec4, device=dev)
-        # On CUDA the boundary sweep runs one thread per (boundary cell, slice, row of its box): enough threads
-        # for the GPU, and fewer atomics in a row per thread. Rows: the tallest box in cells, plus rounding.
+        # The boundary sweep's values, once: an occupied cell's contribution at every lattice offset p - c
+        # (cells) its box can reach, per slice (kernels/lifting.footprint_table), and per table row the columns
+        # below the clamp; the offsets span every slice's box.
+        lo = np.ceil(bbox[:, [0, 2]].min(0) / res).astype(int)  # (x, y)
+        hi = np.floor(bbox[:, [1, 3]].max(0) / res).astype(int)
+        self._table_origin = wp.vec2i(int(lo[0]), int(lo[1]))
+        table = wp.zeros((K, int(hi[1] - lo[1] + 1), int(hi[0] - lo[0] + 1)), dtype=float, device=dev)
+        wp.launch(klift.footprint_table, dim=table.shape, device=dev,
+                  inputs=[res, self.clamp_value, nv, footprint.radius, self._verts, self._table_origin],
+                  outputs=[table])
+        below = table.numpy() < self.clamp_value
+        spans = np.stack([np.where(below.any(2), below.argmax(2), 1),
+                          np.where(below.any(2), below.shape[2] - 1 - below[:, :, ::-1].argmax(2), 0)], axis=2)
+        self._table = table
+        self._table_spans = wp.array(spans.astype(np.int32), dtype=wp.vec2i, device=dev)
+        # On CUDA the boundary sweep runs one thread per (boundary cell, slice, table row): enough threads for the
+        # GPU, and fewer atomics in a row per thread.
         self._split_rows = dev.is_cuda
         self._scatter_lanes = None  # lanes of the boundary sweep (None: see _launch; tests set a few)
-        self._scatter_rows = int(math.ceil(float(np.max(bbox[:, 3] - bbox[:, 2])) / res)) + 2
 
         # Per-frame inputs.
         self._graphs: dict[tuple, object] = {}
@@ -483,7 +471,7 @@ class PoissonSafetyFunction:
             if self._block_scratch is not None:
                 sh._block_scratch = tuple(a[:, k0:k1] for a in self._block_scratch)
                 sh._slice_norm_parts = self._slice_norm_parts[:, k0:k1]
-            sh._verts, sh._edges, sh._bbox = self._verts[k0:k1], self._edges[k0:k1], self._bbox[k0:k1]
+            sh._verts, sh._table, sh._table_spans = self._verts[k0:k1], self._table[k0:k1], self._table_spans[k0:k1]
             sh._phi, sh._u = sh._levels[0].phi, sh._levels[0].u
             for name in ("_stats", "_forcing", "_forcing_prev", "_u_prev", "_dhdt", "_dhdt_prev"):
                 setattr(sh, name, getattr(self, name)[:, k0:k1])
@@ -917,11 +905,10 @@ class PoissonSafetyFunction:
     def _scatter(self, count: int) -> None:
         """The lifting's boundary sweep (``kernels.lifting.scatter_boundary``) over ``count`` lanes."""
         n, K = self.nworld, self.config.num_theta
-        rows = self._scatter_rows if self._split_rows else 1
+        rows = self._table.shape[1] if self._split_rows else 1
         wp.launch(klift.scatter_boundary, dim=(n, K, count, rows), device=self.device,
-                  inputs=[self.map_config.resolution, self.clamp_value, self._num_vertices, self.footprint.radius,
-                          self._kind, self._inner_offset, self._outer_offset, self._verts, self._edges, self._bbox,
-                          self._boundary_count, self._boundary_cells, int(self._split_rows), count],
+                  inputs=[self.clamp_value, self._table, self._table_spans, self._table_origin, self._boundary_count,
+                          self._boundary_cells, int(self._split_rows), count],
                   outputs=[self._levels[0].phi])
 
     def _full_multigrid(self) -> None:
