@@ -175,7 +175,9 @@ with 128 threads a block (one block size: Warp builds the kernel's module once p
 _PACKED_ROWS = {"cuda": True, "cpu": False}
 """By device kind: levels relaxed by per-cell launches sweep and restrict on rows packed once a frame
 (``_Level.packed``). Off on the CPU, whose row kernels read the plain-cell mask and build only the other rows
-(the tests switch it on there to run the CUDA wiring on the CPU)."""
+(the tests switch it on there to run the CUDA wiring on the CPU). Measured there (120 x 120 x 18, 2026-12-13):
+the CUDA form 298 ms a frame against 152 ms; the CPU's own slice and row kernels taking packed rows for the
+cells off the mask (tried, not kept) 129-135 against 120 ms (the pack costs 5.6 ms, the sweeps gained nothing)."""
 _ARMS_SPLIT_BLOCK = 4
 """On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
 arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
