@@ -2,10 +2,11 @@
 
     python benchmarks/plot_latency.py [OUT.png]
 
-CPU: `layered-safety bench` records (first session; fourth session: "coarse arms", the multigrid whose coarse rows
-are measured on the finest phi); H100: the A/B run of ab_poisson_cuda.py (its per-cell-sweep variant is
-the solver's default now, "base" the code at the session's start) and the bench run of the same call, made
-while the tile smoother was the CUDA default (see benchmarks/RESULTS.md).
+CPU (this repository's 2-core machine): `layered-safety bench` records of the first session and of the fifth
+(the coarse-arms multigrid and the footprint table; its 120 x 120 x 18, 20 k-point point is the rerun of that
+size, the first run of it having been disturbed by other work on the machine). H100 80GB HBM3: the second
+session's A/B ("session start": the code at 5c3bc17, the first session's solver) and the fifth session's bench
+(commit 5b15a76). See benchmarks/RESULTS.md.
 """
 import json
 import os
@@ -14,21 +15,24 @@ import sys
 from layered_safety.bench import plot_latency
 
 DATA = os.path.join(os.path.dirname(__file__), "data")
-AB_SERIES = {"sweeps": "multigrid", "base": "multigrid, session start 5c3bc17"}
+
+
+def load(name):
+    return json.load(open(os.path.join(DATA, name)))
 
 
 def records():
-    recs = [r for r in json.load(open(os.path.join(DATA, "cpu_2026-12-13_bench.json")))["records"]
-            if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, coarse arms") for r in
-             json.load(open(os.path.join(DATA, "cpu_2026-12-13_s4_bench.json")))["records"] if r["stage"] == "pipeline"]
-    for r in json.load(open(os.path.join(DATA, "h100_2026-12-13_bench_tile_smoother.json")))["records"]:
-        if r["stage"] == "pipeline":
-            recs.append(dict(r, solver="multigrid, tile smoother"))
-    for r in json.load(open(os.path.join(DATA, "h100_2026-12-13_ab_poisson.json"))):
-        if r["variant"] in AB_SERIES:
+    recs = [r for r in load("cpu_2026-12-13_bench.json")["records"] if r["stage"] == "pipeline"]
+    rerun = [r for r in load("cpu_2026-12-13_s5_bench_120_rerun.json")["records"] if r["stage"] == "pipeline"]
+    fifth = [r for r in load("cpu_2026-12-13_s5_bench.json")["records"] if r["stage"] == "pipeline"
+             and not any((q["nx"], q["num_points"]) == (r["nx"], r["num_points"]) for q in rerun)]
+    recs += [dict(r, solver="multigrid, fifth session") for r in fifth + rerun]
+    recs += [dict(r, solver="multigrid, fifth session") for r in load("h100_2026-12-13_s5_bench.json")["records"]
+             if r["stage"] == "pipeline"]
+    for r in load("h100_2026-12-13_ab_poisson.json"):
+        if r["variant"] == "base":
             nx, ny, k = map(int, r["grid"].split("x"))
-            recs.append({"stage": "pipeline", "device": r["device"], "solver": AB_SERIES[r["variant"]],
+            recs.append({"stage": "pipeline", "device": r["device"], "solver": "multigrid, session start 5c3bc17",
                          "num_points": 20000, "nx": nx, "ny": ny, "num_theta": k, "wall": r["wall"]})
     return recs
 
