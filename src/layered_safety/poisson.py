@@ -21,7 +21,8 @@ point robot's obstacle cells are exactly the occupied cells), :meth:`solve_discs
 [-clamp_cells res, +clamp_cells res] (exact inside that band, which is all the discretisation below
 reads: crossings and their normals lie within two cells of the boundary); only the boundary cells of the
 occupied set are swept (enough for footprints star-shaped about the origin), occupied cells get at most
--res/sqrt 2, and for convex footprints each row of the sweep is cut analytically to the band. A cell is *free* when
+-res/sqrt 2, and the sweep's values come from a per-slice table of a boundary cell's contribution at every
+lattice offset (computed once; each row cut to the entries inside the band). A cell is *free* when
 phi > 0 and *obstacle* when phi <= 0.
 
 Discrete system (what the tests rebuild with scipy.sparse)
