@@ -1241,6 +1241,9 @@ def check_convergence(
         go = int(0)
     if state_out[1] == 1 and state_out[3] >= max_cycles:
         go = int(0)
+    if go == 0:  # the loop ends: no world is relaxed further (a chunk's later cycles, see _CYCLES_PER_CHECK)
+        for w in range(nw):
+            active_out[w] = 0
     state_out[0] = go
     mode_out[0] = state_out[1]
 

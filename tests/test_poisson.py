@@ -565,10 +565,12 @@ def _solved(device, n=(76, 52), K=3, seed=21):
     return psf
 
 
-@pytest.mark.parametrize("cfg", [{}, {"acceleration": "gcr"}, {"solver": "sor"}])
+@pytest.mark.parametrize("cfg", [{}, {"acceleration": "gcr"}, {"solver": "sor"},
+                                 {"max_cycles": 2, "tolerance": 1e-13}, {"solver": "sor", "max_sweeps": 40}])
 def test_several_cycles_per_check_give_the_same_solve(device, monkeypatch, cfg):
-    """``_CYCLES_PER_CHECK`` > 1 (several V-cycles a loop iteration): the same h, V-cycles and sweeps as one a
-    check; the cycles after convergence change nothing (the check is then a no-op, the solver kernels return)."""
+    """``_CYCLES_PER_CHECK`` > 1 (several V-cycles a loop iteration): the same h, V-cycles, sweeps and residual as
+    one a check, also where the loop stops at its cycle or sweep cap before convergence (the cycles after the
+    loop's end change nothing: the check is then a no-op, and it leaves every world inactive)."""
     import layered_safety.poisson as P
 
     runs = []
@@ -582,8 +584,9 @@ def test_several_cycles_per_check_give_the_same_solve(device, monkeypatch, cfg):
         fields = psf.update_batch(maps, np.zeros((2, 2)), 0.0)
         runs.append([(f.values.numpy().copy(), f.diagnostics.cycles, f.diagnostics.sweeps, f.converged,
                       f.diagnostics.residual) for f in fields])
+    capped = "max_cycles" in cfg or "max_sweeps" in cfg
     for a, b in zip(*runs):
-        assert a[1:] == b[1:] and a[3]
+        assert a[1:] == b[1:] and a[3] == (not capped)
         np.testing.assert_array_equal(a[0], b[0])
 
 

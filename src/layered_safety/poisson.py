@@ -855,10 +855,11 @@ class PoissonSafetyFunction:
             else:
                 wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=inputs,
                           outputs=[coarse.arms])
-        if not dev.is_cuda:
-            for lev in self._levels:  # plain-cell masks (read by the CPU row and slice kernels)
-                wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, 1), device=dev,
-                          inputs=[1, lev.phi, *self._arms(lev)], outputs=[lev.regular])
+        for lev in self._levels:  # plain-cell masks: the CPU's row and slice kernels, CUDA's packed levels
+            if not dev.is_cuda or lev.packed is not None:
+                lanes = self._lanes(lev.nx)
+                wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lanes), device=dev,
+                          inputs=[lanes, lev.phi, *self._arms(lev)], outputs=[lev.regular])
         if dev.is_cuda:
             blocks = -(-nx * ny // _BLOCK_DIM)
             wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, blocks), block_dim=_BLOCK_DIM,
@@ -882,14 +883,11 @@ class PoissonSafetyFunction:
         wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
                   inputs=[lanes, self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
                   outputs=[top.u])
-        for lev in self._levels:  # packed rows of the per-cell levels (sweep_packed), and on CUDA their masks
+        for lev in self._levels:  # packed rows of the per-cell levels (sweep_packed)
             if lev.packed is not None:
                 wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
                           inputs=[0, wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev), self._dirichlet],
                           outputs=list(lev.packed))
-                if dev.is_cuda:  # (the CPU marks every level's plain cells with the lifting)
-                    wp.launch(kpois.mark_regular, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
-                              inputs=[lev.nx, lev.phi, *self._arms(lev)], outputs=[lev.regular])
         if self._block_level is not None:  # the block V-cycle's levels' rows, packed into its scratch
             offset = 0
             for lev in self._levels[self._block_level:]:
@@ -974,8 +972,9 @@ class PoissonSafetyFunction:
 
     def _solve_chunk(self) -> None:
         """The body of the convergence loop: ``_CYCLES_PER_CHECK`` times a V-cycle (or an SOR chunk), the residual
-        norms and the check (which does nothing once the loop has ended, so the chunk's later cycles are then
-        no-ops: every solver kernel returns at once for a converged world)."""
+        norms and the check (which does nothing once the loop has ended, and ends it with every world inactive,
+        so the chunk's later cycles leave h as it is: the kernels that write it return at once for an inactive
+        world)."""
         for _ in range(_CYCLES_PER_CHECK):
             self._solve_step()
 
