@@ -234,16 +234,10 @@ def sweep(
 
 
 @wp.func
-def packed_relax_cell(rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=wp.float64),
-                      rhs: wp.array4d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int,
-                      ix: int, old: wp.float64, omega: wp.float64):
-    """``relax_cell`` of a finest-level cell from its packed row (``row_weights``; W = 0: pinned)."""
-    slot = iy * u.shape[3] + ix
-    W = diag[w, k, slot]
-    if W == wp.float64(0.0):
-        u[w, k, iy, ix] = W
-        return
-    c = rows[w, k, slot]
+def packed_cell_sum(rows: wp.array3d(dtype=wp.vec4d), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int,
+                    ix: int):
+    """``packed_sum`` of a cell of a level stored as [w, k, iy, ix] (its row at ``rows[w, k, iy * nx + ix]``)."""
+    c = rows[w, k, iy * u.shape[3] + ix]
     zero = wp.float64(0.0)
     ul = zero
     ur = zero
@@ -257,7 +251,19 @@ def packed_relax_cell(rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=w
         ud = u[w, k, iy - 1, ix]
     if c[3] != zero:
         uu = u[w, k, iy + 1, ix]
-    S = c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu
+    return c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu
+
+
+@wp.func
+def packed_relax_cell(rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=wp.float64),
+                      rhs: wp.array4d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int,
+                      ix: int, old: wp.float64, omega: wp.float64):
+    """``relax_cell`` of a cell of a per-cell level from its packed row (``row_weights``; W = 0: pinned)."""
+    W = diag[w, k, iy * u.shape[3] + ix]
+    if W == wp.float64(0.0):
+        u[w, k, iy, ix] = W
+        return
+    S = packed_cell_sum(rows, u, w, k, iy, ix)
     u[w, k, iy, ix] = old + omega * ((S - rhs[w, k, iy, ix]) / W - old)
 
 
@@ -265,28 +271,13 @@ def packed_relax_cell(rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=w
 def packed_cell_residual(regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dtype=wp.vec4d),
                          diag: wp.array3d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64),
                          rhs: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int):
-    """``fine_residual`` of a finest-level cell from its plain-cell mask and packed row (``sweep_packed``)."""
+    """``cell_residual`` of a cell of a per-cell level from its plain-cell mask and packed row (``sweep_packed``)."""
     if regular[w, k, iy, ix] == wp.uint8(1):
         return plain_residual(u, rhs, w, k, iy, ix)
-    slot = iy * u.shape[3] + ix
-    W = diag[w, k, slot]
+    W = diag[w, k, iy * u.shape[3] + ix]
     if W == wp.float64(0.0):
         return -u[w, k, iy, ix]
-    c = rows[w, k, slot]
-    zero = wp.float64(0.0)
-    ul = zero
-    ur = zero
-    ud = zero
-    uu = zero
-    if c[0] != zero:
-        ul = u[w, k, iy, ix - 1]
-    if c[1] != zero:
-        ur = u[w, k, iy, ix + 1]
-    if c[2] != zero:
-        ud = u[w, k, iy - 1, ix]
-    if c[3] != zero:
-        uu = u[w, k, iy + 1, ix]
-    return rhs[w, k, iy, ix] - (c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu - W * u[w, k, iy, ix])
+    return rhs[w, k, iy, ix] - (packed_cell_sum(rows, u, w, k, iy, ix) - W * u[w, k, iy, ix])
 
 
 @wp.kernel
@@ -324,7 +315,7 @@ def sweep_packed(
     # Out:
     u_out: wp.array4d(dtype=wp.float64),
 ):
-    """``sweep`` of the finest level on CUDA from its plain-cell mask and its packed rows (``pack_block_level``
+    """``sweep`` of a per-cell level on CUDA from its plain-cell mask and its packed rows (``pack_block_level``
     into [w, k, iy * nx + ix], once a frame): a plain cell reads one byte and its five values, any other its
     packed row, so no thread rebuilds a cut-cell row from phi (divisions on every cut cell, every half sweep,
     and the registers of both row forms). The same values as ``sweep``. Launch over [w, k, iy, half row]."""

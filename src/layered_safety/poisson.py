@@ -397,8 +397,8 @@ class PoissonSafetyFunction:
         # phi). The residual norms that certify convergence stay on the rows built from phi (residual_norms_cells),
         # so packed rows change how fast a solve converges, never what counts as converged.
         if _PACKED_ROWS["cuda" if dev.is_cuda else "cpu"]:
-            for li, lev in enumerate(self._levels[:len(self._levels) if self._block_level is None
-                                                  else self._block_level]):
+            per_cell = self._levels if self._block_level is None else self._levels[:self._block_level]
+            for li, lev in enumerate(per_cell):
                 if li > 0 or not self._tile_smoother:
                     lev.packed = (wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.vec4d, device=dev),
                                   wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.float64, device=dev))
@@ -883,18 +883,17 @@ class PoissonSafetyFunction:
         wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
                   inputs=[lanes, self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
                   outputs=[top.u])
-        for lev in self._levels:  # packed rows of the per-cell levels (sweep_packed)
-            if lev.packed is not None:
-                wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
-                          inputs=[0, wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev), self._dirichlet],
-                          outputs=list(lev.packed))
-        if self._block_level is not None:  # the block V-cycle's levels' rows, packed into its scratch
-            offset = 0
-            for lev in self._levels[self._block_level:]:
-                wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
-                          inputs=[offset, wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev), self._dirichlet],
-                          outputs=[self._block_scratch[0], self._block_scratch[1]])
-                offset += lev.nx * lev.ny
+        # Packed rows: the per-cell levels' own (sweep_packed), the block V-cycle's levels' into its scratch.
+        offset = 0
+        for li, lev in enumerate(self._levels):
+            in_block = self._block_level is not None and li >= self._block_level
+            if lev.packed is None and not in_block:
+                continue
+            wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
+                      inputs=[offset if in_block else 0, wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev),
+                              self._dirichlet],
+                      outputs=list(self._block_scratch[:2] if in_block else lev.packed))
+            offset += lev.nx * lev.ny if in_block else 0
 
     def _dhdt_slices(self) -> None:
         top = self._levels[0]
