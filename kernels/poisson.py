@@ -302,6 +302,84 @@ def restrict_residual_packed(
     u_coarse_out[w, k, iy, ix] = wp.float64(0.0)
 
 
+@wp.func_native("""
+    const int nxc = rc.shape[3];
+    const int nx = u.shape[3];
+    const long sy = u.strides[2] / long(sizeof(double));
+    const long by = b.strides[2] / long(sizeof(double));
+    const int fy = 2 * iy;
+    const double* U = (const double*)((const char*)u.data + size_t(w) * u.strides[0] + size_t(k) * u.strides[1]
+                                      + size_t(fy) * u.strides[2]);
+    const double* B = (const double*)((const char*)b.data + size_t(w) * b.strides[0] + size_t(k) * b.strides[1]
+                                      + size_t(fy) * b.strides[2]);
+    const unsigned char* R = (const unsigned char*)regular.data + size_t(w) * regular.strides[0]
+                             + size_t(k) * regular.strides[1] + size_t(fy) * regular.strides[2];
+    const long ry = regular.strides[2];
+    const double* C = (const double*)((const char*)rows.data + size_t(w) * rows.strides[0]
+                                      + size_t(k) * rows.strides[1]) + 4 * size_t(fy) * nx;
+    const double* D = (const double*)((const char*)diag.data + size_t(w) * diag.strides[0]
+                                      + size_t(k) * diag.strides[1]) + size_t(fy) * nx;
+    double* RC = (double*)((char*)rc.data + size_t(w) * rc.strides[0] + size_t(k) * rc.strides[1]
+                           + size_t(iy) * rc.strides[2]);
+    double* UC = (double*)((char*)uc.data + size_t(w) * uc.strides[0] + size_t(k) * uc.strides[1]
+                           + size_t(iy) * uc.strides[2]);
+    for (int ix = 0; ix < nxc; ++ix) {
+        double r = 0.0;
+        for (int q = 0; q < 4; ++q) {
+            const int dy = q / 2;
+            const int fx = 2 * ix + q % 2;
+            const double* Uq = U + dy * sy + fx;
+            double res;
+            if (R[dy * ry + fx] == 1) {
+                res = B[dy * by + fx] - (Uq[-1] + Uq[1] + Uq[-sy] + Uq[sy] - 4.0 * Uq[0]);
+            } else {
+                const double W = D[dy * nx + fx];
+                if (W == 0.0) {
+                    res = -Uq[0];
+                } else {
+                    const double* c = C + 4 * (size_t(dy) * nx + fx);
+                    double ul = 0.0, ur = 0.0, ud = 0.0, uu = 0.0;
+                    if (c[0] != 0.0) ul = Uq[-1];
+                    if (c[1] != 0.0) ur = Uq[1];
+                    if (c[2] != 0.0) ud = Uq[-sy];
+                    if (c[3] != 0.0) uu = Uq[sy];
+                    const double S = c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu;
+                    res = B[dy * by + fx] - (S - W * Uq[0]);
+                }
+            }
+            r += res;
+        }
+        RC[ix] = r;
+        UC[ix] = 0.0;
+    }
+""")
+def restrict_row_packed(regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dtype=wp.vec4d),
+                        diag: wp.array3d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64),
+                        b: wp.array4d(dtype=wp.float64), rc: wp.array4d(dtype=wp.float64),
+                        uc: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int):
+    """``restrict_residual_packed`` of the coarse row ``iy``: each coarse cell the sum of its four children's
+    ``packed_cell_residual`` (in the order of its loop), its correction zeroed."""
+    ...
+
+
+@wp.kernel
+def restrict_residual_packed_rows(
+    # In:
+    regular: wp.array4d(dtype=wp.uint8),
+    rows: wp.array3d(dtype=wp.vec4d),
+    diag: wp.array3d(dtype=wp.float64),
+    u: wp.array4d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    # Out:
+    rhs_coarse_out: wp.array4d(dtype=wp.float64),
+    u_coarse_out: wp.array4d(dtype=wp.float64),
+):
+    """``restrict_residual_packed`` with one thread per coarse row, in C++ (``restrict_row_packed``; the CPU form).
+    Launch over [w, k, coarse iy]."""
+    w, k, iy = wp.tid()
+    restrict_row_packed(regular, rows, diag, u, rhs, rhs_coarse_out, u_coarse_out, w, k, iy)
+
+
 @wp.kernel
 def sweep_packed(
     # In:
@@ -332,6 +410,79 @@ def sweep_packed(
         u_out[w, k, iy, ix] = old + omega * ((S - rhs[w, k, iy, ix]) / wp.float64(4.0) - old)
     else:
         packed_relax_cell(rows, diag, rhs, u_out, w, k, iy, ix, old, omega)
+
+
+# The CPU's row loops on packed rows, in C++ (``wp.func_native``): Warp's array indexing takes negative indices
+# (every index of every access tested and wrapped, then multiplied by its stride), which on the CPU costs more than
+# the cell's arithmetic; these loops walk raw row pointers instead. Rows are addressed through the arrays' strides
+# (the slice views of ``cpu_threads`` shards included); the last axis must be contiguous (every level array is).
+# The operations, and their order, are those of the Warp functions named in each docstring, so the results are the
+# same bits (tested against them).
+@wp.func_native("""
+    const int nx = u.shape[3];
+    const long sy = u.strides[2] / long(sizeof(double));
+    double* U = (double*)((char*)u.data + size_t(w) * u.strides[0] + size_t(k) * u.strides[1]
+                          + size_t(iy) * u.strides[2]);
+    const double* B = (const double*)((const char*)b.data + size_t(w) * b.strides[0] + size_t(k) * b.strides[1]
+                                      + size_t(iy) * b.strides[2]);
+    const unsigned char* R = (const unsigned char*)regular.data + size_t(w) * regular.strides[0]
+                             + size_t(k) * regular.strides[1] + size_t(iy) * regular.strides[2];
+    const double* C = (const double*)((const char*)rows.data + size_t(w) * rows.strides[0]
+                                      + size_t(k) * rows.strides[1]) + 4 * size_t(iy) * nx;
+    const double* D = (const double*)((const char*)diag.data + size_t(w) * diag.strides[0]
+                                      + size_t(k) * diag.strides[1]) + size_t(iy) * nx;
+    for (int ix = start; ix < nx; ix += 2) {
+        const double old = U[ix];
+        if (R[ix] == 1) {
+            const double S = U[ix - 1] + U[ix + 1] + U[ix - sy] + U[ix + sy];
+            U[ix] = old + omega * ((S - B[ix]) / 4.0 - old);
+        } else {
+            const double W = D[ix];
+            if (W == 0.0) {
+                U[ix] = W;
+                continue;
+            }
+            const double* c = C + 4 * ix;
+            double ul = 0.0, ur = 0.0, ud = 0.0, uu = 0.0;
+            if (c[0] != 0.0) ul = U[ix - 1];
+            if (c[1] != 0.0) ur = U[ix + 1];
+            if (c[2] != 0.0) ud = U[ix - sy];
+            if (c[3] != 0.0) uu = U[ix + sy];
+            const double S = c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu;
+            U[ix] = old + omega * ((S - B[ix]) / W - old);
+        }
+    }
+""")
+def relax_row_packed(u: wp.array4d(dtype=wp.float64), b: wp.array4d(dtype=wp.float64),
+                     regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dtype=wp.vec4d),
+                     diag: wp.array3d(dtype=wp.float64), w: int, k: int, iy: int, start: int, omega: wp.float64):
+    """``sweep_packed``'s update of every cell of row ``iy`` from column ``start`` in steps of 2 (one colour of the
+    row; the cells of one colour do not read each other, so their order does not matter)."""
+    ...
+
+
+@wp.kernel
+def sweep_slices_packed(
+    # In:
+    sweeps: int,
+    omega: wp.float64,
+    regular: wp.array4d(dtype=wp.uint8),
+    rows: wp.array3d(dtype=wp.vec4d),
+    diag: wp.array3d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    active: wp.array(dtype=int),
+    # Out:
+    u_out: wp.array4d(dtype=wp.float64),
+):
+    """``sweeps`` red-black sweeps of one slice per thread on the level's packed rows (``sweep_packed``'s values;
+    the CPU form, rows in C++: ``relax_row_packed``). Launch over [w, k]."""
+    w, k = wp.tid()
+    if active[w] == 0:
+        return
+    for _s in range(sweeps):
+        for color in range(2):
+            for iy in range(u_out.shape[2]):
+                relax_row_packed(u_out, rhs, regular, rows, diag, w, k, iy, (iy + color) % 2, omega)
 
 
 @wp.kernel
@@ -670,6 +821,46 @@ def prolong_add(
     prolong_cell(scale, e, ghost_sign(dirichlet[w, k]), u_out, w, k, iy, ix)
 
 
+@wp.func_native("""
+    const int nx = u.shape[3];
+    const int ncy = e.shape[2];
+    const int ncx = e.shape[3];
+    const long ey = e.strides[2] / long(sizeof(double));
+    const double* E = (const double*)((const char*)e.data + size_t(w) * e.strides[0] + size_t(k) * e.strides[1]);
+    double* U = (double*)((char*)u.data + size_t(w) * u.strides[0] + size_t(k) * u.strides[1]
+                          + size_t(iy) * u.strides[2]);
+    const int cy = iy / 2;
+    const int oy = (iy % 2 == 1) ? cy + 1 : cy - 1;
+    for (int ix = 0; ix < nx; ++ix) {
+        const int cx = ix / 2;
+        const int ox = (ix % 2 == 1) ? cx + 1 : cx - 1;
+        double v;
+        if (oy >= 0 && ox >= 0 && oy < ncy && ox < ncx) {
+            v = 9.0 * E[cy * ey + cx] + 3.0 * E[oy * ey + cx] + 3.0 * E[cy * ey + ox] + E[oy * ey + ox];
+        } else {
+            double c[4];
+            const int ys[4] = {cy, oy, cy, oy};
+            const int xs[4] = {cx, cx, ox, ox};
+            for (int q = 0; q < 4; ++q) {
+                int y = ys[q], x = xs[q];
+                double sgn = 1.0;
+                if (y < 0) { y = 0; sgn = sgn * gs; }
+                if (y >= ncy) { y = ncy - 1; sgn = sgn * gs; }
+                if (x < 0) { x = 0; sgn = sgn * gs; }
+                if (x >= ncx) { x = ncx - 1; sgn = sgn * gs; }
+                c[q] = sgn * E[y * ey + x];
+            }
+            v = 9.0 * c[0] + 3.0 * c[1] + 3.0 * c[2] + c[3];
+        }
+        U[ix] = U[ix] + scale * v / 16.0;
+    }
+""")
+def prolong_row(scale: wp.float64, e: wp.array4d(dtype=wp.float64), gs: wp.float64,
+                u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int):
+    """``prolong_cell`` of every cell of the fine row ``iy``."""
+    ...
+
+
 @wp.kernel
 def prolong_add_rows(
     # In:
@@ -680,13 +871,11 @@ def prolong_add_rows(
     # Out:
     u_out: wp.array4d(dtype=wp.float64),
 ):
-    """``prolong_add`` with one thread per fine row (the CPU form). Launch over [w, k, iy]."""
+    """``prolong_add`` with one thread per fine row, in C++ (``prolong_row``; the CPU form). Launch over [w, k, iy]."""
     w, k, iy = wp.tid()
     if active[w] == 0:
         return
-    gs = ghost_sign(dirichlet[w, k])
-    for ix in range(u_out.shape[3]):
-        prolong_cell(scale, e, gs, u_out, w, k, iy, ix)
+    prolong_row(scale, e, ghost_sign(dirichlet[w, k]), u_out, w, k, iy)
 
 
 @wp.kernel
@@ -1521,28 +1710,14 @@ def slice_level_step(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64),
         slice_restrict(R, D, U, B, loff, lnx, lny, lane, bd, flag)
 
 
-@wp.kernel
-def pack_block_level(
-    # In:
-    offset: int,
-    s_min: wp.float64,
-    phi: wp.array4d(dtype=float),
-    arms: wp.array4d(dtype=wp.vec4),
-    use_arms: int,
-    dirichlet: wp.array2d(dtype=int),
-    # Out:
-    rows_out: wp.array3d(dtype=wp.vec4d),
-    diag_out: wp.array3d(dtype=wp.float64),
-):
-    """One level's rows into the block V-cycle's scratch at ``offset`` (``slice_vcycle_kernel``), once a frame, after
-    the forcing (the border's rows depend on ``dirichlet``): the weights of the four neighbours and W
-    (``row_weights``; 0: pinned), from the stored arms (``use_arms`` = 1, a coarse level; ``arms_row``) or from phi
-    (0, the finest level; ``cut_cell_row``), so the kernel's passes never rebuild a row. Launch over the level's
-    [w, k, iy, ix]."""
-    w, k, iy, ix = wp.tid()
+@wp.func
+def pack_cell(offset: int, s_min: wp.float64, phi: wp.array4d(dtype=float), arms: wp.array4d(dtype=wp.vec4),
+              use_arms: int, d: int, rows_out: wp.array3d(dtype=wp.vec4d), diag_out: wp.array3d(dtype=wp.float64),
+              w: int, k: int, iy: int, ix: int):
+    """The packed row of one cell (``pack_block_level``) into ``rows_out`` / ``diag_out`` at ``offset`` + its
+    row-major index."""
     ny = phi.shape[2]
     nx = phi.shape[3]
-    d = dirichlet[w, k]
     p = phi[w, k, iy, ix]
     one = wp.float64(1.0)
     sl = one
@@ -1592,6 +1767,50 @@ def pack_block_level(
     weights, W = row_weights(p, sl, al, vl, sr, ar, vr, sd, ad, vd, su, au, vu, s_min)
     rows_out[w, k, c] = weights
     diag_out[w, k, c] = W
+
+
+@wp.kernel
+def pack_block_level(
+    # In:
+    offset: int,
+    s_min: wp.float64,
+    phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
+    dirichlet: wp.array2d(dtype=int),
+    # Out:
+    rows_out: wp.array3d(dtype=wp.vec4d),
+    diag_out: wp.array3d(dtype=wp.float64),
+):
+    """One level's rows into the block V-cycle's scratch at ``offset`` (``slice_vcycle_kernel``), once a frame, after
+    the forcing (the border's rows depend on ``dirichlet``): the weights of the four neighbours and W
+    (``row_weights``; 0: pinned), from the stored arms (``use_arms`` = 1, a coarse level; ``arms_row``) or from phi
+    (0, the finest level; ``cut_cell_row``), so the kernel's passes never rebuild a row. Launch over the level's
+    [w, k, iy, ix]."""
+    w, k, iy, ix = wp.tid()
+    pack_cell(offset, s_min, phi, arms, use_arms, dirichlet[w, k], rows_out, diag_out, w, k, iy, ix)
+
+
+@wp.kernel
+def pack_level_rows(
+    # In:
+    s_min: wp.float64,
+    phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
+    dirichlet: wp.array2d(dtype=int),
+    regular: wp.array4d(dtype=wp.uint8),
+    # Out:
+    rows_out: wp.array3d(dtype=wp.vec4d),
+    diag_out: wp.array3d(dtype=wp.float64),
+):
+    """``pack_block_level`` of a per-cell level (offset 0) with one thread per row, for the cells off its plain-cell
+    mask only: the only rows its packed kernels read (the CPU form). Launch over [w, k, iy]."""
+    w, k, iy = wp.tid()
+    d = dirichlet[w, k]
+    for ix in range(phi.shape[3]):
+        if regular[w, k, iy, ix] != wp.uint8(1):
+            pack_cell(0, s_min, phi, arms, use_arms, d, rows_out, diag_out, w, k, iy, ix)
 
 
 _SLICE_VCYCLE_KERNELS = {}

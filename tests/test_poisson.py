@@ -640,13 +640,15 @@ def test_cell_kernels_match_the_row_kernels(device):
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0}])
 def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
     """Whole solves (two worlds, a cold and a warm frame, the full-multigrid start, GCR's copy of the finest level)
-    with every per-cell level on packed rows (``_PACKED_ROWS``, CUDA's default, switched on here for the CPU too):
-    the same V-cycles and sweeps, the same h to rounding, as the rows built in every pass; and spsolve's h."""
+    with every per-cell level on packed rows (``_PACKED_ROWS``, the default), through the CPU's row kernels and
+    through CUDA's per-cell ones (``_CPU_ROW_KERNELS`` off): the same V-cycles and sweeps, the same h to
+    rounding, as the rows built from phi and arms in every pass; and spsolve's h."""
     import layered_safety.poisson as P
 
     runs = []
-    for packed in (False, True):
+    for packed, cpu_rows in ((False, True), (True, True), (True, False)):
         monkeypatch.setattr(P, "_PACKED_ROWS", {"cuda": packed, "cpu": packed})
+        monkeypatch.setattr(P, "_CPU_ROW_KERNELS", cpu_rows)
         monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})  # two per-cell levels above the block one
         mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
@@ -663,10 +665,11 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
             frames.append([(f.values.numpy().copy(), f.diagnostics.cycles, f.diagnostics.sweeps, f.converged)
                            for f in fields])
         runs.append((frames, psf._phi.numpy()))
-    for fa, fb in zip(runs[0][0], runs[1][0]):
-        for a, b in zip(fa, fb):
-            assert a[1:] == b[1:] and a[3]
-            assert np.max(np.abs(a[0] - b[0])) <= 1e-10 * np.max(np.abs(a[0]))
+    for run in runs[1:]:
+        for fa, fb in zip(runs[0][0], run[0]):
+            for a, b in zip(fa, fb):
+                assert a[1:] == b[1:] and a[3]
+                assert np.max(np.abs(a[0] - b[0])) <= 1e-10 * np.max(np.abs(a[0]))
     phi, h = runs[1][1], runs[1][0][-1][1][0]
     dirichlet = cfg.get("border", "dirichlet") == "dirichlet"
     A, b = reference_system(phi[1, 0], *reference_flux_forcing(phi[1, 0], dirichlet)[:2], dirichlet)
@@ -679,7 +682,9 @@ def test_packed_kernels_are_the_row_kernels(device, li):
     """``sweep_packed`` and ``restrict_residual_packed`` (CUDA's per-cell levels: the plain-cell mask and the rows
     ``pack_block_level`` packs once a frame) give the values of ``sweep`` and ``restrict_residual``, which rebuild
     the rows from phi (the finest level, li = 0) or the stored arms (li = 1), on a map with cut cells, pinned
-    cells and both borders."""
+    cells and both borders; and so do the CPU's row forms in C++ (``sweep_slices_packed``,
+    ``restrict_residual_packed_rows``, on rows from ``pack_level_rows``), also launched on slice views (as the
+    ``cpu_threads`` shards launch them)."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kpois
@@ -707,10 +712,31 @@ def test_packed_kernels_are_the_row_kernels(device, li):
                   outputs=[plain])
         d = diag.numpy()
         assert (d == 0).any() and ((d > 0) & (d != 4)).any() and plain.numpy().any()  # pinned, cut and plain rows
+        # The CPU's pack: the same rows off the plain-cell mask (the only ones its kernels read).
+        rows_m = wp.zeros_like(rows)
+        diag_m = wp.zeros_like(diag)
+        wp.launch(kpois.pack_level_rows, dim=(n, K, ny), device=device,
+                  inputs=[s_min, top.phi, *psf._arms(top), psf._dirichlet, plain], outputs=[rows_m, diag_m])
+        off = plain.numpy().reshape(n, K, -1) != 1
+        np.testing.assert_array_equal(diag_m.numpy()[off], d[off])
+        np.testing.assert_array_equal(rows_m.numpy()[off], rows.numpy()[off])
+        assert np.all(diag_m.numpy()[~off] == 0)
+        slices = ((0, 1), (1, K))  # two slice views, as two shards launch them
+
+        def views(*arrays, k0, k1):
+            return [a[:, k0:k1] for a in arrays]
+
         u0 = np.random.default_rng(1).normal(size=top.u.shape)
         out = []
-        for packed in (False, True):
+        for packed in (False, True, "rows"):
             u = wp.array(u0, dtype=wp.float64, device=device)
+            if packed == "rows":
+                for k0, k1 in slices:
+                    wp.launch(kpois.sweep_slices_packed, dim=(n, k1 - k0), device=device,
+                              inputs=[2, wp.float64(1.3), *views(plain, rows_m, diag_m, top.rhs, k0=k0, k1=k1),
+                                      psf._active], outputs=views(u, k0=k0, k1=k1))
+                out.append(u.numpy())
+                continue
             for color in (0, 1, 0, 1):
                 if packed:
                     wp.launch(kpois.sweep_packed, dim=(n, K, ny, (nx + 1) // 2), device=device,
@@ -722,14 +748,20 @@ def test_packed_kernels_are_the_row_kernels(device, li):
             out.append(u.numpy())
         assert not np.allclose(out[0], u0)
         np.testing.assert_allclose(out[1], out[0], rtol=0, atol=1e-13 * np.abs(out[0]).max())
+        np.testing.assert_allclose(out[2], out[1], rtol=0, atol=1e-13 * np.abs(out[0]).max())
         # The restriction from the packed rows.
         u = wp.array(u0, dtype=wp.float64, device=device)
         coarse = psf._levels[li + 1]
         res = []
-        for packed in (False, True):
+        for packed in (False, True, "rows"):
             rc = wp.zeros(coarse.u.shape, dtype=wp.float64, device=device)
             uc = wp.full(coarse.u.shape, 3.0, dtype=wp.float64, device=device)
-            if packed:
+            if packed == "rows":
+                for k0, k1 in slices:
+                    wp.launch(kpois.restrict_residual_packed_rows, dim=(n, k1 - k0, coarse.ny), device=device,
+                              inputs=views(plain, rows_m, diag_m, u, top.rhs, k0=k0, k1=k1),
+                              outputs=views(rc, uc, k0=k0, k1=k1))
+            elif packed:
                 wp.launch(kpois.restrict_residual_packed, dim=rc.shape, device=device,
                           inputs=[plain, rows, diag, u, top.rhs], outputs=[rc, uc])
             else:
@@ -737,9 +769,10 @@ def test_packed_kernels_are_the_row_kernels(device, li):
                           inputs=[s_min, top.phi, *psf._arms(top), u, top.rhs, psf._dirichlet, plain],
                           outputs=[rc, uc])
             res.append((rc.numpy(), uc.numpy()))
-        (ra, ua), (rb, ub) = res
-        assert np.abs(ra).max() > 0 and np.all(ua == 0) and np.all(ub == 0)
+        (ra, ua), (rb, ub), (rr, ur) = res
+        assert np.abs(ra).max() > 0 and np.all(ua == 0) and np.all(ub == 0) and np.all(ur == 0)
         np.testing.assert_allclose(rb, ra, rtol=0, atol=1e-12 * np.abs(ra).max())
+        np.testing.assert_allclose(rr, rb, rtol=0, atol=1e-13 * np.abs(ra).max())
 
 
 @pytest.mark.parametrize("sweeps,tile", [(1, 16), (2, 16), (3, 16), (2, 8), (4, 32)])

@@ -173,12 +173,16 @@ _ARMS_TILED_BLOCK = 16
 ``coarse_arms_tiled`` (a thread block a coarse cell sharing its 4 x block fine lines) instead of ``coarse_arms`` (a
 thread a cell, which would walk 4 block^2 samples one after another on the few threads of the coarsest levels),
 with 128 threads a block (one block size: Warp builds the kernel's module once per size)."""
-_PACKED_ROWS = {"cuda": True, "cpu": False}
-"""By device kind: levels relaxed by per-cell launches sweep and restrict on rows packed once a frame
-(``_Level.packed``). Off on the CPU, whose row kernels read the plain-cell mask and build only the other rows
-(the tests switch it on there to run the CUDA wiring on the CPU). Measured there (120 x 120 x 18, 2026-12-13):
-the CUDA form 298 ms a frame against 152 ms; the CPU's own slice and row kernels taking packed rows for the
-cells off the mask (tried, not kept) 129-135 against 120 ms (the pack costs 5.6 ms, the sweeps gained nothing)."""
+_PACKED_ROWS = {"cuda": True, "cpu": True}
+"""By device kind: levels relaxed by per-cell launches (CUDA) or by the CPU's slice kernels sweep and restrict on
+rows packed once a frame (``_Level.packed``). On the CPU their sweeps are row loops in C++ (``sweep_slices_packed``;
+rows packed only off the plain-cell mask, ``pack_level_rows``). Measured on the CPU (120 x 120 x 18, 2026-12-13):
+the CUDA per-cell form 298 ms a frame against 152 ms; the CPU's Warp slice and row kernels taking packed rows for
+the cells off the mask 129-135 against 120 ms (the per-cell pack cost 5.6 ms, the sweeps gained nothing); the C++
+row loops: see benchmarks/RESULTS.md (sixth session)."""
+_CPU_ROW_KERNELS = True
+"""False: the CPU runs CUDA's per-cell kernels on the packed levels (``sweep_packed``, ``restrict_residual_packed``,
+``pack_block_level``), so the tests can run the CUDA wiring on the CPU."""
 _ARMS_SPLIT_BLOCK = 4
 """On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
 arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
@@ -359,6 +363,7 @@ class PoissonSafetyFunction:
         self._block_level = next((i for i, lev in enumerate(self._levels) if lev.nx * lev.ny <= limit), None)
         # Levels above the block level are smoothed by per-cell launches (two per sweep; the CPU: one thread per
         # slice); the finest may be smoothed by the tile smoother instead (below).
+        self._cpu_rows = not dev.is_cuda and _CPU_ROW_KERNELS  # the CPU's row forms of the packed kernels
         self._tile_smoother = _TILE_SMOOTHER == "always" or (_TILE_SMOOTHER == "cuda" and dev.is_cuda)
         if tile_shared_bytes(max(cfg.pre_smooth, cfg.post_smooth), _TILE) > _TILE_SHARED_BYTES:
             self._tile_smoother = False  # too many sweeps for one block's shared memory: per-cell sweeps
@@ -468,7 +473,8 @@ class PoissonSafetyFunction:
             sh._levels = [_Level(lev.nx, lev.ny, lev.resolution, lev.phi[:, k0:k1], lev.u[:, k0:k1],
                                  lev.rhs[:, k0:k1], None if lev.r is None else lev.r[:, k0:k1], lev.omega,
                                  lev.regular[:, k0:k1], None if lev.u2 is None else lev.u2[:, k0:k1],
-                                 None if lev.arms is None else lev.arms[:, k0:k1])
+                                 None if lev.arms is None else lev.arms[:, k0:k1],
+                                 packed=None if lev.packed is None else tuple(a[:, k0:k1] for a in lev.packed))
                           for lev in self._levels]
             sh._dirichlet = self._dirichlet[:, k0:k1]
             if self._block_scratch is not None:
@@ -889,10 +895,15 @@ class PoissonSafetyFunction:
             in_block = self._block_level is not None and li >= self._block_level
             if lev.packed is None and not in_block:
                 continue
-            wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
-                      inputs=[offset if in_block else 0, wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev),
-                              self._dirichlet],
-                      outputs=list(self._block_scratch[:2] if in_block else lev.packed))
+            if not in_block and self._cpu_rows:
+                wp.launch(kpois.pack_level_rows, dim=(n, cfg.num_theta, lev.ny), device=dev,
+                          inputs=[wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev), self._dirichlet,
+                                  lev.regular], outputs=list(lev.packed))
+            else:
+                wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
+                          inputs=[offset if in_block else 0, wp.float64(cfg.min_fraction), lev.phi,
+                                  *self._arms(lev), self._dirichlet],
+                          outputs=list(self._block_scratch[:2] if in_block else lev.packed))
             offset += lev.nx * lev.ny if in_block else 0
 
     def _dhdt_slices(self) -> None:
@@ -950,7 +961,10 @@ class PoissonSafetyFunction:
         n, K, dev = self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         u = fine.u if u is None else u
-        if fine.packed is not None:
+        if fine.packed is not None and self._cpu_rows:
+            wp.launch(kpois.restrict_residual_packed_rows, dim=(n, K, coarse.ny), device=dev,
+                      inputs=[fine.regular, *fine.packed, u, fine.rhs], outputs=[coarse.rhs, coarse.u])
+        elif fine.packed is not None:
             wp.launch(kpois.restrict_residual_packed, dim=(n, K, coarse.ny, coarse.nx), device=dev,
                       inputs=[fine.regular, *fine.packed, u, fine.rhs], outputs=[coarse.rhs, coarse.u])
         elif dev.is_cuda:
@@ -1023,6 +1037,11 @@ class PoissonSafetyFunction:
         s_min = wp.float64(self.config.min_fraction)
         om = wp.float64(omega)
         if sweeps <= 0:
+            return
+        if level.packed is not None and self._cpu_rows:  # a thread a slice, rows in C++
+            wp.launch(kpois.sweep_slices_packed, dim=(n, K), device=dev,
+                      inputs=[sweeps, om, level.regular, *level.packed, level.rhs, self._active],
+                      outputs=[level.u])
             return
         if level.packed is not None:  # one thread a cell on its packed rows, two launches a sweep
             for _ in range(sweeps):
