@@ -397,10 +397,13 @@ def test_warm_start_needs_fewer_sweeps_for_the_same_answer(device, solver):
     occ = random_map(rng, 48)
     occ2 = occ.copy()
     occ2[30:33, 10:12] = True  # a small obstacle appears: most of the field stays as it was
-    warm = make(48, 4, ls.Footprint.go2(), device, solver=solver)
+    # Multigrid: a tight tolerance, where the warm start's head start shows as whole V-cycles (at 1e-6 the cold
+    # full-multigrid start can reach the tolerance in as many cycles as the warm frame).
+    cfg = {"solver": solver, **({"tolerance": 1e-10} if solver == "multigrid" else {})}
+    warm = make(48, 4, ls.Footprint.go2(), device, **cfg)
     warm.solve(occ, (0.0, 0.0), t=0.0)
     fw = warm.solve(occ2, (0.0, 0.0), t=0.1)
-    cold = make(48, 4, ls.Footprint.go2(), device, solver=solver)
+    cold = make(48, 4, ls.Footprint.go2(), device, **cfg)
     fc = cold.solve(occ2, (0.0, 0.0), t=0.1)
     assert fw.converged and fc.converged
     assert fw.diagnostics.sweeps < fc.diagnostics.sweeps
@@ -852,9 +855,12 @@ def _batch(device, n, K=2, nworld=1, seed=4, **cfg):
 @pytest.mark.parametrize("border,pre,post,scale", [("dirichlet", 2, 2, 1.0), ("neumann", 2, 2, 1.0),
                                                    ("dirichlet", 0, 3, 1.0), ("neumann", 3, 0, 1.0),
                                                    ("dirichlet", 2, 2, 0.5)])
-def test_block_vcycle_matches_the_per_level_vcycle(device, border, pre, post, scale):
+def test_block_vcycle_matches_the_per_level_vcycle(device, monkeypatch, border, pre, post, scale):
     """The block V-cycle (every level from 32 x 32 down to 1 x 1 in one launch, their phi and stored arms packed
     into its scratch) = the V-cycle of the per-level kernels, from a nonzero guess, with an inactive world left alone."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 1024, "cpu": 1024})  # the CPU's default has no block level
     psf = _batch(device, (64, 64), nworld=2, border=border, pre_smooth=pre, post_smooth=post, min_coarse_cells=1)
     assert psf._block_level == 1 and psf.num_levels == 7
     psf._correction_scale = scale
@@ -967,6 +973,7 @@ def _solve_both(device, monkeypatch, n, nworld=1, **cfg):
     the same h."""
     import layered_safety.poisson as P
 
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 1024, "cpu": 1024})  # the CPU's default has no block level
     runs = []
     for mode in ("never", "always"):
         monkeypatch.setattr(P, "_TILE_SMOOTHER", mode)

@@ -151,10 +151,12 @@ _CYCLES_PER_CHECK = 1
 """V-cycles (each with its residual norms and check) per iteration of the convergence loop's
 ``capture_while``: more amortise the loop's conditional node over several cycles, at the cost of up to this many
 minus one no-op cycles after convergence."""
-_BLOCK_CELLS = {"cuda": 1024, "cpu": 1024}
+_BLOCK_CELLS = {"cuda": 1024, "cpu": 0}
 """By device kind: the coarse end of the hierarchy, from the first level of at most this many cells per slice
 down, runs as one block V-cycle per launch, one thread block per (world, slice). A value at least the finest
-level's cells makes every V-cycle one launch."""
+level's cells makes every V-cycle one launch; 0: none (every level by the per-level kernels). Off on the CPU since
+its packed rows' C++ row loops (2026-12-13, 120 x 120 x 18, frames interleaved): 87.1 ms a frame with every level
+by the slice kernels against 95.1 ms with the block V-cycle from 30 x 30 down (same cycles)."""
 _SLICE_BLOCK_DIM = 1024
 """Threads per block of the block V-cycle (``kernels.poisson.slice_vcycle_kernel``; its launch bound, so the compiler
 keeps to 64 registers a thread; 256 would leave it its ~255). On an H100 (2026-12-13, benchmarks/RESULTS.md) 1024
