@@ -1040,7 +1040,8 @@ def test_too_many_sweeps_for_the_tile_smoother_fall_back_to_per_cell_sweeps(monk
 
 
 def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(device):
-    """residual_norms_cells / measure_regions_cells (one thread per cell, block reductions) = the row kernels."""
+    """residual_norms_cells / measure_regions_cells (one thread per cell, block reductions) = the CPU's slice and
+    row kernels (residual_norms_slices on the cells list_off_mask lists, measure_regions)."""
     import warp as wp
     from layered_safety.kernels import poisson as kp
 
@@ -1056,8 +1057,15 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
         if form == "rows":
             wp.launch(kp.mark_regular, dim=top.phi.shape, device=device, inputs=[top.phi.shape[3], top.phi,
                                                                                 psf._no_arms, 0], outputs=[top.regular])
-            wp.launch(kp.residual_norms, dim=(n, K, top.ny), device=device,
-                      inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, top.regular], outputs=[r2, b2])
+            cells = wp.full((n, K, top.ny * top.nx), -1, dtype=int, device=device)
+            count = wp.zeros((n, K), dtype=int, device=device)
+            wp.launch(kp.list_off_mask, dim=(n, K), device=device, inputs=[top.regular], outputs=[cells, count])
+            off = top.regular.numpy() != 1
+            assert off.any() and (~off).any() and np.array_equal(count.numpy(), off.sum(axis=(2, 3)))
+            for k0, k1 in ((0, 1), (1, K)):  # two slice views, as two cpu_threads shards launch them
+                wp.launch(kp.residual_norms_slices, dim=(n, k1 - k0), device=device,
+                          inputs=[s_min, *(a[:, k0:k1] for a in (top.phi, top.u, top.rhs, psf._dirichlet,
+                                                                  top.regular, cells, count))], outputs=[r2, b2])
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])
         else:
             parts = wp.full((n, -(-K * top.ny * top.nx // bd), 2), 7.0, dtype=wp.float64, device=device)

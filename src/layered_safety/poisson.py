@@ -426,6 +426,10 @@ class PoissonSafetyFunction:
         self._norm_parts = wp.zeros((n, -(-K * ny * nx // _BLOCK_DIM) if dev.is_cuda else 1, 2), dtype=wp.float64,
                                     device=dev)
         self._b2 = wp.zeros(n, dtype=wp.float64, device=dev)
+        # The CPU: the finest level's cells off its plain-cell mask, listed once a frame (list_off_mask) for the
+        # residual norms, which take those cells' rows from phi.
+        self._off_cells = wp.zeros((n, K, ny * nx) if not dev.is_cuda else (n, K, 1), dtype=int, device=dev)
+        self._off_count = wp.zeros((n, K), dtype=int, device=dev)
         self._rel = wp.zeros(n, dtype=wp.float64, device=dev)
         self._active = wp.zeros(n, dtype=int, device=dev)
         self._state = wp.zeros(6, dtype=int, device=dev)
@@ -479,6 +483,7 @@ class PoissonSafetyFunction:
                                  packed=None if lev.packed is None else tuple(a[:, k0:k1] for a in lev.packed))
                           for lev in self._levels]
             sh._dirichlet = self._dirichlet[:, k0:k1]
+            sh._off_cells, sh._off_count = self._off_cells[:, k0:k1], self._off_count[:, k0:k1]
             if self._block_scratch is not None:
                 sh._block_scratch = tuple(a[:, k0:k1] for a in self._block_scratch)
                 sh._slice_norm_parts = self._slice_norm_parts[:, k0:k1]
@@ -868,6 +873,9 @@ class PoissonSafetyFunction:
                 lanes = self._lanes(lev.nx)
                 wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lanes), device=dev,
                           inputs=[lanes, lev.phi, *self._arms(lev)], outputs=[lev.regular])
+        if not dev.is_cuda:
+            wp.launch(kpois.list_off_mask, dim=(n, K), device=dev, inputs=[self._levels[0].regular],
+                      outputs=[self._off_cells, self._off_count])
         if dev.is_cuda:
             blocks = -(-nx * ny // _BLOCK_DIM)
             wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, blocks), block_dim=_BLOCK_DIM,
@@ -1027,9 +1035,9 @@ class PoissonSafetyFunction:
             wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=dev,
                             inputs=[self._norm_parts], outputs=[self._r2, self._b2])
         else:
-            wp.launch(kpois.residual_norms, dim=(n, K, top.ny), device=dev,
-                      inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular],
-                      outputs=[self._r2, self._b2])
+            wp.launch(kpois.residual_norms_slices, dim=(n, K), device=dev,
+                      inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular, self._off_cells,
+                              self._off_count], outputs=[self._r2, self._b2])
 
     def _relax(self, level: _Level | None, sweeps: int, omega: float) -> None:
         """``sweeps`` red-black SOR sweeps of ``level`` (None: the finest) with relaxation ``omega``."""
