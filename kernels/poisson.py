@@ -324,31 +324,28 @@ def restrict_residual_packed(
                            + size_t(iy) * rc.strides[2]);
     double* UC = (double*)((char*)uc.data + size_t(w) * uc.strides[0] + size_t(k) * uc.strides[1]
                            + size_t(iy) * uc.strides[2]);
+    auto residual = [&](int dy, int fx) -> double {  // packed_cell_residual of fine cell (fy + dy, fx)
+        const double* Uq = U + dy * sy + fx;
+        if (R[dy * ry + fx] == 1)
+            return B[dy * by + fx] - (Uq[-1] + Uq[1] + Uq[-sy] + Uq[sy] - 4.0 * Uq[0]);
+        const double W = D[dy * nx + fx];
+        if (W == 0.0)
+            return -Uq[0];
+        const double* c = C + 4 * (size_t(dy) * nx + fx);  // unlinked: weight 0 (relax_row_packed)
+        const long l = fx > 0 ? -1 : 0;
+        const long r = fx < nx - 1 ? 1 : 0;
+        const long d = fy + dy > 0 ? -sy : 0;
+        const long t = fy + dy < ny - 1 ? sy : 0;
+        const double S = c[0] * Uq[l] + c[1] * Uq[r] + c[2] * Uq[d] + c[3] * Uq[t];
+        return B[dy * by + fx] - (S - W * Uq[0]);
+    };
     for (int ix = 0; ix < nxc; ++ix) {
-        double r = 0.0;
-        for (int q = 0; q < 4; ++q) {
-            const int dy = q / 2;
-            const int fx = 2 * ix + q % 2;
-            const double* Uq = U + dy * sy + fx;
-            double res;
-            if (R[dy * ry + fx] == 1) {
-                res = B[dy * by + fx] - (Uq[-1] + Uq[1] + Uq[-sy] + Uq[sy] - 4.0 * Uq[0]);
-            } else {
-                const double W = D[dy * nx + fx];
-                if (W == 0.0) {
-                    res = -Uq[0];
-                } else {
-                    const double* c = C + 4 * (size_t(dy) * nx + fx);  // unlinked: weight 0 (relax_row_packed)
-                    const long l = fx > 0 ? -1 : 0;
-                    const long r = fx < nx - 1 ? 1 : 0;
-                    const long d = fy + dy > 0 ? -sy : 0;
-                    const long t = fy + dy < ny - 1 ? sy : 0;
-                    const double S = c[0] * Uq[l] + c[1] * Uq[r] + c[2] * Uq[d] + c[3] * Uq[t];
-                    res = B[dy * by + fx] - (S - W * Uq[0]);
-                }
-            }
-            r += res;
-        }
+        const int fx = 2 * ix;
+        double r = 0.0;  // the children in restrict_residual_packed's order
+        r += residual(0, fx);
+        r += residual(0, fx + 1);
+        r += residual(1, fx);
+        r += residual(1, fx + 1);
         RC[ix] = r;
         UC[ix] = 0.0;
     }
