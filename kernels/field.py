@@ -20,6 +20,7 @@ STATUS_INVALID = wp.constant(2)
 @wp.kernel
 def derivatives(
     # In:
+    k0: int,
     lanes: int,
     resolution: float,
     dtheta: float,
@@ -31,9 +32,11 @@ def derivatives(
 ):
     """Pack h, dh/dt and their derivatives: x, y by central differences over ``stencil_cells`` cells
     (one-sided at the window edge), theta by the periodic central difference across the seam.
-    Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
-    thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
-    w, k, iy, lane = wp.tid()
+    Launch over [w, k - k0, iy, lanes] for slices k0, k0 + 1, ... (a ``cpu_threads`` shard's; the arrays are
+    every slice's): lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a thread a cell; 1 on the
+    CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
+    w, kl, iy, lane = wp.tid()
+    k = k0 + kl
     for ix in range(lane, field_out.shape[3], lanes):
         nk = u.shape[1]
         ny = u.shape[2]

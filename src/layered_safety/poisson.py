@@ -445,6 +445,9 @@ class PoissonSafetyFunction:
             self._init_gcr()
             self._fused_norms = False  # a GCR step ends with its own iterate: the norms are a launch of their own
         self._unused4 = wp.zeros((1, 1, 1, 1), dtype=wp.float64, device=dev)  # for outputs a launch does not write
+        # Every slice's h, dh/dt and field (a cpu_threads shard's derivatives read its neighbours' slices) and the
+        # first slice of this solver's (a shard's k0).
+        self._all_slices, self._k0 = (self._u, self._dhdt, self._field), 0
         self._shards, self._pool = self._make_shards(cpu_threads)
         self._graph_failed = False
         self._query_cache = _QueryCache(dev)
@@ -494,6 +497,7 @@ class PoissonSafetyFunction:
             sh._r2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
             sh._b2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
             sh._shards = None
+            sh._k0 = int(k0)
             shards.append(sh)
         # Load every module the threads launch from now, on this thread (loading is not for concurrent callers).
         wp.load_module(kpois, device=self.device)
@@ -827,12 +831,10 @@ class PoissonSafetyFunction:
             self._krylov_start()
         wp.capture_while(self._state[:1], self._solve_chunk)  # the condition must be one int (state[0])
 
-        # dh/dt and the packed derivatives (these read neighbouring slices: all slices at once).
+        # dh/dt, then the packed derivatives (these read neighbouring slices: each shard reads every slice of dh/dt
+        # once all are written, and writes its own).
         self._per_slices("_dhdt_slices")
-        lanes = self._lanes(nx)
-        wp.launch(kfield.derivatives, dim=(n, K, ny, lanes), device=dev,
-                  inputs=[lanes, res, self.period / K, cfg.gradient_stencil, self._u, self._dhdt],
-                  outputs=[self._field])
+        self._per_slices("_derivative_slices")
 
     # The per-slice parts of a frame (run by each CPU thread on its own slices with ``cpu_threads``).
     def _per_slices(self, method: str, *args) -> None:
@@ -922,6 +924,14 @@ class PoissonSafetyFunction:
         wp.launch(kpois.time_derivative, dim=(self.nworld, self.config.num_theta, top.ny, lanes), device=self.device,
                   inputs=[lanes, top.u, self._u_prev, self._dhdt_prev, self._frame],
                   outputs=[self._dhdt])
+
+    def _derivative_slices(self) -> None:
+        u, dhdt, field = self._all_slices
+        ny, nx = u.shape[2], u.shape[3]
+        lanes = self._lanes(nx)
+        wp.launch(kfield.derivatives, dim=(self.nworld, self.config.num_theta, ny, lanes), device=self.device,
+                  inputs=[self._k0, lanes, self.map_config.resolution, self.period / u.shape[1],
+                          self.config.gradient_stencil, u, dhdt], outputs=[field])
 
     def _scatter(self, count: int) -> None:
         """The lifting's boundary sweep (``kernels.lifting.scatter_boundary``) over ``count`` lanes."""
