@@ -694,11 +694,12 @@ def test_packed_kernels_are_the_row_kernels(device, li):
 
     for border in ("dirichlet", "neumann"):
         nx, ny = 76, 52
-        occ = random_map(np.random.default_rng(8), nx)[:ny, :nx]
+        rng = np.random.default_rng(8)
+        maps = np.stack([random_map(rng, nx, blobs=b)[:ny, :nx] for b in (6, 11)]).astype(np.float32)
         mc = ls.MapConfig(size_cells=(nx, ny), resolution=RES)
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3, border=border),
-                                       device=device)
-        psf.solve(occ, (0.0, 0.0))
+                                       device=device, nworld=2)  # two worlds: the views' world stride counts
+        psf.update_batch(maps, np.zeros((2, 2)), 0.0)
         psf._active.fill_(1)
         top, n, K = psf._levels[li], psf.nworld, psf.config.num_theta
         nx, ny = top.nx, top.ny
@@ -751,7 +752,7 @@ def test_packed_kernels_are_the_row_kernels(device, li):
             out.append(u.numpy())
         assert not np.allclose(out[0], u0)
         np.testing.assert_allclose(out[1], out[0], rtol=0, atol=1e-13 * np.abs(out[0]).max())
-        np.testing.assert_allclose(out[2], out[1], rtol=0, atol=1e-13 * np.abs(out[0]).max())
+        np.testing.assert_array_equal(out[2], out[1])  # the C++ rows: the same operations in the same order
         # The restriction from the packed rows.
         u = wp.array(u0, dtype=wp.float64, device=device)
         coarse = psf._levels[li + 1]
@@ -775,7 +776,7 @@ def test_packed_kernels_are_the_row_kernels(device, li):
         (ra, ua), (rb, ub), (rr, ur) = res
         assert np.abs(ra).max() > 0 and np.all(ua == 0) and np.all(ub == 0) and np.all(ur == 0)
         np.testing.assert_allclose(rb, ra, rtol=0, atol=1e-12 * np.abs(ra).max())
-        np.testing.assert_allclose(rr, rb, rtol=0, atol=1e-13 * np.abs(ra).max())
+        np.testing.assert_array_equal(rr, rb)
 
 
 @pytest.mark.parametrize("sweeps,tile", [(1, 16), (2, 16), (3, 16), (2, 8), (4, 32)])
@@ -1151,6 +1152,9 @@ def test_cpu_threads_give_the_same_solves(cfg, monkeypatch):
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=5, **cfg),
                                        device="cpu", nworld=2, cpu_threads=threads)
         assert (psf._shards is None) == (threads == 1)
+        # The shards run the packed kernels on views of the parent's rows (not phi's rows, the slower fallback).
+        assert all((a.packed is None) == (b.packed is None) for sh in psf._shards or [] for a, b in
+                   zip(psf._levels, sh._levels))
         rng = np.random.default_rng(11)
         maps = np.stack([random_map(rng, 64, blobs=b)[:48] for b in (4, 9)]).astype(np.float32)
         frames = []

@@ -398,11 +398,13 @@ class PoissonSafetyFunction:
             # partial sums too (added in a fixed order by reduce_norms).
             self._fused_norms = self._fused_norms or self._block_level == 0
             self._slice_norm_parts = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
-        # The levels relaxed by per-cell launches get their rows packed once a frame (pack_block_level) beside
-        # their plain-cell masks, for their sweeps and restriction (sweep_packed, restrict_residual_packed): no
-        # pass rebuilds a cut-cell row from phi or arms (the finest level not under the tile smoother, which reads
-        # phi). The residual norms that certify convergence stay on the rows built from phi (residual_norms_cells),
-        # so packed rows change how fast a solve converges, never what counts as converged.
+        # The levels relaxed by per-cell launches (CUDA) or slice kernels (CPU) get their rows packed once a frame
+        # (pack_block_level; the CPU's pack_level_rows, only off the plain-cell mask) beside their plain-cell masks,
+        # for their sweeps and restriction (sweep_packed, restrict_residual_packed; the CPU's sweep_slices_packed,
+        # restrict_residual_packed_rows): no pass rebuilds a cut-cell row from phi or arms (the finest level not
+        # under the tile smoother, which reads phi). The residual norms that certify convergence stay on the rows
+        # built from phi (residual_norms_cells, residual_norms_slices), so packed rows change how fast a solve
+        # converges, never what counts as converged.
         if _PACKED_ROWS["cuda" if dev.is_cuda else "cpu"]:
             per_cell = self._levels if self._block_level is None else self._levels[:self._block_level]
             for li, lev in enumerate(per_cell):
