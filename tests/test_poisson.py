@@ -589,8 +589,14 @@ def test_several_cycles_per_check_give_the_same_solve(device, monkeypatch, cfg):
                       f.diagnostics.residual) for f in fields])
     capped = "max_cycles" in cfg or "max_sweeps" in cfg
     for a, b in zip(*runs):
-        assert a[1:] == b[1:] and a[3] == (not capped)
-        np.testing.assert_array_equal(a[0], b[0])
+        assert a[1:4] == b[1:4] and a[3] == (not capped)
+        # GCR's dot products on CUDA are float sums whose order is not fixed: equal to rounding there.
+        exact = "acceleration" not in cfg
+        assert a[4] == b[4] if exact else abs(a[4] - b[4]) <= 1e-9 * a[4]
+        if exact:
+            np.testing.assert_array_equal(a[0], b[0])
+        else:
+            np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-10 * np.abs(a[0]).max())
 
 
 def test_cell_kernels_match_the_row_kernels(device):
