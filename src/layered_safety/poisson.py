@@ -88,8 +88,8 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
 ``arms_row``; or the row itself packed once a frame, after the forcing: the four neighbours' weights and W,
 ``pack_block_level`` / ``row_weights``, so that no pass rebuilds a cut cell's row):
 
-* the coarse end of the hierarchy, from the first level of at most ``_BLOCK_CELLS`` (1024) cells a slice down, is
-  one *block V-cycle* per launch (``slice_vcycle_kernel``): one thread block per (world, slice) keeps all those
+* on CUDA the coarse end of the hierarchy, from the first level of at most ``_BLOCK_CELLS`` (1024) cells a slice
+  down, is one *block V-cycle* per launch (``slice_vcycle_kernel``): one thread block per (world, slice) keeps all those
   levels in global scratch arrays (in the SM's cache at these sizes; their packed rows written there once a
   frame) and runs their smoothing, restriction and prolongation itself, its passes separated by block barriers. A ``_BLOCK_CELLS`` of at
   least the finest level's cells makes every V-cycle one launch, the residual norms and the full-multigrid
@@ -104,8 +104,12 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   gives exactly the global red-black sweeps; its pre-smoothing launch also restricts the residual, its
   post-smoothing one adds the prolonged correction first and accumulates the residual norms: 2 launches
   instead of 10 + 2 for the finest level (coarse levels have stored arms, which its tiles do not load);
-* on the CPU, where Warp runs threads one after another, one thread per slice (all sweeps of a smoothing step in
-  one launch) or per row, with a per-level mask of plain 5-point cells.
+* on the CPU, where Warp runs threads one after another, every level by one thread per slice (all sweeps of a
+  smoothing step in one launch) or per row, on the same plain-cell masks and packed rows (packed only off the
+  mask, ``pack_level_rows``), the sweeps, restriction, prolongation and the plain cells' residual norms as row
+  loops in C++ (``wp.func_native``: Warp's array indexing tests and wraps every index of every access for
+  negative indices, which costs more than a cell's arithmetic there; the snippets do the Warp functions'
+  operations in the same order and are tested bit for bit against them); no block V-cycle there.
 
 The convergence loop is a ``wp.capture_while`` on a device flag (checked on the host each V-cycle on the CPU).
 
