@@ -112,10 +112,30 @@ def footprint_table(
     table_out[k, ty, tx] = wp.clamp(v, -clamp_value, clamp_value)
 
 
+@wp.func_native("""
+    const float* T = (const float*)((const char*)table.data + size_t(k) * table.strides[0]
+                                    + size_t(ty) * table.strides[1]);
+    float* P = (float*)((char*)phi.data + size_t(w) * phi.strides[0] + size_t(k) * phi.strides[1]
+                        + size_t(cy) * phi.strides[2]) + cx0;
+    for (int tx = a0; tx <= a1; ++tx) {
+        const float v = T[tx];
+        if (v < clamp_value && v < P[-tx])
+            P[-tx] = v;
+    }
+""")
+def min_into_row(clamp_value: float, table: wp.array3d(dtype=float), k: int, ty: int, a0: int, a1: int,
+                 phi: wp.array4d(dtype=float), w: int, cy: int, cx0: int):
+    """``sweep_boundary_cell``'s minimum over table row ``ty``, entries ``a0``..``a1``, into phi row ``cy`` at
+    columns ``cx0`` - tx, with plain loads and stores in C++ (the CPU form: Warp runs a launch's threads one after
+    another there and shards own disjoint slices, so no two threads meet in a phi row; Warp's indexing would test
+    and wrap every index). The last axes must be contiguous."""
+    ...
+
+
 @wp.func
 def sweep_boundary_cell(clamp_value: float, table: wp.array3d(dtype=float), spans: wp.array2d(dtype=wp.vec2i),
-                        d0: wp.vec2i, cells: wp.array2d(dtype=wp.vec2i), split_rows: int, w: int, k: int, i: int,
-                        r: int, phi_out: wp.array4d(dtype=float)):
+                        d0: wp.vec2i, cells: wp.array2d(dtype=wp.vec2i), split_rows: int, plain_min: int, w: int,
+                        k: int, i: int, r: int, phi_out: wp.array4d(dtype=float)):
     """``scatter_boundary``'s work for boundary cell i of world w in slice k (table row r only when
     ``split_rows`` is 1): phi(c) = min(phi(c), table[p - c]) over the table's entries below the clamp (``spans``:
     their first and last column in each row)."""
@@ -135,6 +155,9 @@ def sweep_boundary_cell(clamp_value: float, table: wp.array3d(dtype=float), span
         # c_x = p_x - (tx + d0[0]) inside the window
         a0 = wp.max(span[0], cell[0] - d0[0] - (nx - 1))
         a1 = wp.min(span[1], cell[0] - d0[0])
+        if plain_min == 1:
+            min_into_row(clamp_value, table, k, ty, a0, a1, phi_out, w, cy, cell[0] - d0[0])
+            continue
         for tx in range(a0, a1 + 1):
             cx = cell[0] - (tx + d0[0])
             v = table[k, ty, tx]
@@ -154,6 +177,7 @@ def scatter_boundary(
     count: wp.array(dtype=int),
     cells: wp.array2d(dtype=wp.vec2i),
     split_rows: int,
+    plain_min: int,
     lanes: int,
     # Out:
     phi_out: wp.array4d(dtype=float),
@@ -164,10 +188,11 @@ def scatter_boundary(
     lane i takes boundary cells i, i + lanes, ... below ``count[w]`` (so a launch sized on the host serves any
     count; ``lanes`` is the launch's third dimension). ``split_rows`` 1: thread r does table row r of each cell
     only (rows = the table's rows; the GPU form: many short threads); 0: every row (rows = 1; the CPU form). The
-    minimum does not depend on the split."""
+    minimum does not depend on the split. ``plain_min`` 1 (the CPU only: no two threads at once): each row's
+    minimum by ``min_into_row``, plain stores; 0: atomic minima."""
     w, k, lane, r = wp.tid()
     for i in range(lane, count[w], lanes):
-        sweep_boundary_cell(clamp_value, table, spans, d0, cells, split_rows, w, k, i, r, phi_out)
+        sweep_boundary_cell(clamp_value, table, spans, d0, cells, split_rows, plain_min, w, k, i, r, phi_out)
 
 
 @wp.kernel

@@ -1114,12 +1114,18 @@ def test_multigrid_with_the_tile_smoother_on_every_device(device, monkeypatch):
                                 ls.Footprint.polygon([(0.1, 0.0), (-0.1, 0.08), (-0.05, 0.0), (-0.1, -0.08)])])
 def test_boundary_sweep_split_by_rows_gives_the_same_clearance(device, fp):
     """The GPU form of the boundary sweep (one thread per row of each box, a few lanes striding over the boundary
-    cells) = one thread per boundary cell."""
+    cells) = one thread per boundary cell = the CPU's C++ row minima (``min_into_row``, plain stores: the CPU
+    only, where no two threads run at once)."""
+    import warp as wp
+
     occ = random_map(np.random.default_rng(9), 40, blobs=5)
     phis = []
-    for split, lanes in ((False, None), (True, None), (True, 7), (False, 3)):  # lanes < cells: strided
+    forms = [(False, None, False), (True, None, False), (True, 7, False), (False, 3, False)]  # lanes < cells: strided
+    if not wp.get_device(device).is_cuda:
+        forms += [(False, None, True), (False, 3, True)]
+    for split, lanes, plain in forms:
         psf = make(40, 5, fp, device, theta_period=2 * math.pi)
-        psf._split_rows, psf._scatter_lanes = split, lanes
+        psf._split_rows, psf._scatter_lanes, psf._plain_min = split, lanes, plain
         phis.append(psf.solve(occ, (0.0, 0.0)).clearance.numpy().copy())
     assert psf._boundary_count.numpy()[0] > 7
     for phi in phis[1:]:
@@ -1127,6 +1133,8 @@ def test_boundary_sweep_split_by_rows_gives_the_same_clearance(device, fp):
 
 
 def test_boundary_sweep_lanes_with_worlds_of_different_boundary_counts(device):
+    import warp as wp
+
     mc = ls.MapConfig(size_cells=(40, 40), resolution=RES)
     rng = np.random.default_rng(3)
     maps = np.stack([random_map(rng, 40, blobs=2), random_map(rng, 40, blobs=8)]).astype(np.float32)
@@ -1134,7 +1142,13 @@ def test_boundary_sweep_lanes_with_worlds_of_different_boundary_counts(device):
     for split, lanes in ((False, None), (True, 5), (True, 2048)):
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3), device=device,
                                        nworld=2)
-        psf._split_rows, psf._scatter_lanes = split, lanes
+        psf._split_rows, psf._scatter_lanes, psf._plain_min = split, lanes, False
+        psf.update_batch(maps, np.zeros((2, 2)), 0.0)
+        phis.append(psf._phi.numpy().copy())
+    if not wp.get_device(device).is_cuda:  # the CPU's C++ row minima, two worlds
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3), device=device,
+                                       nworld=2)
+        assert psf._plain_min and not psf._split_rows
         psf.update_batch(maps, np.zeros((2, 2)), 0.0)
         phis.append(psf._phi.numpy().copy())
     counts = psf._boundary_count.numpy()

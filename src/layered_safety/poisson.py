@@ -312,6 +312,7 @@ class PoissonSafetyFunction:
         # On CUDA the boundary sweep runs one thread per (boundary cell, slice, table row): enough threads for the
         # GPU, and fewer atomics in a row per thread.
         self._split_rows = dev.is_cuda
+        self._plain_min = not dev.is_cuda  # the boundary sweep's C++ minima (CPU: no concurrent threads)
         self._scatter_lanes = None  # lanes of the boundary sweep (None: see _launch; tests set a few)
 
         # Per-frame inputs.
@@ -945,7 +946,7 @@ class PoissonSafetyFunction:
         rows = self._table.shape[1] if self._split_rows else 1
         wp.launch(klift.scatter_boundary, dim=(n, K, count, rows), device=self.device,
                   inputs=[self.clamp_value, self._table, self._table_spans, self._table_origin, self._boundary_count,
-                          self._boundary_cells, int(self._split_rows), count],
+                          self._boundary_cells, int(self._split_rows), int(self._plain_min), count],
                   outputs=[self._levels[0].phi])
 
     def _full_multigrid(self) -> None:
