@@ -16,6 +16,8 @@ already rotated by theta_k into the world-aligned frame, so sd_F(R^T q) = sd_{R 
 
 import warp as wp
 
+from .native import SLICE_ROWS
+
 
 @wp.func
 def sd_polygon(verts: wp.array2d(dtype=wp.vec2), k: int, n: int, q: wp.vec2):
@@ -112,11 +114,10 @@ def footprint_table(
     table_out[k, ty, tx] = wp.clamp(v, -clamp_value, clamp_value)
 
 
-@wp.func_native("""
+@wp.func_native(SLICE_ROWS + """
     const float* T = (const float*)((const char*)table.data + size_t(k) * table.strides[0]
                                     + size_t(ty) * table.strides[1]);
-    float* P = (float*)((char*)phi.data + size_t(w) * phi.strides[0] + size_t(k) * phi.strides[1]
-                        + size_t(cy) * phi.strides[2]) + cx0;
+    float* P = (float*)row_of(phi, cy) + cx0;
     for (int tx = a0; tx <= a1; ++tx) {
         const float v = T[tx];
         if (v < clamp_value && v < P[-tx])

@@ -16,6 +16,8 @@ from typing import Any
 
 import warp as wp
 
+from .native import SLICE_ROWS
+
 # Columns of the per-world frame scalars (``frame``: [w, column], float64; whole numbers where integral): the
 # window shift since the last frame in cells (x, y), warm start 0/1, has a previous frame 0/1, dt (s), the dh/dt
 # low-pass factor alpha.
@@ -302,28 +304,21 @@ def restrict_residual_packed(
     u_coarse_out[w, k, iy, ix] = wp.float64(0.0)
 
 
-@wp.func_native("""
+@wp.func_native(SLICE_ROWS + """
     const int nxc = rc.shape[3];
     const int nx = u.shape[3];
     const int ny = u.shape[2];
     const long sy = u.strides[2] / long(sizeof(double));
     const long by = b.strides[2] / long(sizeof(double));
     const int fy = 2 * iy;
-    const double* U = (const double*)((const char*)u.data + size_t(w) * u.strides[0] + size_t(k) * u.strides[1]
-                                      + size_t(fy) * u.strides[2]);
-    const double* B = (const double*)((const char*)b.data + size_t(w) * b.strides[0] + size_t(k) * b.strides[1]
-                                      + size_t(fy) * b.strides[2]);
-    const unsigned char* R = (const unsigned char*)regular.data + size_t(w) * regular.strides[0]
-                             + size_t(k) * regular.strides[1] + size_t(fy) * regular.strides[2];
+    const double* U = (const double*)row_of(u, fy);
+    const double* B = (const double*)row_of(b, fy);
+    const unsigned char* R = (const unsigned char*)row_of(regular, fy);
     const long ry = regular.strides[2];
-    const double* C = (const double*)((const char*)rows.data + size_t(w) * rows.strides[0]
-                                      + size_t(k) * rows.strides[1]) + 4 * size_t(fy) * nx;
-    const double* D = (const double*)((const char*)diag.data + size_t(w) * diag.strides[0]
-                                      + size_t(k) * diag.strides[1]) + size_t(fy) * nx;
-    double* RC = (double*)((char*)rc.data + size_t(w) * rc.strides[0] + size_t(k) * rc.strides[1]
-                           + size_t(iy) * rc.strides[2]);
-    double* UC = (double*)((char*)uc.data + size_t(w) * uc.strides[0] + size_t(k) * uc.strides[1]
-                           + size_t(iy) * uc.strides[2]);
+    const double* C = (const double*)slice_of(rows) + 4 * size_t(fy) * nx;
+    const double* D = (const double*)slice_of(diag) + size_t(fy) * nx;
+    double* RC = (double*)row_of(rc, iy);
+    double* UC = (double*)row_of(uc, iy);
     auto residual = [&](int dy, int fx) -> double {  // packed_cell_residual of fine cell (fy + dy, fx)
         const double* Uq = U + dy * sy + fx;
         if (R[dy * ry + fx] == 1)
@@ -409,26 +404,16 @@ def sweep_packed(
         packed_relax_cell(rows, diag, rhs, u_out, w, k, iy, ix, old, omega)
 
 
-# The CPU's row loops on packed rows, in C++ (``wp.func_native``): Warp's array indexing takes negative indices
-# (every index of every access tested and wrapped, then multiplied by its stride), which on the CPU costs more than
-# the cell's arithmetic; these loops walk raw row pointers instead. Rows are addressed through the arrays' strides
-# (the slice views of ``cpu_threads`` shards included); the last axis must be contiguous (every level array is).
-# The operations, and their order, are those of the Warp functions named in each docstring, so the results are the
-# same bits (tested against them).
-@wp.func_native("""
+# The CPU's row loops on packed rows, in C++ (``kernels.native``).
+@wp.func_native(SLICE_ROWS + """
     const int nx = u.shape[3];
     const int ny = u.shape[2];
     const long sy = u.strides[2] / long(sizeof(double));
-    double* U = (double*)((char*)u.data + size_t(w) * u.strides[0] + size_t(k) * u.strides[1]
-                          + size_t(iy) * u.strides[2]);
-    const double* B = (const double*)((const char*)b.data + size_t(w) * b.strides[0] + size_t(k) * b.strides[1]
-                                      + size_t(iy) * b.strides[2]);
-    const unsigned char* R = (const unsigned char*)regular.data + size_t(w) * regular.strides[0]
-                             + size_t(k) * regular.strides[1] + size_t(iy) * regular.strides[2];
-    const double* C = (const double*)((const char*)rows.data + size_t(w) * rows.strides[0]
-                                      + size_t(k) * rows.strides[1]) + 4 * size_t(iy) * nx;
-    const double* D = (const double*)((const char*)diag.data + size_t(w) * diag.strides[0]
-                                      + size_t(k) * diag.strides[1]) + size_t(iy) * nx;
+    double* U = (double*)row_of(u, iy);
+    const double* B = (const double*)row_of(b, iy);
+    const unsigned char* R = (const unsigned char*)row_of(regular, iy);
+    const double* C = (const double*)slice_of(rows) + 4 * size_t(iy) * nx;
+    const double* D = (const double*)slice_of(diag) + size_t(iy) * nx;
     for (int ix = start; ix < nx; ix += 2) {
         const double old = U[ix];
         if (R[ix] == 1) {
@@ -551,18 +536,15 @@ def mark_regular(
         regular_out[w, k, iy, ix] = r
 
 
-@wp.func_native("""
+@wp.func_native(SLICE_ROWS + """
     const int nx = u.shape[3];
     const int ny = u.shape[2];
     const long sy = u.strides[2] / long(sizeof(double));
     double r2 = 0.0;
     for (int iy = 0; iy < ny; ++iy) {
-        const double* U = (const double*)((const char*)u.data + size_t(w) * u.strides[0]
-                                          + size_t(k) * u.strides[1] + size_t(iy) * u.strides[2]);
-        const double* B = (const double*)((const char*)b.data + size_t(w) * b.strides[0]
-                                          + size_t(k) * b.strides[1] + size_t(iy) * b.strides[2]);
-        const unsigned char* R = (const unsigned char*)regular.data + size_t(w) * regular.strides[0]
-                                 + size_t(k) * regular.strides[1] + size_t(iy) * regular.strides[2];
+        const double* U = (const double*)row_of(u, iy);
+        const double* B = (const double*)row_of(b, iy);
+        const unsigned char* R = (const unsigned char*)row_of(regular, iy);
         for (int ix = 0; ix < nx; ++ix) {
             if (R[ix] == 1) {
                 const double r = B[ix] - (U[ix - 1] + U[ix + 1] + U[ix - sy] + U[ix + sy] - 4.0 * U[ix]);
@@ -578,11 +560,10 @@ def plain_residual_squares(u: wp.array4d(dtype=wp.float64), b: wp.array4d(dtype=
     ...
 
 
-@wp.func_native("""
+@wp.func_native(SLICE_ROWS + """
     double s = 0.0;
     for (int iy = 0; iy < b.shape[2]; ++iy) {
-        const double* B = (const double*)((const char*)b.data + size_t(w) * b.strides[0]
-                                          + size_t(k) * b.strides[1] + size_t(iy) * b.strides[2]);
+        const double* B = (const double*)row_of(b, iy);
         for (int ix = 0; ix < b.shape[3]; ++ix)
             s += B[ix] * B[ix];
     }
@@ -888,14 +869,13 @@ def prolong_add(
     prolong_cell(scale, e, ghost_sign(dirichlet[w, k]), u_out, w, k, iy, ix)
 
 
-@wp.func_native("""
+@wp.func_native(SLICE_ROWS + """
     const int nx = u.shape[3];
     const int ncy = e.shape[2];
     const int ncx = e.shape[3];
     const long ey = e.strides[2] / long(sizeof(double));
-    const double* E = (const double*)((const char*)e.data + size_t(w) * e.strides[0] + size_t(k) * e.strides[1]);
-    double* U = (double*)((char*)u.data + size_t(w) * u.strides[0] + size_t(k) * u.strides[1]
-                          + size_t(iy) * u.strides[2]);
+    const double* E = (const double*)slice_of(e);
+    double* U = (double*)row_of(u, iy);
     const int cy = iy / 2;
     const int oy = (iy % 2 == 1) ? cy + 1 : cy - 1;
     for (int ix = 0; ix < nx; ++ix) {
