@@ -606,6 +606,7 @@ def residual_norms_slices(
     regular: wp.array4d(dtype=wp.uint8),
     off_cells: wp.array3d(dtype=int),
     off_count: wp.array2d(dtype=int),
+    skip: wp.array(dtype=int),
     # Out:
     r2_out: wp.array(dtype=wp.float64),
     b2_out: wp.array(dtype=wp.float64),
@@ -613,8 +614,11 @@ def residual_norms_slices(
     """Accumulate ||b - A u||^2 and ||b||^2 per world (zero them first) with one thread per slice (the CPU form;
     ``residual_norms_cells``: CUDA's): the plain cells' residuals in C++
     (``plain_residual_squares``), every other cell's from phi (``fine_residual``, the cells ``list_off_mask``
-    listed), never from the packed rows. Launch over [w, k]."""
+    listed), never from the packed rows. Does nothing while ``skip[0]`` > 0 (a V-cycle whose check
+    ``check_convergence`` skips). Launch over [w, k]."""
     w, k = wp.tid()
+    if skip[0] > 0:
+        return
     nx = u.shape[3]
     d = dirichlet[w, k]
     r2 = plain_residual_squares(u, rhs, regular, w, k)
@@ -635,14 +639,17 @@ def residual_norms_cells(
     u: wp.array4d(dtype=wp.float64),
     rhs: wp.array4d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
+    skip: wp.array(dtype=int),
     # Out:
     parts_out: wp.array3d(dtype=wp.float64),
 ):
     """``residual_norms_slices`` with one thread per cell (the CUDA form): each block's two sums (block reductions, no
     atomics) go to ``parts_out[w, block]`` ([.., 0] ||r||^2, [.., 1] ||b||^2), which ``reduce_norms`` adds in a
     fixed order. Launch with ``wp.launch_tiled`` over [w, ceil(K ny nx / block)], block = the block size in
-    effect."""
+    effect. Does nothing while ``skip[0]`` > 0."""
     w, blk, lane = wp.tid()
+    if skip[0] > 0:  # the same for every thread of the block: none reaches the tile stores
+        return
     K = phi.shape[1]
     ny = phi.shape[2]
     nx = phi.shape[3]
@@ -666,14 +673,17 @@ def residual_norms_cells(
 def reduce_norms(
     # In:
     parts: wp.array3d(dtype=wp.float64),
+    skip: wp.array(dtype=int),
     # Out:
     r2_out: wp.array(dtype=wp.float64),
     b2_out: wp.array(dtype=wp.float64),
 ):
     """Add ``residual_norms_cells``' per-block partials of world w to ``r2_out[w]`` / ``b2_out[w]`` in a fixed
     order (a fixed stride per thread, then a block reduction; one add per world into the accumulators, which
-    their readers zero). Launch with ``wp.launch_tiled`` over [w]."""
+    their readers zero; nothing while ``skip[0]`` > 0). Launch with ``wp.launch_tiled`` over [w]."""
     w, lane = wp.tid()
+    if skip[0] > 0:
+        return
     r2 = wp.float64(0.0)
     b2 = wp.float64(0.0)
     for b in range(lane, parts.shape[1], wp.block_dim()):
@@ -1413,6 +1423,8 @@ def check_convergence(
     max_cycles: int,
     slow_ratio: wp.float64,
     slow_limit: int,
+    max_skip: int,
+    min_rate: wp.float64,
     r2: wp.array(dtype=wp.float64),
     b2: wp.array(dtype=wp.float64),
     # Out:
@@ -1420,12 +1432,22 @@ def check_convergence(
     rel_out: wp.array(dtype=wp.float64),
     active_out: wp.array(dtype=int),
     mode_out: wp.array(dtype=int),
+    skip_out: wp.array(dtype=int),
 ):
     """After one chunk (a V-cycle or ``check_every`` SOR sweeps): per-world relative residual and active flag
-    (``r2`` and ``b2`` are read and zeroed),
-    then the loop state [continue, mode (1 multigrid, 0 SOR), sweeps, cycles, fallback, slow cycles].
+    (``r2`` and ``b2`` are read and zeroed), then the loop state [continue, mode (1 multigrid, 0 SOR), sweeps,
+    cycles, fallback, slow cycles, cycles at the last check, checks in the loop].
     Multigrid falls back to SOR after ``slow_limit`` cycles in a row that shrink the worst residual by less than
     ``slow_ratio`` (or grow it).
+
+    Skipped checks (multigrid, ``max_skip`` > 0): from the second check of the loop on, each active world's
+    residual reduction per V-cycle since the previous check, q (else no skipping: below ``min_rate`` or not
+    shrinking), says how many more V-cycles n = ceil(log(rel / tolerance) / log q) it needs at that rate; the
+    next min over worlds of n - 1 V-cycles (at most ``max_skip``, and never one at the cycle or sweep cap) skip
+    their residual norms (which return at once while ``skip_out[0]`` > 0) and this check, which only counts
+    them. A V-cycle's reduction shrinks as a solve goes on
+    (the error's smoothest part remains), so the estimate errs towards checking early; the loop still stops only
+    at a check, on the residual of the iterate it returns.
     Does nothing once the loop has ended (``state_out[0]`` = 0: a chunk of several cycles, see
     ``poisson._CYCLES_PER_CHECK``). Launch with dim 1."""
     if state_out[0] == 0:
@@ -1437,8 +1459,15 @@ def check_convergence(
         state_out[3] = state_out[3] + 1
     else:
         state_out[2] = state_out[2] + sor_sweeps
+    if skip_out[0] > 0:  # a V-cycle without norms: counted above, nothing else
+        skip_out[0] = skip_out[0] - 1
+        return
+    cycles = int(1)  # V-cycles since the previous check
+    if mode == 1:
+        cycles = wp.max(state_out[3] - state_out[6], 1)
     worst = wp.float64(0.0)
     prev_worst = wp.float64(0.0)
+    need = max_cycles  # V-cycles the soonest world still needs at its rate (1: no skipping)
     for w in range(nw):
         rel = wp.sqrt(r2[w])
         if b2[w] > wp.float64(0.0):
@@ -1446,15 +1475,22 @@ def check_convergence(
         r2[w] = wp.float64(0.0)  # the next norms launch accumulates into zeros (no memset per cycle)
         b2[w] = wp.float64(0.0)
         if active_out[w] == 1:
-            prev_worst = wp.max(prev_worst, rel_out[w])
+            prev = rel_out[w]
+            prev_worst = wp.max(prev_worst, prev)
             rel_out[w] = rel
             if rel <= tolerance:
                 active_out[w] = 0
             else:
                 worst = wp.max(worst, rel)
+                n_w = int(1)
+                if wp.isfinite(rel) and rel < prev:
+                    rate = wp.pow(prev / rel, wp.float64(1.0) / wp.float64(cycles))
+                    if rate >= min_rate:
+                        n_w = int(wp.ceil(wp.log(rel / tolerance) / wp.log(rate)))
+                need = wp.min(need, n_w)
     if mode == 1 and worst > wp.float64(0.0):
-        if worst > slow_ratio * prev_worst or not wp.isfinite(worst):
-            state_out[5] = state_out[5] + 1
+        if worst > wp.pow(slow_ratio, wp.float64(cycles)) * prev_worst or not wp.isfinite(worst):
+            state_out[5] = state_out[5] + cycles
         else:
             state_out[5] = 0
         if state_out[5] >= slow_limit:
@@ -1471,6 +1507,13 @@ def check_convergence(
     if go == 0:  # the loop ends: no world is relaxed further (a chunk's later cycles, see _CYCLES_PER_CHECK)
         for w in range(nw):
             active_out[w] = 0
+    elif state_out[1] == 1 and max_skip > 0 and state_out[7] > 0:
+        s = wp.min(need - 1, max_skip)
+        s = wp.min(s, max_cycles - state_out[3] - 1)
+        s = wp.min(s, (max_sweeps - state_out[2] - 1) // wp.max(mg_sweeps, 1))
+        skip_out[0] = wp.max(s, 0)
+    state_out[6] = state_out[3]
+    state_out[7] = state_out[7] + 1
     state_out[0] = go
     mode_out[0] = state_out[1]
 
@@ -1489,6 +1532,7 @@ def start_solve(
     rel_out: wp.array(dtype=wp.float64),
     active_out: wp.array(dtype=int),
     mode_out: wp.array(dtype=int),
+    skip_out: wp.array(dtype=int),
 ):
     """Initialise the loop state from the residual of the initial guess (``r2``, ``b2`` read and zeroed; a warm
     start may already be converged;
@@ -1512,7 +1556,10 @@ def start_solve(
     state_out[3] = cycles0
     state_out[4] = 0
     state_out[5] = 0
+    state_out[6] = cycles0
+    state_out[7] = 0
     mode_out[0] = use_multigrid
+    skip_out[0] = 0
 
 
 @wp.kernel

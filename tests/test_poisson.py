@@ -599,6 +599,89 @@ def test_several_cycles_per_check_give_the_same_solve(device, monkeypatch, cfg):
             np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-10 * np.abs(a[0]).max())
 
 
+from layered_safety.bench import _assemble  # noqa: E402  (the scaled system's assembly in plain Python)
+
+
+def _moving_maps(n=96, frames=4, seed=3):
+    """A crowded map whose obstacles move a cell a frame (warm starts that are a few percent off)."""
+    occ = random_map(np.random.default_rng(seed), n)
+    return [np.roll(occ, (f, -f), axis=(0, 1)) for f in range(frames)]
+
+
+@pytest.mark.parametrize("nworld", [1, 2])
+def test_skipped_checks_give_the_same_solves_with_fewer_checks(device, nworld):
+    """``max_skipped_checks``: the V-cycles whose residual norms and check are skipped are the same V-cycles, so
+    over warm frames of moving obstacles the solves give the same h (bit for bit), cycles, sweeps and residual as
+    checking after every V-cycle, with fewer checks; the h returned meets the tolerance (its residual recomputed
+    here with ``bench._assemble``'s matrix). Two worlds (one empty, which converges first): each world's checks follow its
+    own rate, so it stops where it stops alone."""
+    maps = _moving_maps()
+    mc = ls.MapConfig(size_cells=(96, 96), resolution=RES)
+    runs = {}
+    for skip in (0, 8):
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), ls.PoissonConfig(num_theta=2, max_skipped_checks=skip),
+                                       device=device, nworld=nworld)
+        out = []
+        for f, occ in enumerate(maps):
+            batch = np.stack([occ, np.zeros_like(occ)][:nworld]).astype(np.float32)
+            fields = psf.update_batch(batch, np.zeros((nworld, 2)), 0.1 * f)
+            phi, u, rhs = (a.numpy() for a in (psf._phi, psf._u, psf._levels[0].rhs))  # the solver's own system
+            out.append([(fl.values.numpy().copy(), fl.diagnostics, (phi[w], u[w], rhs[w]))
+                        for w, fl in enumerate(fields)])
+        runs[skip] = out
+    checks = {0: 0, 8: 0}
+    for f in range(len(maps)):
+        for w in range(nworld):
+            (h0, d0, _), (h8, d8, (phi, u, rhs)) = runs[0][f][w], runs[8][f][w]
+            assert d0.converged and d8.converged and not d8.fallback
+            assert (d0.cycles, d0.sweeps, d0.residual) == (d8.cycles, d8.sweeps, d8.residual)
+            np.testing.assert_array_equal(h0, h8)
+            assert d0.checks == d0.cycles - (f == 0) and d8.checks <= d0.checks  # frame 0: the cold start's cycle
+            checks[0] += d0.checks
+            checks[8] += d8.checks
+            if w == 0:
+                r2 = b2 = 0.0
+                for k in range(2):
+                    A = _assemble(phi[k], 1, 1e-3).tocsr()  # the solver's scaled rows, assembled in Python
+                    b = rhs[k].ravel()
+                    r2 += float(np.sum((b - A @ u[k].ravel()) ** 2))
+                    b2 += float(np.sum(b ** 2))
+                # float64 cut fractions here, float32 in the solver: equal to the tolerance's order
+                assert math.sqrt(r2 / b2) <= 2e-6
+    assert checks[8] <= 0.75 * checks[0], checks
+
+
+def test_skipped_checks_stop_at_the_cycle_cap(device):
+    """A solve that cannot reach its tolerance skips checks but still stops exactly at ``max_cycles`` (never a
+    skipped V-cycle at the cap), not converged."""
+    occ = _moving_maps(frames=1)[0]
+    f = make(96, 2, ls.Footprint.go2(), device, max_cycles=7, tolerance=1e-14).solve(occ, (0.0, 0.0))
+    d = f.diagnostics
+    assert d.cycles == 7 and not d.converged and d.residual > 1e-14 and d.checks < 7
+
+
+def test_a_stale_skip_count_never_skips_the_initial_residual(device):
+    """The initial residual is never skipped: a skip count left over (an interrupted solve) cannot make a frame
+    look converged without its V-cycles."""
+    maps = _moving_maps(frames=2)
+    ref = make(96, 2, ls.Footprint.go2(), device)
+    psf = make(96, 2, ls.Footprint.go2(), device)
+    for f, occ in enumerate(maps):
+        r = ref.solve(occ, (0.0, 0.0), t=0.1 * f)
+        psf._skip.fill_(5)
+        g = psf.solve(occ, (0.0, 0.0), t=0.1 * f)
+        assert g.converged and g.diagnostics.cycles == r.diagnostics.cycles > 0
+        np.testing.assert_array_equal(g.values.numpy(), r.values.numpy())
+
+
+def test_max_skipped_checks_is_validated():
+    with pytest.raises(ConfigError):
+        ls.PoissonConfig(max_skipped_checks=-1)
+    with pytest.raises(ConfigError):
+        ls.PoissonConfig(max_skipped_checks=1.5)
+    assert ls.PoissonConfig(max_skipped_checks=0).max_skipped_checks == 0
+
+
 def test_cell_kernels_match_the_row_kernels(device):
     """The per-cell CUDA forms (``sweep``, ``restrict_residual``, ``prolong_add``) against the row forms the CPU
     runs (``sweep_slices``, ``restrict_residual_rows``, ``prolong_add_rows``, the plain-cell mask left at 0 so that
@@ -1072,13 +1155,15 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
             for k0, k1 in ((0, 1), (1, K)):  # two slice views, as two cpu_threads shards launch them
                 wp.launch(kp.residual_norms_slices, dim=(n, k1 - k0), device=device,
                           inputs=[s_min, *(a[:, k0:k1] for a in (top.phi, top.u, top.rhs, psf._dirichlet,
-                                                                  top.regular, cells, count))], outputs=[r2, b2])
+                                                                  top.regular, cells, count)), psf._no_skip],
+                          outputs=[r2, b2])
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])
         else:
             parts = wp.full((n, -(-K * top.ny * top.nx // bd), 2), 7.0, dtype=wp.float64, device=device)
             wp.launch_tiled(kp.residual_norms_cells, dim=(n, parts.shape[1]), block_dim=bd,
-                            device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet], outputs=[parts])
-            wp.launch_tiled(kp.reduce_norms, dim=(n,), block_dim=bd, device=device, inputs=[parts],
+                            device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, psf._no_skip],
+                            outputs=[parts])
+            wp.launch_tiled(kp.reduce_norms, dim=(n,), block_dim=bd, device=device, inputs=[parts, psf._no_skip],
                             outputs=[r2, b2])
             blocks = -(-top.ny * top.nx // bd)
             parts = wp.full(n * K * blocks * 6, 7.0, dtype=float, device=device)  # every slot is written

@@ -564,6 +564,12 @@ class PoissonConfig:
     """Multigrid post-smoothing sweeps per level."""
     max_cycles: int = 200
     """Most multigrid V-cycles of one solve (``max_sweeps`` also applies)."""
+    max_skipped_checks: int = 8
+    """Multigrid: most V-cycles in a row whose convergence check (the residual norms, a pass over the finest grid)
+    is skipped. From the second check of a solve on, the residual's reduction per V-cycle since the previous check
+    predicts how many more V-cycles the tolerance needs; the checks before the last of them are skipped (the
+    reduction per cycle shrinks as a solve goes on, so the prediction errs towards checking early). A solve still
+    stops only at a check, on the residual of the h it returns. 0: check after every V-cycle."""
     min_coarse_cells: int = 4
     """Coarsening stops before a level would have fewer cells than this along x or y, or an odd count."""
     min_fraction: float = 1e-3
@@ -597,6 +603,8 @@ class PoissonConfig:
         for name in ("max_sweeps", "check_every", "max_cycles", "gradient_stencil", "min_coarse_cells"):
             v = getattr(self, name)
             _require(int(v) == v and v >= 1, f"PoissonConfig.{name} must be an integer >= 1, got {v!r}")
+        _require(int(self.max_skipped_checks) == self.max_skipped_checks and self.max_skipped_checks >= 0,
+                 f"PoissonConfig.max_skipped_checks must be an integer >= 0, got {self.max_skipped_checks!r}")
         for name in ("pre_smooth", "post_smooth"):
             v = getattr(self, name)
             _require(int(v) == v and v >= 0, f"PoissonConfig.{name} must be an integer >= 0, got {v!r}")

@@ -75,6 +75,9 @@ class SolveDiagnostics:
     """The window origin left the previous frame's cell lattice: cold start, dh/dt = 0."""
     levels: int
     """Multigrid levels."""
+    checks: int = 0
+    """Residual checks in the convergence loop (the initial residual not counted): fewer than ``cycles`` where
+    ``PoissonConfig.max_skipped_checks`` let V-cycles go unchecked."""
 
 
 class _QueryCache:

@@ -58,7 +58,10 @@ Solvers
 -------
 The relative residual ||b - A h||_2 / ||b||_2 of the scaled system, per world over all slices, is
 checked after every V-cycle (or every ``check_every`` SOR sweeps); a world stops when it is at most
-``tolerance``; a solve stops at ``max_sweeps`` (fine-level sweeps) or ``max_cycles``. ``"sor"``: red-black
+``tolerance``; a solve stops at ``max_sweeps`` (fine-level sweeps) or ``max_cycles``. From a solve's second check
+on, the V-cycles that the last interval's residual reduction per cycle says cannot reach the tolerance yet skip
+their check (``PoissonConfig.max_skipped_checks``; the norms are a pass over the finest grid, ~1/6 of a V-cycle on
+the CPU: 6-7 checks a frame become 4 on the bench sequence, the same V-cycles and h). ``"sor"``: red-black
 SOR with omega = 2 / (1 + sin(pi / max(nx, ny))) unless given. ``"multigrid"``: V-cycles with red-black
 Gauss-Seidel smoothing; coarse levels re-discretise the Shortley-Weller operator, 5-point rows whose arms
 are measured on the finest phi (``kernels.poisson.coarse_arms``): a coarse cell of B x B finest cells is on
@@ -218,6 +221,9 @@ _COARSEST_SWEEPS_MAX = 4
 the block V-cycle one after another). Bench sequence on the CPU, 2026-12-13, coarse arms: 120 x 120 x 18 (coarsest
 15 x 15) needs 6-7 V-cycles a frame with 4, 6 with 8 or 16; 256 x 256 x 32 (coarsest 4 x 4) 6-7 with 4 or 8.
 (With the former coarse rule 4, 8 and 30 all needed 10-11.)"""
+_SKIP_MIN_RATE = 2.0
+"""Skipped checks (``PoissonConfig.max_skipped_checks``) only after an interval whose V-cycles shrank the worst
+residual at least this much each (a slower solve checks every cycle: the SOR fallback watches it)."""
 _GCR_RESTART = 4
 """Stored search directions of ``acceleration="gcr"`` (GCR(m) restarts after m iterations; measured on the crowded
 128 x 128 maps: m = 2, 4, 8, 16 need 8-9, 7-8, 7-8, 7 iterations)."""
@@ -439,11 +445,15 @@ class PoissonSafetyFunction:
         self._off_count = wp.zeros((n, K), dtype=int, device=dev)
         self._rel = wp.zeros(n, dtype=wp.float64, device=dev)
         self._active = wp.zeros(n, dtype=int, device=dev)
-        self._state = wp.zeros(6, dtype=int, device=dev)
+        self._state = wp.zeros(8, dtype=int, device=dev)
+        # V-cycles left whose residual norms and check are skipped (check_convergence), and a flag that is always 0
+        # (the initial residual is never skipped, whatever an interrupted solve left in _skip).
+        self._skip = wp.zeros(1, dtype=int, device=dev)
+        self._no_skip = wp.zeros(1, dtype=int, device=dev)
         # Host copies of the solve's diagnostics, filled by asynchronous copies right after a frame's launch (the
         # frame's one synchronisation covers them), so reading a field's diagnostics costs no device round trip.
         pinned = dev.is_cuda
-        self._diag_host = (wp.zeros(6, dtype=int, device="cpu", pinned=pinned),
+        self._diag_host = (wp.zeros(8, dtype=int, device="cpu", pinned=pinned),
                            wp.zeros(n, dtype=wp.float64, device="cpu", pinned=pinned),
                            wp.zeros(n, dtype=int, device="cpu", pinned=pinned))
         self._mode = wp.zeros(1, dtype=int, device=dev)
@@ -832,7 +842,7 @@ class PoissonSafetyFunction:
         wp.launch(kpois.start_solve, dim=1, device=dev,
                   inputs=[int(cfg.solver == "multigrid"), (cfg.pre_smooth + cfg.post_smooth) if fmg else 0, int(fmg),
                           self._r2, self._b2, wp.float64(cfg.tolerance)],
-                  outputs=[self._state, self._rel, self._active, self._mode])
+                  outputs=[self._state, self._rel, self._active, self._mode, self._skip])
         if self._gcr is not None:
             self._gcr_cycles0 = int(fmg)
             self._krylov_start()
@@ -1023,23 +1033,32 @@ class PoissonSafetyFunction:
         wp.capture_if(self._mode, on_true=self._vcycle_top if self._gcr is None else self._gcr_step,
                       on_false=self._sor_chunk)
         if not self._fused_norms:
-            self._norms()
+            self._norms(self._skip)
         wp.launch(kpois.check_convergence, dim=1, device=self.device,
                   inputs=[wp.float64(cfg.tolerance),
                           cfg.pre_smooth + cfg.post_smooth if len(self._levels) > 1 else self._coarsest_sweeps,
                           cfg.check_every,
                           cfg.max_sweeps, cfg.max_cycles, wp.float64(self._slow_ratio), self._slow_limit,
-                          self._r2, self._b2],
-                  outputs=[self._state, self._rel, self._active, self._mode])
+                          self._max_skip, wp.float64(_SKIP_MIN_RATE), self._r2, self._b2],
+                  outputs=[self._state, self._rel, self._active, self._mode, self._skip])
 
-    def _norms(self) -> None:
+    @property
+    def _max_skip(self) -> int:
+        """V-cycles whose check ``check_convergence`` may skip in a row: 0 where the norms are not a launch of
+        their own (fused into the V-cycle: nothing to skip) or under GCR (its iterations read the norms)."""
+        if self.config.solver != "multigrid" or self._gcr is not None or self._fused_norms:
+            return 0
+        return self.config.max_skipped_checks
+
+    def _norms(self, skip=None) -> None:
         """Accumulate ||b - A u||^2 and ||b||^2 per world into ``_r2``/``_b2``, which ``start_solve`` and
-        ``check_convergence`` read and zero again."""
+        ``check_convergence`` read and zero again; nothing while ``skip[0]`` > 0 (default: never skipped)."""
+        skip = self._no_skip if skip is None else skip
         if self._shards:
             for sh in self._shards:
                 sh._r2.zero_()
                 sh._b2.zero_()
-            self._on_shards("_norms")
+            self._on_shards("_norms", skip)
             self._r2.assign(self._r2.numpy() + sum(sh._r2.numpy() for sh in self._shards))
             self._b2.assign(self._b2.numpy() + sum(sh._b2.numpy() for sh in self._shards))
             return
@@ -1047,14 +1066,14 @@ class PoissonSafetyFunction:
         s_min = wp.float64(self.config.min_fraction)
         if dev.is_cuda:
             wp.launch_tiled(kpois.residual_norms_cells, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM,
-                            device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet],
+                            device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, skip],
                             outputs=[self._norm_parts])
             wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=dev,
-                            inputs=[self._norm_parts], outputs=[self._r2, self._b2])
+                            inputs=[self._norm_parts, skip], outputs=[self._r2, self._b2])
         else:
             wp.launch(kpois.residual_norms_slices, dim=(n, K), device=dev,
                       inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular, self._off_cells,
-                              self._off_count], outputs=[self._r2, self._b2])
+                              self._off_count, skip], outputs=[self._r2, self._b2])
 
     def _relax(self, level: _Level | None, sweeps: int, omega: float) -> None:
         """``sweeps`` red-black SOR sweeps of ``level`` (None: the finest) with relaxation ``omega``."""
@@ -1151,7 +1170,7 @@ class PoissonSafetyFunction:
                                      self._unused4 if coarse is None else coarse.u, self._tile_norm_parts])
             if mode == 2:
                 wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=self.device,
-                                inputs=[self._tile_norm_parts], outputs=[self._r2, self._b2])
+                                inputs=[self._tile_norm_parts, self._no_skip], outputs=[self._r2, self._b2])
 
     def _block_vcycle(self, li: int, norms: bool = False, fmg: bool = False) -> None:
         """One V-cycle over levels ``li`` (the block level) to the coarsest, one launch (see ``_BLOCK_CELLS``); with
@@ -1167,7 +1186,7 @@ class PoissonSafetyFunction:
                             outputs=[lev.u, self._slice_norm_parts])
             if norms:
                 wp.launch_tiled(kpois.reduce_norms, dim=(self.nworld,), block_dim=_BLOCK_DIM, device=self.device,
-                                inputs=[self._slice_norm_parts], outputs=[self._r2, self._b2])
+                                inputs=[self._slice_norm_parts, self._no_skip], outputs=[self._r2, self._b2])
 
     def _tile_launch_guard(self):
         """Around a tile kernel's launch: the CPU tile lock (see ``_CPU_TILE_LOCK``), nothing on CUDA."""
@@ -1258,4 +1277,5 @@ class PoissonSafetyFunction:
             "seconds": self._last_seconds,
             "lattice_reset": bool(self._lattice_reset[w]),
             "levels": len(self._levels),
+            "checks": int(state[7]),
         }
