@@ -1113,6 +1113,27 @@ def coarse_arms(
     arms_out[w, k, iy, ix] = out
 
 
+@wp.kernel
+def coarse_arms_rows(
+    # In:
+    block: int,
+    bound: float,
+    phi0: wp.array4d(dtype=float),
+    phi_c: wp.array4d(dtype=float),
+    # Out:
+    arms_out: wp.array4d(dtype=wp.vec4),
+):
+    """``coarse_arms`` with a thread per coarse row (the CPU, where a thread costs more than a small cell's walks).
+    Launch over [w, k, coarse ny]."""
+    w, k, iy = wp.tid()
+    deep = no_walk_depth(bound, block)
+    for ix in range(phi_c.shape[3]):
+        out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
+        for a in range(4):
+            out[a] = walked_arm(block, deep, phi0, phi_c, w, k, iy, ix, a)
+        arms_out[w, k, iy, ix] = out
+
+
 @wp.func
 def walked_arm(block: int, deep: float, phi0: wp.array4d(dtype=float), phi_c: wp.array4d(dtype=float), w: int,
                k: int, iy: int, ix: int, a: int):
@@ -1621,6 +1642,99 @@ def time_derivative(
                 old = dhdt_prev[w, k, sy, sx]
                 d = old + frame[w, FRAME_ALPHA] * (raw - old)
         dhdt_out[w, k, iy, ix] = d
+
+
+@wp.func_native(SLICE_ROWS + """
+    const int nx = u_out.shape[3];
+    double* U = (double*)row_of(u_out, iy);
+    if (!warm) {
+        for (int ix = 0; ix < nx; ++ix) U[ix] = 0.0;
+        return;
+    }
+    const int sy = iy + sy_off;
+    const bool row_in = sy >= 0 && sy < u_prev.shape[2];
+    const double* P = row_in ? (const double*)row_of(u_prev, sy) : nullptr;
+    const float* Q = (const float*)row_of(phi, iy);
+    for (int ix = 0; ix < nx; ++ix) {
+        double v = 0.0;
+        const int sx = ix + sx_off;
+        if (row_in && sx >= 0 && sx < u_prev.shape[3]) {
+            v = P[sx];
+            const int region = Q[ix] > 0.0f ? 0 : 1;
+            const double old = region == 0 ? f_old0 : f_old1;
+            if (old != 0.0) v = v * (region == 0 ? f_new0 : f_new1) / old;
+        }
+        U[ix] = v;
+    }
+""")
+def shift_row(u_prev: wp.array4d(dtype=wp.float64), phi: wp.array4d(dtype=float), warm: int, sx_off: int,
+              sy_off: int, f_new0: wp.float64, f_new1: wp.float64, f_old0: wp.float64, f_old1: wp.float64,
+              u_out: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int):
+    """``shift_initial_guess`` of the cells of row ``iy``."""
+    ...
+
+
+@wp.kernel
+def shift_initial_guess_rows(
+    # In:
+    u_prev: wp.array4d(dtype=wp.float64),
+    phi: wp.array4d(dtype=float),
+    forcing: wp.array3d(dtype=wp.float64),
+    forcing_prev: wp.array3d(dtype=wp.float64),
+    frame: wp.array2d(dtype=wp.float64),
+    # Out:
+    u_out: wp.array4d(dtype=wp.float64),
+):
+    """``shift_initial_guess`` a row a thread, in C++ (the CPU). Launch over [w, k, iy]."""
+    w, k, iy = wp.tid()
+    warm = int(frame[w, FRAME_WARM] == wp.float64(1.0))
+    shift_row(u_prev, phi, warm, int(frame[w, FRAME_SHIFT_X]), int(frame[w, FRAME_SHIFT_Y]), forcing[w, k, 0],
+              forcing[w, k, 1], forcing_prev[w, k, 0], forcing_prev[w, k, 1], u_out, w, k, iy)
+
+
+@wp.func_native(SLICE_ROWS + """
+    const int nx = dhdt_out.shape[3];
+    double* D = (double*)row_of(dhdt_out, iy);
+    const int sy = iy + sy_off;
+    if (!has_prev || sy < 0 || sy >= u_prev.shape[2]) {
+        for (int ix = 0; ix < nx; ++ix) D[ix] = 0.0;
+        return;
+    }
+    const double* U = (const double*)row_of(u, iy);
+    const double* P = (const double*)row_of(u_prev, sy);
+    const double* O = (const double*)row_of(dhdt_prev, sy);
+    for (int ix = 0; ix < nx; ++ix) {
+        double d = 0.0;
+        const int sx = ix + sx_off;
+        if (sx >= 0 && sx < u_prev.shape[3]) {
+            const double raw = (U[ix] - P[sx]) / dt;
+            const double old = O[sx];
+            d = old + alpha * (raw - old);
+        }
+        D[ix] = d;
+    }
+""")
+def dhdt_row(u: wp.array4d(dtype=wp.float64), u_prev: wp.array4d(dtype=wp.float64),
+             dhdt_prev: wp.array4d(dtype=wp.float64), has_prev: int, sx_off: int, sy_off: int, dt: wp.float64,
+             alpha: wp.float64, dhdt_out: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int):
+    """``time_derivative`` of the cells of row ``iy``."""
+    ...
+
+
+@wp.kernel
+def time_derivative_rows(
+    # In:
+    u: wp.array4d(dtype=wp.float64),
+    u_prev: wp.array4d(dtype=wp.float64),
+    dhdt_prev: wp.array4d(dtype=wp.float64),
+    frame: wp.array2d(dtype=wp.float64),
+    # Out:
+    dhdt_out: wp.array4d(dtype=wp.float64),
+):
+    """``time_derivative`` a row a thread, in C++ (the CPU). Launch over [w, k, iy]."""
+    w, k, iy = wp.tid()
+    dhdt_row(u, u_prev, dhdt_prev, int(frame[w, FRAME_HAS_PREV] == wp.float64(1.0)), int(frame[w, FRAME_SHIFT_X]),
+             int(frame[w, FRAME_SHIFT_Y]), frame[w, FRAME_DT], frame[w, FRAME_ALPHA], dhdt_out, w, k, iy)
 
 
 # ---------------------------------------------------------------------------------------------------------------

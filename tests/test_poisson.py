@@ -1349,7 +1349,7 @@ def reference_coarse_arms(phi0, block, dirichlet=True):
 
 def test_coarse_arms_match_the_reference_walk(device):
     """``coarsen_clearance`` + ``coarse_arms`` = a plain-Python walk along every fine line (np.interp), on a field
-    with many crossings, thin walls and gaps, at block sizes 2, 4 and 8, in the three kernel forms."""
+    with many crossings, thin walls and gaps, at block sizes 2, 4 and 8, in the four kernel forms."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kp
@@ -1373,14 +1373,16 @@ def test_coarse_arms_match_the_reference_walk(device):
             level = coarse
         phic_ref, arms_ref = reference_coarse_arms(phi0, block)
         np.testing.assert_allclose(level.numpy()[0, 0], phic_ref, rtol=1e-5, atol=1e-6)
-        for form, bound in (("cells", 1e30), ("cells", clamp), ("split", 1e30), ("split", clamp), ("tiled", 1e30),
-                            ("tiled", clamp)):
-            # a thread a coarse cell / a thread an arm (into the float view of the same memory) / a block a coarse
-            # cell (its lines shared); without and with the bound on |phi|
+        for form, bound in (("cells", 1e30), ("cells", clamp), ("rows", 1e30), ("rows", clamp), ("split", 1e30),
+                            ("split", clamp), ("tiled", 1e30), ("tiled", clamp)):
+            # a thread a coarse cell / a coarse row / an arm (into the float view of the same memory) / a block a
+            # coarse cell (its lines shared); without and with the bound on |phi|
             arms = wp.zeros(shape, dtype=wp.vec4, device=device)
             inputs = [block, bound, fine, level]
             if form == "cells":
                 wp.launch(kp.coarse_arms, dim=shape, inputs=inputs, outputs=[arms], device=device)
+            elif form == "rows":
+                wp.launch(kp.coarse_arms_rows, dim=shape[:3], inputs=inputs, outputs=[arms], device=device)
             elif form == "split":
                 flat = wp.array(ptr=arms.ptr, dtype=float, shape=(*shape[:3], 4 * shape[3]), device=device)
                 wp.launch(kp.coarse_arms_split, dim=flat.shape, inputs=inputs, outputs=[flat], device=device)
@@ -1424,3 +1426,51 @@ def test_a_zero_length_coarse_cut_pins_the_cell_not_a_border_arm(device):
     a = arms.numpy()[0, 0, 0, 0]
     assert coarse.numpy()[0, 0, 0, 0] < 0 and a[1] == 0.0 and a[0] == -1.0  # +x: a zero cut; -x: the border
     assert reference_coarse_arms(phi0, 4)[1][0, 0, 1] == 0.0
+
+
+@pytest.mark.parametrize("shift", [(0, 0), (2, -1), (-3, 4), (200, 0)])
+def test_cpp_frame_rows_match_the_warp_kernels(device, shift):
+    """The CPU's C++ rows of the warm start and dh/dt (``shift_initial_guess_rows``, ``time_derivative_rows``) give
+    the bits of the Warp kernels (``shift_initial_guess``, ``time_derivative``; CUDA's) for window shifts in both
+    directions and off the grid, warm and cold worlds, a region without previous forcing (no rescaling), on two
+    slice views as ``cpu_threads`` shards launch them."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    rng = np.random.default_rng(4)
+    n, K, ny, nx = 2, 3, 9, 13
+    arr = lambda a, dt=wp.float64: wp.array(a, dtype=dt, device=device)  # noqa: E731
+    u_prev, u, dprev = (arr(rng.normal(size=(n, K, ny, nx))) for _ in range(3))
+    phi = arr(rng.normal(size=(n, K, ny, nx)).astype(np.float32), float)
+    forcing = arr(rng.uniform(0.5, 2.0, size=(n, K, 2)))
+    fprev = rng.uniform(0.5, 2.0, size=(n, K, 2))
+    fprev[1, 2, 1] = 0.0  # no previous forcing in a region: the value is kept as it is
+    fprev = arr(fprev)
+    frame = np.zeros((n, kp.FRAME_COLUMNS))
+    frame[:, kp.FRAME_SHIFT_X], frame[:, kp.FRAME_SHIFT_Y] = shift
+    frame[:, kp.FRAME_WARM] = frame[:, kp.FRAME_HAS_PREV] = (1.0, 0.0)  # world 1: cold
+    frame[:, kp.FRAME_DT], frame[:, kp.FRAME_ALPHA] = 0.1, (1.0, 0.3)
+    frame[1, kp.FRAME_WARM] = frame[1, kp.FRAME_HAS_PREV] = 1.0 if shift == (2, -1) else 0.0
+    frame = arr(frame)
+    out = {}
+    for form in ("warp", "cpp"):
+        guess, dhdt = (wp.full((n, K, ny, nx), 7.0, dtype=wp.float64, device=device) for _ in range(2))
+        if form == "warp":
+            wp.launch(kp.shift_initial_guess, dim=(n, K, ny, nx), device=device,
+                      inputs=[nx, u_prev, phi, forcing, fprev, frame], outputs=[guess])
+            wp.launch(kp.time_derivative, dim=(n, K, ny, nx), device=device,
+                      inputs=[nx, u, u_prev, dprev, frame], outputs=[dhdt])
+        else:
+            for k0, k1 in ((0, 1), (1, K)):
+                sl = lambda a: a[:, k0:k1]  # noqa: E731
+                wp.launch(kp.shift_initial_guess_rows, dim=(n, k1 - k0, ny), device=device,
+                          inputs=[sl(u_prev), sl(phi), sl(forcing), sl(fprev), frame], outputs=[sl(guess)])
+                wp.launch(kp.time_derivative_rows, dim=(n, k1 - k0, ny), device=device,
+                          inputs=[sl(u), sl(u_prev), sl(dprev), frame], outputs=[sl(dhdt)])
+        out[form] = guess.numpy(), dhdt.numpy()
+    for a, b in zip(out["warp"], out["cpp"]):
+        np.testing.assert_array_equal(a, b)
+    guess, dhdt = out["cpp"]
+    assert np.all(guess[1] == 0.0) == (shift != (2, -1)) and np.any(guess[0] != 0.0) == (shift != (200, 0))
+    assert np.any(dhdt[0] != 0.0) == (shift != (200, 0))

@@ -884,8 +884,11 @@ class PoissonSafetyFunction:
             elif dev.is_cuda and block >= _ARMS_SPLIT_BLOCK:
                 wp.launch(kpois.coarse_arms_split, dim=(n, K, coarse.ny, 4 * coarse.nx), device=dev, inputs=inputs,
                           outputs=[coarse.arms_flat])
-            else:
+            elif dev.is_cuda:
                 wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=inputs,
+                          outputs=[coarse.arms])
+            else:
+                wp.launch(kpois.coarse_arms_rows, dim=(n, K, coarse.ny), device=dev, inputs=inputs,
                           outputs=[coarse.arms])
         for lev in self._levels:  # plain-cell masks: the CPU's row and slice kernels, CUDA's packed levels
             if not dev.is_cuda or lev.packed is not None:
@@ -915,9 +918,13 @@ class PoissonSafetyFunction:
         wp.launch(kpois.assemble_rhs, dim=grid, device=dev,
                   inputs=[lanes, self.map_config.resolution, wp.float64(cfg.min_fraction), top.phi, self._forcing,
                           self._dirichlet], outputs=[top.rhs, top.r])
-        wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
-                  inputs=[lanes, self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
-                  outputs=[top.u])
+        if self._cpu_rows:  # C++ rows
+            wp.launch(kpois.shift_initial_guess_rows, dim=grid[:3], device=dev,
+                      inputs=[self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame], outputs=[top.u])
+        else:
+            wp.launch(kpois.shift_initial_guess, dim=grid, device=dev,
+                      inputs=[lanes, self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame],
+                      outputs=[top.u])
         # Packed rows: the per-cell levels' own (sweep_packed), the block V-cycle's levels' into its scratch.
         offset = 0
         for li, lev in enumerate(self._levels):
@@ -937,6 +944,11 @@ class PoissonSafetyFunction:
 
     def _dhdt_slices(self) -> None:
         top = self._levels[0]
+        if self._cpu_rows:  # C++ rows
+            wp.launch(kpois.time_derivative_rows, dim=(self.nworld, self.config.num_theta, top.ny),
+                      device=self.device, inputs=[top.u, self._u_prev, self._dhdt_prev, self._frame],
+                      outputs=[self._dhdt])
+            return
         lanes = self._lanes(top.nx)
         wp.launch(kpois.time_derivative, dim=(self.nworld, self.config.num_theta, top.ny, lanes), device=self.device,
                   inputs=[lanes, top.u, self._u_prev, self._dhdt_prev, self._frame],
