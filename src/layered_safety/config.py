@@ -559,7 +559,10 @@ class PoissonConfig:
     check_every: int = 20
     """SOR sweeps between two residual checks."""
     pre_smooth: int = 2
-    """Multigrid pre-smoothing red-black Gauss-Seidel sweeps per level."""
+    """Multigrid pre-smoothing red-black Gauss-Seidel sweeps per level. V(1,1) (``pre_smooth = post_smooth = 1``,
+    8 V-cycles a bench frame instead of 6) is faster on CUDA (H100 frame graph 1.18 vs 1.21 ms at 120 x 120 x 18,
+    4.65 vs 5.09 ms at 256 x 256 x 32) and on one CPU thread (63.6 vs 65.6 ms), slower with ``cpu_threads=2``
+    (59.9 vs 55.4 ms; each V-cycle's launches pay the shards' dispatch), 2026-12-13."""
     post_smooth: int = 2
     """Multigrid post-smoothing sweeps per level."""
     max_cycles: int = 200
