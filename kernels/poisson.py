@@ -236,50 +236,33 @@ def sweep(
 
 
 @wp.func
-def packed_cell_sum(rows: wp.array3d(dtype=wp.vec4d), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int,
-                    ix: int):
-    """``packed_sum`` of a cell of a level stored as [w, k, iy, ix] (its row at ``rows[w, k, iy * nx + ix]``)."""
-    c = rows[w, k, iy * u.shape[3] + ix]
+def packed_sum_of(c: wp.vec4d, ul: wp.float64, ur: wp.float64, ud: wp.float64, uu: wp.float64):
+    """The neighbour sum of a packed row ``c`` (weights -x, +x, -y, +y; ``pack_block_level``) on neighbour values
+    already loaded: an arm of weight 0 (unlinked) contributes 0 whatever its value."""
     zero = wp.float64(0.0)
-    ul = zero
-    ur = zero
-    ud = zero
-    uu = zero
-    if c[0] != zero:
-        ul = u[w, k, iy, ix - 1]
-    if c[1] != zero:
-        ur = u[w, k, iy, ix + 1]
-    if c[2] != zero:
-        ud = u[w, k, iy - 1, ix]
-    if c[3] != zero:
-        uu = u[w, k, iy + 1, ix]
+    if c[0] == zero:
+        ul = zero
+    if c[1] == zero:
+        ur = zero
+    if c[2] == zero:
+        ud = zero
+    if c[3] == zero:
+        uu = zero
     return c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu
 
 
 @wp.func
-def packed_relax_cell(rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=wp.float64),
-                      rhs: wp.array4d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int,
-                      ix: int, old: wp.float64, omega: wp.float64):
-    """``relax_cell`` of a cell of a per-cell level from its packed row (``row_weights``; W = 0: pinned)."""
-    W = diag[w, k, iy * u.shape[3] + ix]
+def packed_value_residual(reg: wp.uint8, rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=wp.float64),
+                          w: int, k: int, i: int, b: wp.float64, uc: wp.float64, ul: wp.float64, ur: wp.float64,
+                          ud: wp.float64, uu: wp.float64):
+    """``cell_residual`` of cell ``i`` (row-major) of a per-cell level on its mask byte and u values already loaded
+    (``restrict_residual_packed``); the packed row is read only for a cell off the plain-cell mask."""
+    if reg == wp.uint8(1):
+        return b - (ul + ur + ud + uu - wp.float64(4.0) * uc)
+    W = diag[w, k, i]
     if W == wp.float64(0.0):
-        u[w, k, iy, ix] = W
-        return
-    S = packed_cell_sum(rows, u, w, k, iy, ix)
-    u[w, k, iy, ix] = old + omega * ((S - rhs[w, k, iy, ix]) / W - old)
-
-
-@wp.func
-def packed_cell_residual(regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dtype=wp.vec4d),
-                         diag: wp.array3d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64),
-                         rhs: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int):
-    """``cell_residual`` of a cell of a per-cell level from its plain-cell mask and packed row (``sweep_packed``)."""
-    if regular[w, k, iy, ix] == wp.uint8(1):
-        return plain_residual(u, rhs, w, k, iy, ix)
-    W = diag[w, k, iy * u.shape[3] + ix]
-    if W == wp.float64(0.0):
-        return -u[w, k, iy, ix]
-    return rhs[w, k, iy, ix] - (packed_cell_sum(rows, u, w, k, iy, ix) - W * u[w, k, iy, ix])
+        return -uc
+    return b - (packed_sum_of(rows[w, k, i], ul, ur, ud, uu) - W * uc)
 
 
 @wp.kernel
@@ -294,12 +277,42 @@ def restrict_residual_packed(
     rhs_coarse_out: wp.array4d(dtype=wp.float64),
     u_coarse_out: wp.array4d(dtype=wp.float64),
 ):
-    """``restrict_residual`` of the finest level from its packed rows (``sweep_packed``). Launch over the coarse
-    grid."""
+    """``restrict_residual`` of a per-cell level from its packed rows (``sweep_packed``): the four children's
+    ``packed_value_residual`` summed in row-major order. Their masks, right-hand sides and the 4 x 4 block of u
+    around them (corners aside; clamped at the grid's edge, as ``sweep_packed``) are loaded before any branch, the
+    packed rows of the cells off the mask after it.
+    Launch over the coarse grid."""
     w, k, iy, ix = wp.tid()
-    r = wp.float64(0.0)
-    for q in range(4 + 0 * ix):  # not unrolled (see restrict_residual)
-        r += packed_cell_residual(regular, rows, diag, u, rhs, w, k, 2 * iy + q // 2, 2 * ix + q % 2)
+    nx = u.shape[3]
+    ny = u.shape[2]
+    fy = 2 * iy
+    fx = 2 * ix
+    ym = wp.max(fy - 1, 0)
+    yp = wp.min(fy + 2, ny - 1)
+    xm = wp.max(fx - 1, 0)
+    xp = wp.min(fx + 2, nx - 1)
+    # u around the children: a* the row above, b* / c* the children's rows, d* the row below
+    a0 = u[w, k, ym, fx]
+    a1 = u[w, k, ym, fx + 1]
+    bl = u[w, k, fy, xm]
+    b0 = u[w, k, fy, fx]
+    b1 = u[w, k, fy, fx + 1]
+    br = u[w, k, fy, xp]
+    cl = u[w, k, fy + 1, xm]
+    c0 = u[w, k, fy + 1, fx]
+    c1 = u[w, k, fy + 1, fx + 1]
+    cr = u[w, k, fy + 1, xp]
+    d0 = u[w, k, yp, fx]
+    d1 = u[w, k, yp, fx + 1]
+    i0 = fy * nx + fx
+    i1 = i0 + nx
+    r = packed_value_residual(regular[w, k, fy, fx], rows, diag, w, k, i0, rhs[w, k, fy, fx], b0, bl, b1, a0, c0)
+    r += packed_value_residual(regular[w, k, fy, fx + 1], rows, diag, w, k, i0 + 1, rhs[w, k, fy, fx + 1], b1, b0,
+                               br, a1, c1)
+    r += packed_value_residual(regular[w, k, fy + 1, fx], rows, diag, w, k, i1, rhs[w, k, fy + 1, fx], c0, cl, c1,
+                               b0, d0)
+    r += packed_value_residual(regular[w, k, fy + 1, fx + 1], rows, diag, w, k, i1 + 1, rhs[w, k, fy + 1, fx + 1],
+                               c1, c0, cr, b1, d1)
     rhs_coarse_out[w, k, iy, ix] = r
     u_coarse_out[w, k, iy, ix] = wp.float64(0.0)
 
@@ -319,7 +332,7 @@ def restrict_residual_packed(
     const double* D = (const double*)slice_of(diag) + size_t(fy) * nx;
     double* RC = (double*)row_of(rc, iy);
     double* UC = (double*)row_of(uc, iy);
-    auto residual = [&](int dy, int fx) -> double {  // packed_cell_residual of fine cell (fy + dy, fx)
+    auto residual = [&](int dy, int fx) -> double {  // packed_value_residual of fine cell (fy + dy, fx)
         const double* Uq = U + dy * sy + fx;
         if (R[dy * ry + fx] == 1)
             return B[dy * by + fx] - (Uq[-1] + Uq[1] + Uq[-sy] + Uq[sy] - 4.0 * Uq[0]);
@@ -350,7 +363,7 @@ def restrict_row_packed(regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dt
                         b: wp.array4d(dtype=wp.float64), rc: wp.array4d(dtype=wp.float64),
                         uc: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int):
     """``restrict_residual_packed`` of the coarse row ``iy``: each coarse cell the sum of its four children's
-    ``packed_cell_residual`` (in the order of its loop), its correction zeroed."""
+    ``packed_value_residual`` (in the order of its loop), its correction zeroed."""
     ...
 
 
@@ -390,18 +403,33 @@ def sweep_packed(
     packed row, so no thread rebuilds a cut-cell row from phi (divisions on every cut cell, every half sweep,
     and the registers of both row forms). The same values as ``sweep``. Launch over [w, k, iy, half row]."""
     w, k, iy, jx = wp.tid()
-    if active[w] == 0:
-        return
     nx = u_out.shape[3]
     ix = 2 * jx + ((iy + color) % 2)
     if ix >= nx:
         return
+    # Every value the cell may need is loaded before the first branch, so that the loads go out together (the
+    # sweep is latency-bound: a load that waits on another costs a round trip to L2). Neighbours at clamped
+    # indices (an edge cell is never plain, and its packed row gives an unlinked arm weight 0).
+    act = active[w]
+    reg = regular[w, k, iy, ix]
     old = u_out[w, k, iy, ix]
-    if regular[w, k, iy, ix] == wp.uint8(1):
-        S = u_out[w, k, iy, ix - 1] + u_out[w, k, iy, ix + 1] + u_out[w, k, iy - 1, ix] + u_out[w, k, iy + 1, ix]
-        u_out[w, k, iy, ix] = old + omega * ((S - rhs[w, k, iy, ix]) / wp.float64(4.0) - old)
-    else:
-        packed_relax_cell(rows, diag, rhs, u_out, w, k, iy, ix, old, omega)
+    ul = u_out[w, k, iy, wp.max(ix - 1, 0)]
+    ur = u_out[w, k, iy, wp.min(ix + 1, nx - 1)]
+    ud = u_out[w, k, wp.max(iy - 1, 0), ix]
+    uu = u_out[w, k, wp.min(iy + 1, u_out.shape[2] - 1), ix]
+    b = rhs[w, k, iy, ix]
+    if act == 0:
+        return
+    if reg == wp.uint8(1):
+        S = ul + ur + ud + uu
+        u_out[w, k, iy, ix] = old + omega * ((S - b) / wp.float64(4.0) - old)
+        return
+    W = diag[w, k, iy * nx + ix]
+    if W == wp.float64(0.0):
+        u_out[w, k, iy, ix] = W
+        return
+    S = packed_sum_of(rows[w, k, iy * nx + ix], ul, ur, ud, uu)
+    u_out[w, k, iy, ix] = old + omega * ((S - b) / W - old)
 
 
 # The CPU's row loops on packed rows, in C++ (``kernels.native``).
@@ -425,7 +453,7 @@ def sweep_packed(
                 U[ix] = W;
                 continue;
             }
-            // An unlinked neighbour has weight 0 (packed_cell_sum reads it as 0): read the cell itself there
+            // An unlinked neighbour has weight 0 (packed_sum_of reads it as 0): read the cell itself there
             // (in the window, finite) instead of branching on each weight (14 % faster sweeps).
             const double* c = C + 4 * ix;
             const long l = ix > 0 ? ix - 1 : ix;
@@ -834,27 +862,6 @@ def coarse_value(e: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: i
 
 
 @wp.func
-def prolong_cell(scale: wp.float64, e: wp.array4d(dtype=wp.float64), gs: wp.float64, u_out: wp.array4d(dtype=wp.float64),
-                 w: int, k: int, iy: int, ix: int):
-    cy = iy // 2
-    cx = ix // 2
-    oy = cy - 1
-    if iy % 2 == 1:
-        oy = cy + 1
-    ox = cx - 1
-    if ix % 2 == 1:
-        ox = cx + 1
-    v = wp.float64(0.0)
-    if oy >= 0 and ox >= 0 and oy < e.shape[2] and ox < e.shape[3]:
-        v = (wp.float64(9.0) * e[w, k, cy, cx] + wp.float64(3.0) * e[w, k, oy, cx] + wp.float64(3.0) * e[w, k, cy, ox]
-             + e[w, k, oy, ox])
-    else:
-        v = (wp.float64(9.0) * coarse_value(e, w, k, cy, cx, gs) + wp.float64(3.0) * coarse_value(e, w, k, oy, cx, gs)
-             + wp.float64(3.0) * coarse_value(e, w, k, cy, ox, gs) + coarse_value(e, w, k, oy, ox, gs))
-    u_out[w, k, iy, ix] = u_out[w, k, iy, ix] + scale * v / wp.float64(16.0)
-
-
-@wp.func
 def ghost_sign(dirichlet: int):
     if dirichlet == 1:
         return wp.float64(-1.0)
@@ -874,9 +881,56 @@ def prolong_add(
     """u += scale x bilinear interpolation of the cell-centred coarse correction (weights 9/16, 3/16, 3/16,
     1/16; mirrored across the window border: odd for Dirichlet, even for Neumann). Launch over the fine grid."""
     w, k, iy, ix = wp.tid()
-    if active[w] == 0:
+    # Every load before the first branch (latency-bound; see sweep_packed): the four coarse values at clamped
+    # indices, their mirror signs applied after (``coarse_value``: sgn * e, and 1 * e = e inside the grid).
+    act = active[w]
+    d = dirichlet[w, k]
+    old = u_out[w, k, iy, ix]
+    ny = e.shape[2]
+    nx = e.shape[3]
+    cy = iy // 2
+    cx = ix // 2
+    oy = cy - 1
+    if iy % 2 == 1:
+        oy = cy + 1
+    ox = cx - 1
+    if ix % 2 == 1:
+        ox = cx + 1
+    cyc = wp.min(cy, ny - 1)
+    cxc = wp.min(cx, nx - 1)
+    oyc = wp.min(wp.max(oy, 0), ny - 1)
+    oxc = wp.min(wp.max(ox, 0), nx - 1)
+    e0 = e[w, k, cyc, cxc]
+    e1 = e[w, k, oyc, cxc]
+    e2 = e[w, k, cyc, oxc]
+    e3 = e[w, k, oyc, oxc]
+    if act == 0:
         return
-    prolong_cell(scale, e, ghost_sign(dirichlet[w, k]), u_out, w, k, iy, ix)
+    v = wp.float64(0.0)
+    if oy >= 0 and ox >= 0 and oy < ny and ox < nx:
+        v = wp.float64(9.0) * e0 + wp.float64(3.0) * e1 + wp.float64(3.0) * e2 + e3
+    else:
+        gs = ghost_sign(d)
+        one = wp.float64(1.0)
+        syc = one  # the mirror sign of each coarse row / column that lies outside the grid
+        syo = one
+        sxc = one
+        sxo = one
+        if cy != cyc:
+            syc = gs
+        if oy != oyc:
+            syo = gs
+        if cx != cxc:
+            sxc = gs
+        if ox != oxc:
+            sxo = gs
+        sc = syc * sxc
+        s1 = syo * sxc
+        s2 = syc * sxo
+        s3 = syo * sxo
+        v = (wp.float64(9.0) * (sc * e0) + wp.float64(3.0) * (s1 * e1) + wp.float64(3.0) * (s2 * e2)
+             + s3 * e3)
+    u_out[w, k, iy, ix] = old + scale * v / wp.float64(16.0)
 
 
 @wp.func_native(SLICE_ROWS + """
@@ -914,7 +968,7 @@ def prolong_add(
 """)
 def prolong_row(scale: wp.float64, e: wp.array4d(dtype=wp.float64), gs: wp.float64,
                 u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int):
-    """``prolong_cell`` of every cell of the fine row ``iy``."""
+    """``prolong_add`` of every cell of the fine row ``iy``."""
     ...
 
 
@@ -1816,7 +1870,7 @@ def tile_coarse_value(u: Any, offset: int, nx: int, ny: int, iy: int, ix: int, g
 
 @wp.func
 def tile_prolonged(u: Any, offset: int, nx: int, ny: int, iy: int, ix: int, ghost: wp.float64):
-    """``prolong_cell``'s bilinear correction at fine cell (iy, ix) from the coarse level at ``offset``."""
+    """``prolong_add``'s bilinear correction at fine cell (iy, ix) from the coarse level at ``offset``."""
     cy = iy // 2
     cx = ix // 2
     oy = cy - 1
