@@ -63,6 +63,69 @@ def derivatives(
         field_out[w, k, iy, ix] = out
 
 
+@wp.func_native("""
+    // derivatives' row iy of slice k, in C++ (the CPU: Warp's array indexing tests and wraps every index)
+    const int nk = u.shape[1];
+    const int ny = u.shape[2];
+    const int nx = u.shape[3];
+    auto row = [&](const auto& a, int kk, int y) {
+        return (char*)a.data + size_t(w) * a.strides[0] + size_t(kk) * a.strides[1] + size_t(y) * a.strides[2];
+    };
+    const int y0 = iy - s > 0 ? iy - s : 0;
+    const int y1 = iy + s < ny - 1 ? iy + s : ny - 1;
+    const int km = (k + nk - 1) % nk;
+    const int kp = (k + 1) % nk;
+    const double sy = static_cast<double>(static_cast<float>(y1 - y0) * resolution);
+    const double st = static_cast<double>(2.0f * dtheta);
+    const double* U = (const double*)row(u, k, iy);
+    const double* Ud = (const double*)row(u, k, y0);
+    const double* Uu = (const double*)row(u, k, y1);
+    const double* Um = (const double*)row(u, km, iy);
+    const double* Up = (const double*)row(u, kp, iy);
+    const double* D = (const double*)row(dhdt, k, iy);
+    const double* Dd = (const double*)row(dhdt, k, y0);
+    const double* Du = (const double*)row(dhdt, k, y1);
+    const double* Dm = (const double*)row(dhdt, km, iy);
+    const double* Dp = (const double*)row(dhdt, kp, iy);
+    float* F = (float*)row(field, k, iy);
+    for (int ix = 0; ix < nx; ++ix) {
+        const int x0 = ix - s > 0 ? ix - s : 0;
+        const int x1 = ix + s < nx - 1 ? ix + s : nx - 1;
+        const double sx = static_cast<double>(static_cast<float>(x1 - x0) * resolution);
+        float* o = F + 8 * ix;
+        o[0] = static_cast<float>(U[ix]);
+        o[1] = static_cast<float>((U[x1] - U[x0]) / sx);
+        o[2] = static_cast<float>((Uu[ix] - Ud[ix]) / sy);
+        o[4] = static_cast<float>(D[ix]);
+        o[5] = static_cast<float>((D[x1] - D[x0]) / sx);
+        o[6] = static_cast<float>((Du[ix] - Dd[ix]) / sy);
+        o[3] = nk > 1 ? static_cast<float>((Up[ix] - Um[ix]) / st) : 0.0f;
+        o[7] = nk > 1 ? static_cast<float>((Dp[ix] - Dm[ix]) / st) : 0.0f;
+    }
+""")
+def derivative_row(resolution: float, dtheta: float, s: int, u: wp.array4d(dtype=wp.float64),
+                   dhdt: wp.array4d(dtype=wp.float64), field: wp.array4d(dtype=vec8), w: int, k: int, iy: int):
+    """``derivatives`` of the cells of row ``iy`` of slice ``k`` (the packed field is 8 contiguous floats a cell)."""
+    ...
+
+
+@wp.kernel
+def derivatives_rows(
+    # In:
+    k0: int,
+    resolution: float,
+    dtheta: float,
+    stencil_cells: int,
+    u: wp.array4d(dtype=wp.float64),
+    dhdt: wp.array4d(dtype=wp.float64),
+    # Out:
+    field_out: wp.array4d(dtype=vec8),
+):
+    """``derivatives`` a row a thread, in C++ (the CPU; ``derivative_row``). Launch over [w, k - k0, iy]."""
+    w, kl, iy = wp.tid()
+    derivative_row(resolution, dtheta, stencil_cells, u, dhdt, field_out, w, k0 + kl, iy)
+
+
 @wp.func
 def reflect_sign_x(dirichlet: int):
     """Component signs of the field mirrored across a border normal to x (Dirichlet: odd, Neumann: even)."""

@@ -1474,3 +1474,31 @@ def test_cpp_frame_rows_match_the_warp_kernels(device, shift):
     guess, dhdt = out["cpp"]
     assert np.all(guess[1] == 0.0) == (shift != (2, -1)) and np.any(guess[0] != 0.0) == (shift != (200, 0))
     assert np.any(dhdt[0] != 0.0) == (shift != (200, 0))
+
+
+@pytest.mark.parametrize("K,stencil", [(1, 1), (5, 1), (5, 2)])
+def test_cpp_derivative_rows_match_the_warp_kernel(device, K, stencil):
+    """The CPU's C++ rows of the packed derivatives (``derivatives_rows``) give the bits of ``derivatives`` (CUDA's):
+    one-sided at the window edges, the theta seam, one slice (no theta difference), wider stencils, launched for two
+    shards' slices (``k0``) as ``cpu_threads`` does."""
+    import warp as wp
+
+    from layered_safety.kernels import field as kf
+
+    rng = np.random.default_rng(8)
+    n, ny, nx = 2, 7, 11
+    u, dhdt = (wp.array(rng.normal(size=(n, K, ny, nx)), dtype=wp.float64, device=device) for _ in range(2))
+    out = {}
+    for form in ("warp", "cpp"):
+        field = wp.full((n, K, ny, nx), kf.vec8(*([7.0] * 8)), dtype=kf.vec8, device=device)
+        for k0, k1 in ((0, 1), (1, K)) if K > 1 else ((0, 1),):
+            if form == "warp":
+                wp.launch(kf.derivatives, dim=(n, k1 - k0, ny, nx), device=device,
+                          inputs=[k0, nx, RES, 0.3, stencil, u, dhdt], outputs=[field])
+            else:
+                wp.launch(kf.derivatives_rows, dim=(n, k1 - k0, ny), device=device,
+                          inputs=[k0, RES, 0.3, stencil, u, dhdt], outputs=[field])
+        out[form] = field.numpy()
+    np.testing.assert_array_equal(out["warp"], out["cpp"])
+    f = out["cpp"]
+    assert not np.any(f == 7.0) and np.all((f[..., 3] == 0.0) == (K == 1))

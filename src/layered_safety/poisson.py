@@ -957,6 +957,11 @@ class PoissonSafetyFunction:
     def _derivative_slices(self) -> None:
         u, dhdt, field = self._all_slices
         ny, nx = u.shape[2], u.shape[3]
+        if self._cpu_rows:  # C++ rows
+            wp.launch(kfield.derivatives_rows, dim=(self.nworld, self.config.num_theta, ny), device=self.device,
+                      inputs=[self._k0, self.map_config.resolution, self.period / u.shape[1],
+                              self.config.gradient_stencil, u, dhdt], outputs=[field])
+            return
         lanes = self._lanes(nx)
         wp.launch(kfield.derivatives, dim=(self.nworld, self.config.num_theta, ny, lanes), device=self.device,
                   inputs=[self._k0, lanes, self.map_config.resolution, self.period / u.shape[1],
