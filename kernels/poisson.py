@@ -565,6 +565,54 @@ def mark_regular(
 
 
 @wp.func_native(SLICE_ROWS + """
+    const int nx = phi.shape[3];
+    const int ny = phi.shape[2];
+    unsigned char* R = (unsigned char*)row_of(regular, iy);
+    const float* P = (const float*)row_of(phi, iy);
+    if (use_arms == 1) {
+        const float* A = (const float*)row_of(arms, iy);  // 4 floats a cell
+        for (int ix = 0; ix < nx; ++ix) {
+            const float* a = A + 4 * ix;
+            R[ix] = (P[ix] != 0.0f && a[0] > 1.5f && a[1] > 1.5f && a[2] > 1.5f && a[3] > 1.5f) ? 1 : 0;
+        }
+        return;
+    }
+    if (iy == 0 || iy == ny - 1) {
+        for (int ix = 0; ix < nx; ++ix) R[ix] = 0;
+        return;
+    }
+    R[0] = 0;
+    R[nx - 1] = 0;
+    const float* Pd = (const float*)row_of(phi, iy - 1);
+    const float* Pu = (const float*)row_of(phi, iy + 1);
+    for (int ix = 1; ix < nx - 1; ++ix) {
+        const float p = P[ix];
+        const bool pos = p > 0.0f;
+        R[ix] = (p != 0.0f && (P[ix - 1] > 0.0f) == pos && (P[ix + 1] > 0.0f) == pos && (Pd[ix] > 0.0f) == pos
+                 && (Pu[ix] > 0.0f) == pos) ? 1 : 0;
+    }
+""")
+def mark_regular_row(phi: wp.array4d(dtype=float), arms: wp.array4d(dtype=wp.vec4), use_arms: int,
+                     regular: wp.array4d(dtype=wp.uint8), w: int, k: int, iy: int):
+    """``mark_regular`` of the cells of row ``iy``."""
+    ...
+
+
+@wp.kernel
+def mark_regular_rows(
+    # In:
+    phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
+    # Out:
+    regular_out: wp.array4d(dtype=wp.uint8),
+):
+    """``mark_regular`` a row a thread, in C++ (the CPU; ``mark_regular_row``). Launch over [w, k, iy]."""
+    w, k, iy = wp.tid()
+    mark_regular_row(phi, arms, use_arms, regular_out, w, k, iy)
+
+
+@wp.func_native(SLICE_ROWS + """
     const int nx = u.shape[3];
     const int ny = u.shape[2];
     const long sy = u.strides[2] / long(sizeof(double));
@@ -1470,16 +1518,20 @@ def assemble_rhs(
     phi: wp.array4d(dtype=float),
     forcing: wp.array3d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
+    regular: wp.array4d(dtype=wp.uint8),
     # Out:
     rhs_out: wp.array4d(dtype=wp.float64),
     scratch_out: wp.array4d(dtype=wp.float64),
 ):
     """b_i = res^2 f(sign phi_i), 0 on pinned cells. ``scratch_out`` is any zeroed h-shaped array (the
-    stencil reads it but only its pinned flag is used). Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
+    stencil reads it but only its pinned flag is used). ``regular``: the level's plain-cell mask (``mark_regular``;
+    all 0 where it is not kept): a plain cell is never pinned, so only the others build their row. Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
     thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
     w, k, iy, lane = wp.tid()
     for ix in range(lane, rhs_out.shape[3], lanes):
-        W, S, pinned = stencil_fine(phi, scratch_out, w, k, iy, ix, dirichlet[w, k], s_min)
+        pinned = int(0)
+        if regular[w, k, iy, ix] != wp.uint8(1):
+            W, S, pinned = stencil_fine(phi, scratch_out, w, k, iy, ix, dirichlet[w, k], s_min)
         f = forcing[w, k, 1]
         if phi[w, k, iy, ix] > 0.0:
             f = forcing[w, k, 0]

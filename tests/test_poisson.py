@@ -1502,3 +1502,59 @@ def test_cpp_derivative_rows_match_the_warp_kernel(device, K, stencil):
     np.testing.assert_array_equal(out["warp"], out["cpp"])
     f = out["cpp"]
     assert not np.any(f == 7.0) and np.all((f[..., 3] == 0.0) == (K == 1))
+
+
+def test_cpp_mark_regular_rows_match_the_warp_kernel(device):
+    """The CPU's C++ plain-cell mask (``mark_regular_rows``) = ``mark_regular``: from phi (edges, sign changes, phi = 0)
+    and from stored arms (links, cuts, the border code), on two slice views as ``cpu_threads`` shards launch it."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    rng = np.random.default_rng(11)
+    n, K, ny, nx = 2, 3, 9, 12
+    phi_np = rng.normal(size=(n, K, ny, nx)).astype(np.float32)
+    phi_np[phi_np > 1.2] = 0.0  # pinned cells
+    phi_np[:, :, 3:7, 3:9] = np.abs(phi_np[:, :, 3:7, 3:9]) + 0.1  # a patch of plain cells
+    phi_np[0, 1, 4:7, 9:12] = -0.3  # a pinned cell inside an obstacle: never plain
+    phi_np[0, 1, 5, 10] = 0.0
+    phi = wp.array(phi_np, dtype=float, device=device)
+    arms_np = rng.choice([2.0, 0.7, -1.0, 1.6], size=(n, K, ny, nx, 4)).astype(np.float32)
+    arms_np[:, :, 2:5, 2:6] = 2.0
+    arms = wp.array(arms_np, dtype=wp.vec4, device=device)
+    for use_arms in (0, 1):
+        out = {}
+        for form in ("warp", "cpp"):
+            reg = wp.full((n, K, ny, nx), 7, dtype=wp.uint8, device=device)
+            for k0, k1 in ((0, 1), (1, K)):
+                sl = lambda a: a[:, k0:k1]  # noqa: E731
+                if form == "warp":
+                    wp.launch(kp.mark_regular, dim=(n, k1 - k0, ny, nx), device=device,
+                              inputs=[nx, sl(phi), sl(arms), use_arms], outputs=[sl(reg)])
+                else:
+                    wp.launch(kp.mark_regular_rows, dim=(n, k1 - k0, ny), device=device,
+                              inputs=[sl(phi), sl(arms), use_arms], outputs=[sl(reg)])
+            out[form] = reg.numpy()
+        np.testing.assert_array_equal(out["warp"], out["cpp"])
+        assert set(np.unique(out["cpp"])) == {0, 1}
+
+
+def test_assemble_rhs_on_the_plain_cell_mask_equals_the_full_rows(device):
+    """``assemble_rhs`` builds a row only for cells off the plain-cell mask (a plain cell is never pinned): the same
+    right-hand side as building every row (the mask all 0), pinned cells included."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    psf = _solved(device)
+    top = psf._levels[0]
+    n, K = psf.nworld, psf.config.num_theta
+    out = []
+    for mask in (top.regular, wp.zeros_like(top.regular)):
+        rhs = wp.full(top.rhs.shape, 7.0, dtype=wp.float64, device=device)
+        wp.launch(kp.assemble_rhs, dim=(n, K, top.ny, top.nx), device=device,
+                  inputs=[top.nx, RES, wp.float64(0.3), top.phi, psf._forcing, psf._dirichlet, mask],
+                  outputs=[rhs, wp.zeros_like(top.u)])  # s_min 0.3: many pinned cells
+        out.append(rhs.numpy())
+    np.testing.assert_array_equal(out[0], out[1])
+    assert top.regular.numpy().any() and np.any(out[0] == 0.0) and np.all(out[0] != 7.0)

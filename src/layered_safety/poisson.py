@@ -891,7 +891,10 @@ class PoissonSafetyFunction:
                 wp.launch(kpois.coarse_arms_rows, dim=(n, K, coarse.ny), device=dev, inputs=inputs,
                           outputs=[coarse.arms])
         for lev in self._levels:  # plain-cell masks: the CPU's row and slice kernels, CUDA's packed levels
-            if not dev.is_cuda or lev.packed is not None:
+            if self._cpu_rows:  # C++ rows
+                wp.launch(kpois.mark_regular_rows, dim=(n, K, lev.ny), device=dev, inputs=[lev.phi, *self._arms(lev)],
+                          outputs=[lev.regular])
+            elif not dev.is_cuda or lev.packed is not None:
                 lanes = self._lanes(lev.nx)
                 wp.launch(kpois.mark_regular, dim=(n, K, lev.ny, lanes), device=dev,
                           inputs=[lanes, lev.phi, *self._arms(lev)], outputs=[lev.regular])
@@ -917,7 +920,7 @@ class PoissonSafetyFunction:
         top.r.zero_()
         wp.launch(kpois.assemble_rhs, dim=grid, device=dev,
                   inputs=[lanes, self.map_config.resolution, wp.float64(cfg.min_fraction), top.phi, self._forcing,
-                          self._dirichlet], outputs=[top.rhs, top.r])
+                          self._dirichlet, top.regular], outputs=[top.rhs, top.r])
         if self._cpu_rows:  # C++ rows
             wp.launch(kpois.shift_initial_guess_rows, dim=grid[:3], device=dev,
                       inputs=[self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame], outputs=[top.u])
