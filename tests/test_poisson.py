@@ -1393,6 +1393,10 @@ def test_coarse_arms_match_the_reference_walk(device):
             got = arms.numpy()[0, 0]
             np.testing.assert_allclose(got, arms_ref, rtol=1e-4, atol=1e-5)
             assert np.any((got >= 0) & (got < 1.5)) and np.any(got == -1.0) and np.any(got == 2.0)  # cut, border, link
+            if form == "cells":
+                cells = got
+            elif form == "rows":  # the CPU's C++ walk: the bits of the Warp one
+                np.testing.assert_array_equal(got, cells)
 
 
 def test_crowded_map_converges_in_few_v_cycles(device):
