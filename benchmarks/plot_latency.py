@@ -7,8 +7,8 @@ CPU (this repository's 2-core machine): `layered-safety bench` records of the fi
 size, the first run of it having been disturbed by other work on the machine) and of the sixth (the row loops in
 C++; its 120 x 120 x 18 points from the second run of that size alone, `..._s6_bench_120.json`). H100 80GB HBM3: the second
 session's A/B ("session start": the code at 5c3bc17, the first session's solver), the fifth session's bench
-(commit 5b15a76), the sixth's (commit 97a343a, 20 k points) and the seventh's; the seventh session's CPU
-bench at 120 x 120 x 18 with ``cpu_threads=2``. See benchmarks/RESULTS.md.
+(commit 5b15a76), the sixth's (commit 97a343a, 20 k points) and the seventh's; H200: the seventh session's
+load-first kernels; the seventh session's CPU bench at 120 x 120 x 18 with ``cpu_threads=2``. See benchmarks/RESULTS.md.
 """
 import json
 import os
@@ -37,6 +37,8 @@ def records():
              if r["stage"] == "pipeline"]
     recs += [dict(r, solver="multigrid, seventh session") for r in load("h100_2026-12-13_s7_bench.json")["records"]
              if r["stage"] == "pipeline"]
+    recs += [dict(r, solver="multigrid, seventh session, load-first kernels")
+             for r in load("h200_2026-12-13_s7_loads_bench.json")["records"] if r["stage"] == "pipeline"]
     recs += [dict(r, solver="multigrid, seventh session, cpu_threads=2")
              for r in load("cpu_2026-12-13_s7_bench_120_t2.json")["records"] if r["stage"] == "pipeline"]
     recs += [dict(r, solver="multigrid, fifth session") for r in load("h100_2026-12-13_s5_bench.json")["records"]
