@@ -306,7 +306,8 @@ def restrict_residual_packed(
     d1 = u[w, k, yp, fx + 1]
     i0 = fy * nx + fx
     i1 = i0 + nx
-    r = packed_value_residual(regular[w, k, fy, fx], rows, diag, w, k, i0, rhs[w, k, fy, fx], b0, bl, b1, a0, c0)
+    r = wp.float64(0.0)  # + the children in order, from 0 (as the C++ rows: the sum of four -0 is +0)
+    r += packed_value_residual(regular[w, k, fy, fx], rows, diag, w, k, i0, rhs[w, k, fy, fx], b0, bl, b1, a0, c0)
     r += packed_value_residual(regular[w, k, fy, fx + 1], rows, diag, w, k, i0 + 1, rhs[w, k, fy, fx + 1], b1, b0,
                                br, a1, c1)
     r += packed_value_residual(regular[w, k, fy + 1, fx], rows, diag, w, k, i1, rhs[w, k, fy + 1, fx], c0, cl, c1,
@@ -1570,9 +1571,10 @@ def check_convergence(
     Skipped checks (multigrid, ``max_skip`` > 0): from the second check of the loop on, each active world's
     residual reduction per V-cycle since the previous check, q (else no skipping: below ``min_rate`` or not
     shrinking), says how many more V-cycles n = ceil(log(rel / tolerance) / log q) it needs at that rate; the
-    next min over worlds of n - 1 V-cycles (at most ``max_skip``, and never one at the cycle or sweep cap) skip
-    their residual norms (which return at once while ``skip_out[0]`` > 0) and this check, which only counts
-    them. A V-cycle's reduction shrinks as a solve goes on
+    next min over worlds of n - 1 V-cycles (at most ``max_skip`` and twice the interval just measured, so that a
+    solve that stalls after a fast start reaches its SOR fallback within three V-cycles; never one at the cycle or
+    sweep cap) skip their residual norms (which return at once while ``skip_out[0]`` > 0) and this check, which
+    only counts them. A V-cycle's reduction shrinks as a solve goes on
     (the error's smoothest part remains), so the estimate errs towards checking early; the loop still stops only
     at a check, on the residual of the iterate it returns.
     Does nothing once the loop has ended (``state_out[0]`` = 0: a chunk of several cycles, see
@@ -1635,7 +1637,7 @@ def check_convergence(
         for w in range(nw):
             active_out[w] = 0
     elif state_out[1] == 1 and max_skip > 0 and state_out[7] > 0:
-        s = wp.min(need - 1, max_skip)
+        s = wp.min(need - 1, wp.min(max_skip, 2 * cycles))
         s = wp.min(s, max_cycles - state_out[3] - 1)
         s = wp.min(s, (max_sweeps - state_out[2] - 1) // wp.max(mg_sweeps, 1))
         skip_out[0] = wp.max(s, 0)

@@ -1562,3 +1562,53 @@ def test_assemble_rhs_on_the_plain_cell_mask_equals_the_full_rows(device):
         out.append(rhs.numpy())
     np.testing.assert_array_equal(out[0], out[1])
     assert top.regular.numpy().any() and np.any(out[0] == 0.0) and np.all(out[0] != 7.0)
+
+
+def _check(device, rel_prev, rel, cycles_done, interval, checks, skip=0, sweeps=None, max_sweeps=20000,
+           max_cycles=200, max_skip=8):
+    """One ``check_convergence`` of a one-world multigrid loop: the previous check's residual ``rel_prev`` after
+    ``cycles_done - interval`` V-cycles, this one's ``rel`` after ``cycles_done`` (4 sweeps each). Returns
+    (state, rel, active, skip) after it."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    done = cycles_done - 1  # the check counts the V-cycle it follows
+    sweeps = 4 * done if sweeps is None else sweeps
+    state = wp.array([1, 1, sweeps, done, 0, 0, cycles_done - interval, checks], dtype=int, device=device)
+    arrays = [wp.array([rel * rel], dtype=wp.float64, device=device), wp.array([1.0], dtype=wp.float64, device=device)]
+    out = [state, wp.array([rel_prev], dtype=wp.float64, device=device), wp.array([1], dtype=int, device=device),
+           wp.array([1], dtype=int, device=device), wp.array([skip], dtype=int, device=device)]
+    wp.launch(kp.check_convergence, dim=1, device=device,
+              inputs=[wp.float64(1e-6), 4, 20, max_sweeps, max_cycles, wp.float64(0.7), 2, max_skip, wp.float64(2.0),
+                      *arrays], outputs=out)
+    return out[0].numpy(), out[1].numpy()[0], out[2].numpy()[0], out[4].numpy()[0]
+
+
+def test_check_convergence_skips_what_the_rate_predicts_within_its_caps(device):
+    """The skip count of ``check_convergence``: n - 1 for the n V-cycles the last interval's rate says the tolerance
+    still needs, at most twice that interval, ``max_skip``, short of the sweep and cycle caps; none at the loop's
+    first check, below the minimum rate, or while the residual grows; a skipped cycle is only counted; a stall over a
+    skipped interval counts each of its cycles as slow (the SOR fallback)."""
+    # rate 10 after one cycle, 2e-3 -> 1e-6 needs 4 more (log 2000 / log 10 = 3.3): 3, capped at 2 x 1
+    state, rel, active, skip = _check(device, 2e-2, 2e-3, cycles_done=2, interval=1, checks=1)
+    assert skip == 2 and rel == 2e-3 and active == 1 and state[0] == 1 and tuple(state[6:]) == (2, 2)
+    assert _check(device, 1e-2, 2e-3, cycles_done=4, interval=3, checks=2)[3] == 0  # rate 5^(1/3) < 2
+    # rate 3 over 3 cycles, 3^3.5 x the tolerance: 4 more, so 3 skipped (within 2 x 3)
+    assert _check(device, 27 * 3 ** 3.5 * 1e-6, 3 ** 3.5 * 1e-6, cycles_done=4, interval=3, checks=2)[3] == 3
+    assert _check(device, 27 * 3 ** 3.5 * 1e-6, 3 ** 3.5 * 1e-6, cycles_done=4, interval=3, checks=2,
+                  max_skip=1)[3] == 1
+    assert _check(device, 2e-1, 2e-4, cycles_done=4, interval=3, checks=2)[3] == 2  # rate 10: 3 more
+    assert _check(device, 2e-2, 2e-3, cycles_done=2, interval=1, checks=0)[3] == 0  # the loop's first check
+    assert _check(device, 2e-2, 1.2e-2, cycles_done=2, interval=1, checks=1)[3] == 0  # rate 1.67 < 2
+    assert _check(device, 2e-3, 3e-3, cycles_done=2, interval=1, checks=1)[3] == 0  # growing
+    # caps: sweeps 4 x 4 = 16 of 20 after this check -> no skipped cycle may reach 20; cycle 3 of at most 4
+    assert _check(device, 2e-1, 2e-4, cycles_done=4, interval=3, checks=2, max_sweeps=20)[3] == 0
+    assert _check(device, 2e-1, 2e-4, cycles_done=4, interval=3, checks=2, max_sweeps=21)[3] == 1
+    assert _check(device, 2e-1, 2e-4, cycles_done=4, interval=3, checks=2, max_cycles=6)[3] == 1
+    # a skipped cycle: counted (cycles, sweeps), the residual and the schedule left as they are
+    state, rel, active, skip = _check(device, 2e-2, 5e-7, cycles_done=3, interval=1, checks=2, skip=2)
+    assert skip == 1 and rel == 2e-2 and active == 1 and state[3] == 3 and state[2] == 12 and state[6] == 2
+    # a stall over three skipped cycles: three slow cycles, past the limit of 2 -> SOR
+    state, rel, active, skip = _check(device, 1e-3, 0.9e-3, cycles_done=5, interval=3, checks=2)
+    assert state[5] == 3 and state[1] == 0 and state[4] == 1 and skip == 0
