@@ -233,6 +233,11 @@ def test_bench_cli_on_a_small_grid_and_its_poisson_reference(tmp_path):
     assert threaded["cpu_threads"] == 2 and threaded["converged_all"]
     with pytest.raises(SystemExit):
         main(["bench", "--device", "cpu", "--cpu-threads", "0"])
+    for bad in (["--sizes", "120,256"], ["--sizes", "48x40"], ["--sizes", "48x0x2"], ["--points", "many"],
+                ["--points", "0"]):  # a usage error (exit status 2), not a traceback
+        with pytest.raises(SystemExit) as err:
+            main(["bench", "--device", "cpu", *bad])
+        assert err.value.code == 2
 
 
 def test_held_frames_keep_the_field_and_its_age():

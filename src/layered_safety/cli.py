@@ -110,11 +110,36 @@ def _cpu_threads(value: str):
     return n
 
 
+def _sizes(value: str):
+    """--sizes: comma-separated NXxNYxK problem sizes, each a positive integer."""
+    sizes = []
+    for item in value.split(","):
+        parts = item.strip().lower().split("x")
+        try:
+            size = tuple(int(v) for v in parts)
+        except ValueError:
+            size = ()
+        if len(size) != 3 or min(size) < 1:
+            raise argparse.ArgumentTypeError(f"expected comma-separated NXxNYxK sizes such as 120x120x18, got {item!r}")
+        sizes.append(size)
+    return sizes
+
+
+def _counts(value: str):
+    """--points: comma-separated positive cloud sizes."""
+    try:
+        counts = [int(v) for v in value.split(",")]
+    except ValueError:
+        counts = []
+    if not counts or min(counts) < 1:
+        raise argparse.ArgumentTypeError(f"expected comma-separated positive point counts, got {value!r}")
+    return counts
+
+
 def _cmd_bench(args: argparse.Namespace) -> int:
     from . import bench
 
-    sizes = [tuple(int(v) for v in s.lower().split("x")) for s in args.sizes.split(",")]
-    points = [int(v) for v in args.points.split(",")]
+    sizes, points = args.sizes, args.points
     result = bench.run_all(devices=args.device, sizes=sizes, points=points, frames=args.frames,
                            baselines=not args.no_baselines, solvers=args.solver.split(","),
                            log=lambda line: print(line, flush=True),
@@ -195,9 +220,10 @@ def build_parser() -> argparse.ArgumentParser:
                            "same Poisson system, and on CUDA each stage's fraction of its memory-bandwidth floor.")
     bench.add_argument("--device", action="append", default=None,
                        help='Warp device, repeatable (default: "cpu" and "cuda:0" where present)')
-    bench.add_argument("--sizes", default="120x120x18,256x256x32,512x512x64",
+    bench.add_argument("--sizes", default="120x120x18,256x256x32,512x512x64", type=_sizes,
                        help="comma-separated NXxNYxK problem sizes (default: the issue's three)")
-    bench.add_argument("--points", default="20000,200000", help="comma-separated cloud sizes (default 20000,200000)")
+    bench.add_argument("--points", default="20000,200000", type=_counts,
+                       help="comma-separated cloud sizes (default 20000,200000)")
     bench.add_argument("--frames", type=int, default=50, help="timed frames per case on CUDA (CPU: a tenth)")
     bench.add_argument("--solver", default="multigrid", help='comma-separated Poisson solvers: "multigrid", "sor"')
     bench.add_argument("--no-baselines", action="store_true", help="skip the scipy/pyamg Poisson baselines")
