@@ -1038,6 +1038,34 @@ def prolong_add_rows(
     prolong_row(scale, e, ghost_sign(dirichlet[w, k]), u_out, w, k, iy)
 
 
+@wp.func_native(SLICE_ROWS + """
+    const int nx = phi_c.shape[3];
+    float* Pc = (float*)row_of(phi_c, iy);
+    const float* P0 = (const float*)row_of(phi, 2 * iy);
+    const float* P1 = (const float*)row_of(phi, 2 * iy + 1);
+    for (int ix = 0; ix < nx; ++ix) {
+        const float a = P0[2 * ix], b = P0[2 * ix + 1], c = P1[2 * ix], d = P1[2 * ix + 1];
+        const float v = 0.25f * (a + b + c + d);
+        Pc[ix] = (a == 0.0f || b == 0.0f || c == 0.0f || d == 0.0f) ? 0.0f : v;
+    }
+""")
+def coarsen_row(phi: wp.array4d(dtype=float), phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int):
+    """``coarsen_clearance`` of the cells of coarse row ``iy``."""
+    ...
+
+
+@wp.kernel
+def coarsen_clearance_rows(
+    # In:
+    phi: wp.array4d(dtype=float),
+    # Out:
+    phi_coarse_out: wp.array4d(dtype=float),
+):
+    """``coarsen_clearance`` a coarse row a thread, in C++ (the CPU; ``coarsen_row``). Launch over [w, k, coarse iy]."""
+    w, k, iy = wp.tid()
+    coarsen_row(phi, phi_coarse_out, w, k, iy)
+
+
 @wp.kernel
 def coarsen_clearance(
     # In:

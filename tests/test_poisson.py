@@ -1612,3 +1612,31 @@ def test_check_convergence_skips_what_the_rate_predicts_within_its_caps(device):
     # a stall over three skipped cycles: three slow cycles, past the limit of 2 -> SOR
     state, rel, active, skip = _check(device, 1e-3, 0.9e-3, cycles_done=5, interval=3, checks=2)
     assert state[5] == 3 and state[1] == 0 and state[4] == 1 and skip == 0
+
+
+def test_cpp_coarsen_rows_match_the_warp_kernel(device):
+    """The CPU's C++ coarse phi (``coarsen_clearance_rows``) = ``coarsen_clearance``: means of four children in
+    float32, 0 where a child is 0 (pinned), on two slice views as ``cpu_threads`` shards launch it."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    rng = np.random.default_rng(12)
+    n, K, ny, nx = 2, 3, 10, 14
+    fine_np = rng.normal(size=(n, K, ny, nx)).astype(np.float32)
+    fine_np[rng.random(size=fine_np.shape) < 0.1] = 0.0
+    fine = wp.array(fine_np, dtype=float, device=device)
+    out = {}
+    for form in ("warp", "cpp"):
+        coarse = wp.full((n, K, ny // 2, nx // 2), 7.0, dtype=float, device=device)
+        for k0, k1 in ((0, 1), (1, K)):
+            sl = lambda a: a[:, k0:k1]  # noqa: E731
+            if form == "warp":
+                wp.launch(kp.coarsen_clearance, dim=(n, k1 - k0, ny // 2, nx // 2), device=device,
+                          inputs=[sl(fine)], outputs=[sl(coarse)])
+            else:
+                wp.launch(kp.coarsen_clearance_rows, dim=(n, k1 - k0, ny // 2), device=device, inputs=[sl(fine)],
+                          outputs=[sl(coarse)])
+        out[form] = coarse.numpy()
+    np.testing.assert_array_equal(out["warp"].view(np.uint32), out["cpp"].view(np.uint32))
+    assert np.any(out["cpp"] == 0.0) and np.all(out["cpp"] != 7.0)

@@ -874,8 +874,12 @@ class PoissonSafetyFunction:
                 self._scatter(count)
         bound = self.clamp_value if source == "occupancy" else math.inf  # |phi| <= the clamp from the lifting only
         for li, (fine, coarse) in enumerate(zip(self._levels[:-1], self._levels[1:])):
-            wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
-                      outputs=[coarse.phi])
+            if self._cpu_rows:  # C++ rows
+                wp.launch(kpois.coarsen_clearance_rows, dim=(n, K, coarse.ny), device=dev, inputs=[fine.phi],
+                          outputs=[coarse.phi])
+            else:
+                wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
+                          outputs=[coarse.phi])
             block = 2 << li  # finest cells a side of a coarse cell
             inputs = [block, bound, phi, coarse.phi]
             if dev.is_cuda and block >= _ARMS_TILED_BLOCK:
