@@ -112,7 +112,13 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   mask, ``pack_level_rows``), the sweeps, restriction, prolongation and the plain cells' residual norms as row
   loops in C++ (``wp.func_native``: Warp's array indexing tests and wraps every index of every access for
   negative indices, which costs more than a cell's arithmetic there; the snippets do the Warp functions'
-  operations in the same order and are tested bit for bit against them); no block V-cycle there.
+  operations in the same order and are tested bit for bit against them), and so are the frame's element-wise
+  passes where that paid (the plain-cell masks, the coarse phi, the warm start's shift, dh/dt, the packed
+  derivatives: ``*_rows`` kernels, chosen by ``_cpu_rows``); no block V-cycle there.
+* on CUDA the per-cell kernels issue every load a cell may need before their first branch (``sweep_packed``,
+  ``restrict_residual_packed``, ``prolong_add``): a launch there is latency-bound, and a load that waits on
+  another (the active flag, then the mask, then the neighbours) costs a round trip to L2 (8 / 16 % of a frame's
+  graph at 120^2 / 256^2 on an H200, 2026-12-13).
 
 The convergence loop is a ``wp.capture_while`` on a device flag (checked on the host each V-cycle on the CPU).
 
