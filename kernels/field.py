@@ -9,6 +9,8 @@ eq. (extrapolation): h(t) = h0 + dh/dt (t - t0), grad h(t) = grad h0 + grad(dh/d
 
 import warp as wp
 
+from .native import SLICE_ROWS
+
 vec8 = wp.types.vector(length=8, dtype=wp.float32)
 vec8d = wp.types.vector(length=8, dtype=wp.float64)
 
@@ -63,31 +65,28 @@ def derivatives(
         field_out[w, k, iy, ix] = out
 
 
-@wp.func_native("""
+@wp.func_native(SLICE_ROWS + """
     // derivatives' row iy of slice k, in C++ (the CPU: Warp's array indexing tests and wraps every index)
     const int nk = u.shape[1];
     const int ny = u.shape[2];
     const int nx = u.shape[3];
-    auto row = [&](const auto& a, int kk, int y) {
-        return (char*)a.data + size_t(w) * a.strides[0] + size_t(kk) * a.strides[1] + size_t(y) * a.strides[2];
-    };
     const int y0 = iy - s > 0 ? iy - s : 0;
     const int y1 = iy + s < ny - 1 ? iy + s : ny - 1;
     const int km = (k + nk - 1) % nk;
     const int kp = (k + 1) % nk;
     const double sy = static_cast<double>(static_cast<float>(y1 - y0) * resolution);
     const double st = static_cast<double>(2.0f * dtheta);
-    const double* U = (const double*)row(u, k, iy);
-    const double* Ud = (const double*)row(u, k, y0);
-    const double* Uu = (const double*)row(u, k, y1);
-    const double* Um = (const double*)row(u, km, iy);
-    const double* Up = (const double*)row(u, kp, iy);
-    const double* D = (const double*)row(dhdt, k, iy);
-    const double* Dd = (const double*)row(dhdt, k, y0);
-    const double* Du = (const double*)row(dhdt, k, y1);
-    const double* Dm = (const double*)row(dhdt, km, iy);
-    const double* Dp = (const double*)row(dhdt, kp, iy);
-    float* F = (float*)row(field, k, iy);
+    const double* U = (const double*)row_of(u, iy);
+    const double* Ud = (const double*)row_of(u, y0);
+    const double* Uu = (const double*)row_of(u, y1);
+    const double* Um = (const double*)row_at(u, km, iy);
+    const double* Up = (const double*)row_at(u, kp, iy);
+    const double* D = (const double*)row_of(dhdt, iy);
+    const double* Dd = (const double*)row_of(dhdt, y0);
+    const double* Du = (const double*)row_of(dhdt, y1);
+    const double* Dm = (const double*)row_at(dhdt, km, iy);
+    const double* Dp = (const double*)row_at(dhdt, kp, iy);
+    float* F = (float*)row_of(field, iy);
     for (int ix = 0; ix < nx; ++ix) {
         const int x0 = ix - s > 0 ? ix - s : 0;
         const int x1 = ix + s < nx - 1 ? ix + s : nx - 1;

@@ -7,11 +7,14 @@ the same order, so the results are the same bits (tested against them).
 """
 
 SLICE_ROWS = """
-    // Rows of slice (w, k) through the arrays' strides (the slice views of cpu_threads shards included); the last
-    // axis must be contiguous (every level array is). slice_of(a): the slice's first byte; row_of(a, y): row y's.
-    auto slice_of = [&](const auto& a) {
-        return (char*)a.data + size_t(w) * a.strides[0] + size_t(k) * a.strides[1];
+    // Rows of world w through the arrays' strides (the slice views of cpu_threads shards included); the last axis
+    // must be contiguous (every level array is). row_at(a, kk, y): row y of slice kk's first byte; slice_of(a) and
+    // row_of(a, y): slice k's first byte and its row y's.
+    auto row_at = [&](const auto& a, int kk, int y) {
+        return (char*)a.data + size_t(w) * a.strides[0] + size_t(kk) * a.strides[1] + size_t(y) * a.strides[2];
     };
-    auto row_of = [&](const auto& a, int y) { return slice_of(a) + size_t(y) * a.strides[2]; };
+    auto slice_of = [&](const auto& a) { return row_at(a, k, 0); };
+    auto row_of = [&](const auto& a, int y) { return row_at(a, k, y); };
 """
-"""Prelude of a snippet that takes ``w`` and ``k``: the lambdas ``slice_of`` and ``row_of`` (byte pointers)."""
+"""Prelude of a snippet that takes ``w`` and ``k``: the lambdas ``row_at``, ``slice_of`` and ``row_of`` (byte
+pointers)."""

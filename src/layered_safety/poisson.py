@@ -228,8 +228,8 @@ the block V-cycle one after another). Bench sequence on the CPU, 2026-12-13, coa
 15 x 15) needs 6-7 V-cycles a frame with 4, 6 with 8 or 16; 256 x 256 x 32 (coarsest 4 x 4) 6-7 with 4 or 8.
 (With the former coarse rule 4, 8 and 30 all needed 10-11.)"""
 _SKIP_MIN_RATE = 2.0
-"""Skipped checks (``PoissonConfig.max_skipped_checks``) only after an interval whose V-cycles shrank the worst
-residual at least this much each (a slower solve checks every cycle: the SOR fallback watches it)."""
+"""Skipped checks (``PoissonConfig.max_skipped_checks``) only after an interval whose V-cycles shrank every active
+world's residual at least this much each (a slower solve checks every cycle: the SOR fallback watches it)."""
 _GCR_RESTART = 4
 """Stored search directions of ``acceleration="gcr"`` (GCR(m) restarts after m iterations; measured on the crowded
 128 x 128 maps: m = 2, 4, 8, 16 need 8-9, 7-8, 7-8, 7 iterations)."""
