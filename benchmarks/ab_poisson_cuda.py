@@ -96,20 +96,23 @@ def apply_variant(label):
 
 
 def time_pipeline_graph(pipe):
-    """From now on, CUDA events bracket each replay of ``pipe``'s frame graph (a PerceptionPipeline on CUDA;
-    here, not in layered_safety.bench, so that the "base" run of an older tree can use it too);
-    returns a function giving the device time of the last replay, seconds (valid after the frame's sync)."""
-    device = pipe.device
-    start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
-    replay = pipe._replay
+    """``layered_safety.bench.frame_graph_timer`` of the tree under test; a "base" tree older than it gets the same
+    timer here."""
+    try:
+        from layered_safety.bench import frame_graph_timer
+    except ImportError:
+        device = pipe.device
+        start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
+        replay = pipe._replay
 
-    def timed_replay():
-        device.stream.record_event(start)
-        replay()
-        device.stream.record_event(end)
+        def timed_replay():
+            device.stream.record_event(start)
+            replay()
+            device.stream.record_event(end)
 
-    pipe._replay = timed_replay
-    return lambda: wp.get_event_elapsed_time(start, end) * 1e-3
+        pipe._replay = timed_replay
+        return lambda: wp.get_event_elapsed_time(start, end) * 1e-3
+    return frame_graph_timer(pipe)
 
 
 def run(label, size, K, frames, device):

@@ -193,6 +193,23 @@ def test_stage_profile_puts_every_launch_of_a_frame_in_a_stage(device):
     assert rec["cycles"] >= 1
 
 
+def test_bench_pipeline_times_the_graphs_of_its_own_frames(device):
+    """On CUDA ``graph`` / ``cold_graph`` are the device times of the timed frames themselves (one per frame,
+    each inside that frame's wall time), not replays of one captured frame, which would solve a converged field
+    again; the CPU has no graph and reports none."""
+    from layered_safety.bench import bench_pipeline
+
+    rec = bench_pipeline(device, 48, 40, 2, 3000, frames=4, warmup=1, bandwidth=1e11)
+    if not wp.get_device(device).is_cuda:
+        assert "graph" not in rec and "stages" not in rec
+        return
+    assert rec["graph"]["n"] == rec["wall"]["n"] == 4 and rec["cold_graph"]["n"] == rec["cold_wall"]["n"] == 3
+    assert 0.0 < rec["graph"]["median_ms"] <= rec["wall"]["median_ms"]
+    assert 0.0 < rec["cold_graph"]["median_ms"] <= rec["cold_wall"]["median_ms"]
+    assert rec["stages"]["poisson"]["median_ms"] == pytest.approx(
+        rec["graph"]["median_ms"] - rec["stages"]["mapping"]["median_ms"])
+
+
 def test_bench_skips_the_cpu_baselines_where_warp_cannot_build_cpu_kernels(monkeypatch):
     """Where Warp has no CPU compiler (the GPU machine's build) the Poisson baselines are skipped with the reason,
     and the other results are kept (they used to be lost with an exception at the end of the run)."""

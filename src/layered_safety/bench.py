@@ -125,6 +125,24 @@ def time_graph(graph, device, reps: int) -> list[float]:
     return out
 
 
+def frame_graph_timer(pipe):
+    """From now on CUDA events bracket each replay of ``pipe``'s frame graph (a CUDA
+    :class:`~layered_safety.pipeline.PerceptionPipeline`): returns a function giving the device time of the last
+    frame's replay, seconds (valid once that frame has synchronised). The frames are the caller's own, each with
+    its own cloud and warm start, unlike :func:`time_graph`'s replays of one captured frame."""
+    device = pipe.device
+    start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
+    replay = pipe._replay
+
+    def timed_replay():
+        device.stream.record_event(start)
+        replay()
+        device.stream.record_event(end)
+
+    pipe._replay = timed_replay
+    return lambda: wp.get_event_elapsed_time(start, end) * 1e-3
+
+
 def capture(fn, device):
     """Capture the launches that ``fn()`` makes on ``device`` as a CUDA graph."""
     with wp.ScopedCapture(device=device, force_module_load=False) as cap:
@@ -260,9 +278,12 @@ def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, fr
     """End-to-end latency of :class:`~layered_safety.pipeline.PerceptionPipeline` and its stages.
 
     ``wall``: host wall time of ``update`` (validation, upload, the graph, wait for the device).
-    ``cold``: the first timed frame after warm-up with the solver's warm start forgotten (``reset``).
-    On CUDA, ``graph``: device time of the whole-frame graph replayed (CUDA events), and per stage
-    (``stages``): mapping and Poisson (lifting -> derivatives) graphs captured on their own.
+    ``cold_wall``: frames with the solver's warm start forgotten (``reset``) before each.
+    On CUDA, ``graph`` / ``cold_graph``: device time of those same frames' graphs (CUDA events around each
+    frame's replay: every timed frame is a new cloud solved from the last frame's solution, or from scratch).
+    ``stages``: ``mapping``, the mapping graph captured on its own and replayed (its work does not depend on the
+    state it runs on); ``poisson`` (lifting -> derivatives), each frame's graph less the mapping's median. A
+    replayed Poisson graph would solve an already converged field again, so it is never timed that way.
     """
     from .config import MapConfig, PoissonConfig
     from .footprint import Footprint
@@ -279,19 +300,22 @@ def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, fr
         pipe.update(*src.next())
     wp.synchronize_device(device)
     warm_s = time.perf_counter() - t0
-    lat, sweeps, cycles, conv = [], [], [], []
+    graph_seconds = frame_graph_timer(pipe) if pipe.use_graph else None
+    lat, gpu, sweeps, cycles, conv = [], [], [], [], []
     for _ in range(frames):
         c, pose, t = src.next()
         s = time.perf_counter()
         m, f = pipe.update(c, pose, t)
         wp.synchronize_device(device)
         lat.append(time.perf_counter() - s)
+        if graph_seconds is not None:
+            gpu.append(graph_seconds())
         d = f.diagnostics
         sweeps.append(d.sweeps)
         cycles.append(d.cycles)
         conv.append(d.converged)
     # Cold: the solver forgets its previous solution (the map keeps its evidence).
-    cold = []
+    cold, cold_gpu = [], []
     for _ in range(max(3, frames // 10)):
         pipe.poisson.reset()
         c, pose, t = src.next()
@@ -299,6 +323,8 @@ def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, fr
         m, f = pipe.update(c, pose, t)
         wp.synchronize_device(device)
         cold.append(time.perf_counter() - s)
+        if graph_seconds is not None:
+            cold_gpu.append(graph_seconds())
         cd = f.diagnostics
     rec = {"stage": "pipeline", "device": device_name(device), "device_alias": str(device), "nx": nx, "ny": ny,
            "num_theta": num_theta, "num_points": num_points, "solver": solver, "warmup_s": warm_s,
@@ -307,19 +333,12 @@ def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, fr
            "sweeps_median": float(np.median(sweeps)), "cycles_median": float(np.median(cycles)),
            "cold_sweeps": cd.sweeps, "cold_cycles": cd.cycles, "cold_converged": cd.converged,
            "fallback": cd.fallback, "kept_points": m.num_kept, "occupied_cells": int(m.occupancy.numpy().sum())}
-    if device.is_cuda:
-        pipe.update(*src.next())  # a warm frame again, so that the stage graphs below replay warm solves
-        wp.synchronize_device(device)
-        stages = {}
-        # The warm graph of the next frame's parity (graphs are keyed by (parity, cold start)).
-        g = pipe._graphs.get((pipe.mapper._cur, False))
-        if g is None and pipe._graphs:
-            g = next(iter(pipe._graphs.values()))
-        if g is not None:
-            rec["graph"] = stats_ms(time_graph(g, device, frames))
-        mapper, psf = pipe.mapper, pipe.poisson
-        stages["mapping"] = stats_ms(time_graph(capture(mapper._launch, device), device, frames))
-        stages["poisson"] = stats_ms(time_graph(capture(lambda: psf._launch("occupancy"), device), device, frames))
+    if gpu:
+        rec["graph"] = stats_ms(gpu)
+        rec["cold_graph"] = stats_ms(cold_gpu)
+        mapping = stats_ms(time_graph(capture(pipe.mapper._launch, device), device, frames))
+        stages = {"mapping": mapping,
+                  "poisson": stats_ms([g - mapping["median_ms"] * 1e-3 for g in gpu])}
         rec["stages"] = stages
         if bandwidth:
             pb = poisson_bytes(nx, ny, num_theta, int(np.median(sweeps)), int(np.median(cycles)))
