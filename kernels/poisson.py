@@ -738,8 +738,26 @@ def residual_norms_cells(
         rem = i - k * ny * nx
         iy = rem // nx
         ix = rem - iy * nx
+        # Every value the row may need is loaded before the first branch (as in sweep_packed): neighbours at
+        # clamped indices, which the row ignores at the grid's edge.
+        jl = wp.max(ix - 1, 0)
+        jr = wp.min(ix + 1, nx - 1)
+        jd = wp.max(iy - 1, 0)
+        ju = wp.min(iy + 1, ny - 1)
+        d = dirichlet[w, k]
+        p = phi[w, k, iy, ix]
+        ql = phi[w, k, iy, jl]
+        qr = phi[w, k, iy, jr]
+        qd = phi[w, k, jd, ix]
+        qu = phi[w, k, ju, ix]
+        uc = u[w, k, iy, ix]
+        ul = u[w, k, iy, jl]
+        ur = u[w, k, iy, jr]
+        ud = u[w, k, jd, ix]
+        uu = u[w, k, ju, ix]
         b = rhs[w, k, iy, ix]
-        r = fine_residual(s_min, phi, u, rhs, dirichlet[w, k], w, k, iy, ix)
+        r = fine_residual_of(s_min, p, ql, qr, qd, qu, uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1),
+                             int(iy > 0), int(iy < ny - 1), d)
         r2 = r * r
         b2 = b * b
     wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
@@ -792,6 +810,16 @@ def fine_residual(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d
     """b_i - (A u)_i of a cell of the finest level (``stencil_fine``)."""
     W, S, pinned = stencil_fine(phi, u, w, k, iy, ix, dirichlet, s_min)
     return row_residual(W, S, pinned, u[w, k, iy, ix], rhs[w, k, iy, ix])
+
+
+@wp.func
+def fine_residual_of(s_min: wp.float64, p: float, ql: float, qr: float, qd: float, qu: float, uc: wp.float64,
+                     ul: wp.float64, ur: wp.float64, ud: wp.float64, uu: wp.float64, b: wp.float64, il: int, ir: int,
+                     id: int, iu: int, dirichlet: int):
+    """``fine_residual`` on values already loaded: phi and u of the cell and its four neighbours (``cut_cell_row``
+    ignores those its flags il / ir / id / iu put off the grid) and its b."""
+    W, S, pinned = cut_cell_row(p, ql, qr, qd, qu, il, ir, id, iu, ul, ur, ud, uu, dirichlet, s_min)
+    return row_residual(W, S, pinned, uc, b)
 
 
 @wp.func
