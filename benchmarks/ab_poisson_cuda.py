@@ -20,6 +20,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
   c2, c3     2 / 3 V-cycles (each with its norms and check) per iteration of the convergence loop
   tol3, tol9 tolerance 1e-3 / 1e-9 instead of 1e-6: fewer / more V-cycles, so the frame's cost per V-cycle is the
              slope between them
+  rb4, rb16, rbfull  the reductions over every cell (residual norms, region statistics) with at most 4 / 16 blocks
+             an SM / one cell a thread (default 8 blocks an SM, poisson._REDUCE_BLOCKS_PER_SM)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
              ~51 KB of shared memory, above the 48 KB gate: falls back to per-cell sweeps unless
@@ -72,6 +74,9 @@ VARIANTS = {"default": {},
             "c3": {"_CYCLES_PER_CHECK": 3},
             "tol3": {"config": {"tolerance": 1e-3}},
             "tol9": {"config": {"tolerance": 1e-9}},
+            "rb4": {"_REDUCE_BLOCKS_PER_SM": 4},
+            "rb16": {"_REDUCE_BLOCKS_PER_SM": 16},
+            "rbfull": {"_REDUCE_BLOCKS_PER_SM": 1 << 30},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},
             "tile_s3": {**TILE, "config": {"pre_smooth": 3, "post_smooth": 3}},
             "tile_t32": {**TILE, "_TILE": 32, "_TILE_BLOCK_DIM": 512}}

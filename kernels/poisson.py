@@ -720,20 +720,22 @@ def residual_norms_cells(
     # Out:
     parts_out: wp.array3d(dtype=wp.float64),
 ):
-    """``residual_norms_slices`` with one thread per cell (the CUDA form): each block's two sums (block reductions, no
-    atomics) go to ``parts_out[w, block]`` ([.., 0] ||r||^2, [.., 1] ||b||^2), which ``reduce_norms`` adds in a
-    fixed order. Launch with ``wp.launch_tiled`` over [w, ceil(K ny nx / block)], block = the block size in
-    effect. Does nothing while ``skip[0]`` > 0."""
+    """``residual_norms_slices`` with threads over cells (the CUDA form): thread ``lane`` of block ``blk`` adds the
+    cells ``blk * block + lane`` + j x (blocks x block) of world w (one cell each where the grid has at most that
+    many: the solver sizes ``blocks`` by the device's SMs, so that on a large grid each thread walks many cells and
+    the block reductions are few); each block's two sums (block reductions, no atomics) go to
+    ``parts_out[w, block]`` ([.., 0] ||r||^2, [.., 1] ||b||^2), which ``reduce_norms`` adds in a fixed order. Launch
+    with ``wp.launch_tiled`` over [w, blocks], blocks = ``parts_out.shape[1]``, block = the block size in effect.
+    Does nothing while ``skip[0]`` > 0."""
     w, blk, lane = wp.tid()
     if skip[0] > 0:  # the same for every thread of the block: none reaches the tile stores
         return
     K = phi.shape[1]
     ny = phi.shape[2]
     nx = phi.shape[3]
-    i = blk * wp.block_dim() + lane
     r2 = wp.float64(0.0)
     b2 = wp.float64(0.0)
-    if i < K * ny * nx:
+    for i in range(blk * wp.block_dim() + lane, K * ny * nx, parts_out.shape[1] * wp.block_dim()):
         k = i // (ny * nx)
         rem = i - k * ny * nx
         iy = rem // nx
@@ -758,8 +760,8 @@ def residual_norms_cells(
         b = rhs[w, k, iy, ix]
         r = fine_residual_of(s_min, p, ql, qr, qd, qu, uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1),
                              int(iy > 0), int(iy < ny - 1), d)
-        r2 = r * r
-        b2 = b * b
+        r2 += r * r
+        b2 += b * b
     wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
     wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(b2)), offset=1)
 
@@ -1481,30 +1483,37 @@ def measure_regions_cells(
     # Out:
     parts_out: wp.array(dtype=float),
 ):
-    """``measure_regions`` with one thread per cell (the CUDA form): each block's six sums (block reductions, no
-    atomics) go to the flat view of the [world, K, blocks, 6] partials, which ``reduce_region_stats`` sums in a
-    fixed order, so the statistics (and the forcing, h) are the same bits every run. Launch with
-    ``wp.launch_tiled`` over [w, k, blocks], blocks = ceil(ny nx / block), block = the block size in effect."""
+    """``measure_regions`` with threads over cells (the CUDA form): thread ``lane`` of block ``blk`` adds the cells
+    ``blk * block + lane`` + j x (blocks x block) of slice (w, k), so that a large grid needs few block reductions
+    (``residual_norms_cells``); each block's six sums (block reductions, no atomics) go to the flat view of the
+    [world, K, blocks, 6] partials, which ``reduce_region_stats`` sums in a fixed order, so the statistics (and the
+    forcing, h) are the same bits every run. Launch with ``wp.launch_tiled`` over [w, k, blocks], blocks at most
+    ceil(ny nx / block), block = the block size in effect."""
     w, k, blk, lane = wp.tid()
     ny = phi.shape[2]
     nx = phi.shape[3]
-    i = blk * wp.block_dim() + lane
     free = float(0.0)
     obs = float(0.0)
-    faces = float(0.0)
     per = float(0.0)
     cross = float(0.0)
-    if i < ny * nx:
+    free_faces = float(0.0)
+    obs_faces = float(0.0)
+    for i in range(blk * wp.block_dim() + lane, ny * nx, blocks * wp.block_dim()):
         iy = i // nx
-        free, faces, per, cross = region_terms(phi, w, k, iy, i - iy * nx)
-        obs = 1.0 - free
+        f, fc, p, c = region_terms(phi, w, k, iy, i - iy * nx)
+        free += f
+        obs += 1.0 - f
+        per += p
+        cross += c
+        free_faces += f * fc
+        obs_faces += (1.0 - f) * fc
     r2 = resolution * resolution
     base = ((w * phi.shape[1] + k) * blocks + blk) * 6
     wp.tile_store(parts_out, wp.tile_sum(wp.tile(free * r2)), offset=base)
     wp.tile_store(parts_out, wp.tile_sum(wp.tile(obs * r2)), offset=base + 1)
     wp.tile_store(parts_out, wp.tile_sum(wp.tile(per * resolution)), offset=base + 2)
-    wp.tile_store(parts_out, wp.tile_sum(wp.tile(free * faces * resolution)), offset=base + 3)
-    wp.tile_store(parts_out, wp.tile_sum(wp.tile(obs * faces * resolution)), offset=base + 4)
+    wp.tile_store(parts_out, wp.tile_sum(wp.tile(free_faces * resolution)), offset=base + 3)
+    wp.tile_store(parts_out, wp.tile_sum(wp.tile(obs_faces * resolution)), offset=base + 4)
     wp.tile_store(parts_out, wp.tile_sum(wp.tile(cross)), offset=base + 5)
 
 
@@ -2150,16 +2159,23 @@ def pack_block_level(
     arms: wp.array4d(dtype=wp.vec4),
     use_arms: int,
     dirichlet: wp.array2d(dtype=int),
+    masked: int,
+    regular: wp.array4d(dtype=wp.uint8),
     # Out:
     rows_out: wp.array3d(dtype=wp.vec4d),
     diag_out: wp.array3d(dtype=wp.float64),
 ):
-    """One level's rows into the block V-cycle's scratch at ``offset`` (``slice_vcycle_kernel``), once a frame, after
-    the forcing (the border's rows depend on ``dirichlet``): the weights of the four neighbours and W
-    (``row_weights``; 0: pinned), from the stored arms (``use_arms`` = 1, a coarse level; ``arms_row``) or from phi
-    (0, the finest level; ``cut_cell_row``), so the kernel's passes never rebuild a row. Launch over the level's
-    [w, k, iy, ix]."""
+    """One level's rows into the block V-cycle's scratch at ``offset`` (``slice_vcycle_kernel``), or a per-cell
+    level's own (offset 0), once a frame, after the forcing (the border's rows depend on ``dirichlet``): the
+    weights of the four neighbours and W (``row_weights``; 0: pinned), from the stored arms (``use_arms`` = 1, a
+    coarse level; ``arms_row``) or from phi (0, the finest level; ``cut_cell_row``), so no pass rebuilds a row.
+    ``masked`` = 1 (a per-cell level): only the cells off the plain-cell mask ``regular``, the only rows that
+    ``sweep_packed`` and ``restrict_residual_packed`` read (the block V-cycle reads every row: 0). Launch over the
+    level's [w, k, iy, ix]."""
     w, k, iy, ix = wp.tid()
+    if masked == 1:
+        if regular[w, k, iy, ix] == wp.uint8(1):
+            return
     pack_cell(offset, s_min, phi, arms, use_arms, dirichlet[w, k], rows_out, diag_out, w, k, iy, ix)
 
 

@@ -799,21 +799,30 @@ def test_packed_kernels_are_the_row_kernels(device, li):
         rows = wp.zeros((n, K, nx * ny), dtype=wp.vec4d, device=device)
         diag = wp.zeros((n, K, nx * ny), dtype=wp.float64, device=device)
         plain = wp.zeros(top.u.shape, dtype=wp.uint8, device=device)
-        wp.launch(kpois.pack_block_level, dim=(n, K, ny, nx), device=device,
-                  inputs=[0, s_min, top.phi, *psf._arms(top), psf._dirichlet], outputs=[rows, diag])
         wp.launch(kpois.mark_regular, dim=(n, K, ny, nx), device=device, inputs=[nx, top.phi, *psf._arms(top)],
                   outputs=[plain])
+        wp.launch(kpois.pack_block_level, dim=(n, K, ny, nx), device=device,
+                  inputs=[0, s_min, top.phi, *psf._arms(top), psf._dirichlet, 0, plain], outputs=[rows, diag])
         d = diag.numpy()
         assert (d == 0).any() and ((d > 0) & (d != 4)).any() and plain.numpy().any()  # pinned, cut and plain rows
-        # The CPU's pack: the same rows off the plain-cell mask (the only ones its kernels read).
+        off = plain.numpy().reshape(n, K, -1) != 1
+        # A per-cell level's pack (masked) and the CPU's: the same rows off the plain-cell mask, nothing on it (the
+        # packed kernels below run on the masked pack, whose plain cells hold NaN: they never read those rows).
         rows_m = wp.zeros_like(rows)
         diag_m = wp.zeros_like(diag)
         wp.launch(kpois.pack_level_rows, dim=(n, K, ny), device=device,
                   inputs=[s_min, top.phi, *psf._arms(top), psf._dirichlet, plain], outputs=[rows_m, diag_m])
-        off = plain.numpy().reshape(n, K, -1) != 1
         np.testing.assert_array_equal(diag_m.numpy()[off], d[off])
         np.testing.assert_array_equal(rows_m.numpy()[off], rows.numpy()[off])
         assert np.all(diag_m.numpy()[~off] == 0)
+        full_rows, full_diag = rows.numpy(), d
+        rows = wp.full(rows.shape, wp.vec4d(*([np.nan] * 4)), dtype=wp.vec4d, device=device)
+        diag = wp.full(diag.shape, np.nan, dtype=wp.float64, device=device)
+        wp.launch(kpois.pack_block_level, dim=(n, K, ny, nx), device=device,
+                  inputs=[0, s_min, top.phi, *psf._arms(top), psf._dirichlet, 1, plain], outputs=[rows, diag])
+        np.testing.assert_array_equal(diag.numpy()[off], full_diag[off])
+        np.testing.assert_array_equal(rows.numpy()[off], full_rows[off])
+        assert np.all(np.isnan(diag.numpy()[~off])) and np.all(np.isnan(rows.numpy()[~off]))
         slices = ((0, 1), (1, K))  # two slice views, as two shards launch them
 
         def views(*arrays, k0, k1):
@@ -1129,9 +1138,27 @@ def test_too_many_sweeps_for_the_tile_smoother_fall_back_to_per_cell_sweeps(monk
     assert not make(64, 2, pre_smooth=2, post_smooth=8)._tile_smoother  # ~(16 + 34)^2 x 20 B > 48 KB
 
 
-def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(device):
-    """residual_norms_cells / measure_regions_cells (one thread per cell, block reductions) = the CPU's slice and
-    row kernels (residual_norms_slices on the cells list_off_mask lists, measure_regions)."""
+def test_reductions_launch_one_cell_a_thread_up_to_a_budget_of_blocks_an_sm():
+    """``_reduce_blocks``: ceil(cells / block) blocks a group while they fit in ``_REDUCE_BLOCKS_PER_SM`` an SM in
+    all, else the budget shared by the groups, never fewer than one a group (a CPU device has no SMs)."""
+    from types import SimpleNamespace
+
+    import layered_safety.poisson as P
+
+    gpu = SimpleNamespace(sm_count=132)
+    budget = P._REDUCE_BLOCKS_PER_SM * 132
+    assert P._reduce_blocks(gpu, 120 * 120 * 18, 1) == -(-120 * 120 * 18 // P._BLOCK_DIM) <= budget
+    assert P._reduce_blocks(gpu, 512 * 512 * 64, 1) == budget
+    assert P._reduce_blocks(gpu, 512 * 512, 64) == budget // 64
+    assert P._reduce_blocks(gpu, 512 * 512, 10 * budget) == 1
+    assert P._reduce_blocks(SimpleNamespace(sm_count=0), 10 ** 6, 1) == P._REDUCE_BLOCKS_PER_SM
+
+
+@pytest.mark.parametrize("few_blocks", [False, True])
+def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(device, few_blocks):
+    """residual_norms_cells / measure_regions_cells (threads over cells, block reductions) = the CPU's slice and
+    row kernels (residual_norms_slices on the cells list_off_mask lists, measure_regions), with one cell a thread
+    and with a few blocks whose threads stride over many cells (a large grid on CUDA)."""
     import warp as wp
     from layered_safety.kernels import poisson as kp
 
@@ -1159,13 +1186,14 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
                           outputs=[r2, b2])
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])
         else:
-            parts = wp.full((n, -(-K * top.ny * top.nx // bd), 2), 7.0, dtype=wp.float64, device=device)
+            full = -(-K * top.ny * top.nx // bd)
+            parts = wp.full((n, 3 if few_blocks else full, 2), 7.0, dtype=wp.float64, device=device)
             wp.launch_tiled(kp.residual_norms_cells, dim=(n, parts.shape[1]), block_dim=bd,
                             device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, psf._no_skip],
                             outputs=[parts])
             wp.launch_tiled(kp.reduce_norms, dim=(n,), block_dim=bd, device=device, inputs=[parts, psf._no_skip],
                             outputs=[r2, b2])
-            blocks = -(-top.ny * top.nx // bd)
+            blocks = 2 if few_blocks else -(-top.ny * top.nx // bd)
             parts = wp.full(n * K * blocks * 6, 7.0, dtype=float, device=device)  # every slot is written
             wp.launch_tiled(kp.measure_regions_cells, dim=(n, K, blocks), block_dim=bd,
                             device=device, inputs=[RES, blocks, top.phi], outputs=[parts])

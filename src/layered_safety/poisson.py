@@ -180,6 +180,10 @@ session, H100, same run) 1024 / 512 / 256 threads make no difference: 1.807 / 1.
 6.91 / 6.85 / 6.86 ms at 256^2 (the kernel is 26 us a launch either way)."""
 _BLOCK_DIM = 256
 """Threads per block of the reductions on CUDA (residual norms, region statistics, GCR's dot products)."""
+_REDUCE_BLOCKS_PER_SM = 8
+"""On CUDA, blocks of ``_BLOCK_DIM`` threads per SM of the device that the reductions over every cell (residual
+norms, region statistics) launch at most, in all: on a larger grid each thread adds several cells, so the block
+reductions and the partial sums stay few (``_reduce_blocks``)."""
 _SCATTER_LANES = 2048
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
 cells (their count is known on the device only)."""
@@ -233,6 +237,15 @@ world's residual at least this much each (a slower solve checks every cycle: the
 _GCR_RESTART = 4
 """Stored search directions of ``acceleration="gcr"`` (GCR(m) restarts after m iterations; measured on the crowded
 128 x 128 maps: m = 2, 4, 8, 16 need 8-9, 7-8, 7-8, 7 iterations)."""
+
+
+def _reduce_blocks(device, cells: int, groups: int) -> int:
+    """Blocks per group (world, or world and slice) of a reduction over ``cells`` cells a group on ``device``: one
+    cell a thread where that fits in ``_REDUCE_BLOCKS_PER_SM`` blocks an SM in all, else that many blocks (at least
+    one a group), each thread adding several cells."""
+    full = -(-cells // _BLOCK_DIM)
+    budget = _REDUCE_BLOCKS_PER_SM * max(int(getattr(device, "sm_count", 0) or 0), 1)
+    return max(1, min(full, budget // max(groups, 1)))
 
 
 @dataclass
@@ -435,15 +448,15 @@ class PoissonSafetyFunction:
         self._field = wp.zeros(shape, dtype=kfield.vec8, device=dev)
         self._stats = wp.zeros((n, K, 6), dtype=float, device=dev)
         # Per-block partial sums of the region statistics (CUDA), summed in a fixed order (reduce_region_stats).
-        self._region_parts = wp.zeros(n * K * -(-nx * ny // _BLOCK_DIM) * 6 if dev.is_cuda else 1, dtype=float,
-                                      device=dev)
+        self._region_blocks = _reduce_blocks(dev, nx * ny, n * K)
+        self._region_parts = wp.zeros(n * K * self._region_blocks * 6 if dev.is_cuda else 1, dtype=float, device=dev)
         self._forcing = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
         self._forcing_prev = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
         self._dirichlet = wp.zeros((n, K), dtype=int, device=dev)
         self._r2 = wp.zeros(n, dtype=wp.float64, device=dev)
         # Per-block partial sums of the residual norms (CUDA), added in a fixed order (reduce_norms).
-        self._norm_parts = wp.zeros((n, -(-K * ny * nx // _BLOCK_DIM) if dev.is_cuda else 1, 2), dtype=wp.float64,
-                                    device=dev)
+        self._norm_parts = wp.zeros((n, _reduce_blocks(dev, K * ny * nx, n) if dev.is_cuda else 1, 2),
+                                    dtype=wp.float64, device=dev)
         self._b2 = wp.zeros(n, dtype=wp.float64, device=dev)
         # The CPU: the finest level's cells off its plain-cell mask, listed once a frame (list_off_mask) for the
         # residual norms, which take those cells' rows from phi.
@@ -912,7 +925,7 @@ class PoissonSafetyFunction:
             wp.launch(kpois.list_off_mask, dim=(n, K), device=dev, inputs=[self._levels[0].regular],
                       outputs=[self._off_cells, self._off_count])
         if dev.is_cuda:
-            blocks = -(-nx * ny // _BLOCK_DIM)
+            blocks = self._region_blocks
             wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, blocks), block_dim=_BLOCK_DIM,
                             device=dev, inputs=[res, blocks, phi], outputs=[self._region_parts])
             wp.launch_tiled(kpois.reduce_region_stats, dim=(n, K), block_dim=_BLOCK_DIM, device=dev,
@@ -951,7 +964,7 @@ class PoissonSafetyFunction:
             else:
                 wp.launch(kpois.pack_block_level, dim=(n, cfg.num_theta, lev.ny, lev.nx), device=dev,
                           inputs=[offset if in_block else 0, wp.float64(cfg.min_fraction), lev.phi,
-                                  *self._arms(lev), self._dirichlet],
+                                  *self._arms(lev), self._dirichlet, int(not in_block), lev.regular],
                           outputs=list(self._block_scratch[:2] if in_block else lev.packed))
             offset += lev.nx * lev.ny if in_block else 0
 
