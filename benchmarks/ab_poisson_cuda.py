@@ -12,7 +12,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
   coarse8    at most 8 coarsest-level sweeps (the default before 2026-12-13 12:50 UTC; now 4)
   gcr        PoissonConfig(acceleration="gcr"): each cycle one GCR(4) iteration preconditioned by the V-cycle
   s11, s12   1 + 1 / 1 + 2 smoothing sweeps
-  s3         3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 2 + 2)
+  s22, s3    2 + 2 / 3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default: the device's, 1 + 1 on
+             CUDA since 2026-12-13 22:40 UTC, 2 + 2 before)
   unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
              (default: packed on CUDA only, poisson._PACKED_ROWS)
   split2, nosplit  coarse arms by a thread an arm from cells of 2 finest cells a side / never (default 4)
@@ -63,6 +64,7 @@ VARIANTS = {"default": {},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},
+            "s22": {"config": {"pre_smooth": 2, "post_smooth": 2}},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
             "unpacked": {"_PACKED_ROWS": {"cuda": False, "cpu": False}},
             "packed": {"_PACKED_ROWS": {"cuda": True, "cpu": True}},

@@ -503,7 +503,8 @@ def test_bad_input():
 @pytest.mark.parametrize("bad", [dict(num_theta=0), dict(theta_period=1.0), dict(forcing="x"), dict(dh0=0),
                                  dict(forcing_value=1.0), dict(border="open"), dict(tolerance=0),
                                  dict(max_sweeps=0), dict(omega=2.0), dict(dhdt_time_constant=-1.0),
-                                 dict(solver="cg"), dict(gradient_stencil=0), dict(acceleration="bicgstab")])
+                                 dict(solver="cg"), dict(gradient_stencil=0), dict(acceleration="bicgstab"),
+                                 dict(pre_smooth=-1), dict(post_smooth=1.5), dict(pre_smooth=0, post_smooth=0)])
 def test_config_validation(bad):
     with pytest.raises(ConfigError):
         ls.PoissonConfig(**bad)
@@ -672,6 +673,24 @@ def test_a_stale_skip_count_never_skips_the_initial_residual(device):
         g = psf.solve(occ, (0.0, 0.0), t=0.1 * f)
         assert g.converged and g.diagnostics.cycles == r.diagnostics.cycles > 0
         np.testing.assert_array_equal(g.values.numpy(), r.values.numpy())
+
+
+def test_smoothing_sweeps_left_to_the_device_are_fixed_by_the_solver(device):
+    """pre_smooth / post_smooth None (the default): V(1,1) on CUDA, V(2,2) on the CPU, filled in as the solver's
+    own config (the caller's is left as it was); a value given is kept, also beside a None."""
+    cfg = ls.PoissonConfig(num_theta=2)
+    assert cfg.pre_smooth is None and cfg.post_smooth is None
+    assert (cfg.smoothing_for(True).pre_smooth, cfg.smoothing_for(True).post_smooth) == (1, 1)
+    assert (cfg.smoothing_for(False).pre_smooth, cfg.smoothing_for(False).post_smooth) == (2, 2)
+    one = ls.PoissonConfig(pre_smooth=0).smoothing_for(True)
+    assert (one.pre_smooth, one.post_smooth) == (0, 1)
+    psf = make(32, 2, device=device)
+    sweeps = 1 if psf.device.is_cuda else 2
+    assert (psf.config.pre_smooth, psf.config.post_smooth) == (sweeps, sweeps)
+    field = psf.solve(random_map(np.random.default_rng(3), 32), (0.0, 0.0))
+    # Each V-cycle (the full-multigrid start counts as one) adds its finest level's pre + post sweeps.
+    d = field.diagnostics
+    assert field.converged and d.cycles > 1 and d.sweeps == d.cycles * 2 * sweeps
 
 
 def test_max_skipped_checks_is_validated():

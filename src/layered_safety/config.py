@@ -558,13 +558,15 @@ class PoissonConfig:
     """Half-width of the central differences for dh/dx and dh/dy, cells."""
     check_every: int = 20
     """SOR sweeps between two residual checks."""
-    pre_smooth: int = 2
-    """Multigrid pre-smoothing red-black Gauss-Seidel sweeps per level. V(1,1) (``pre_smooth = post_smooth = 1``,
-    8 V-cycles a bench frame instead of 6) is faster on CUDA (H100 frame graph 1.18 vs 1.21 ms at 120 x 120 x 18,
-    4.65 vs 5.09 ms at 256 x 256 x 32) and on one CPU thread (63.6 vs 65.6 ms), slower with ``cpu_threads=2``
-    (59.9 vs 55.4 ms; each V-cycle's launches pay the shards' dispatch), 2026-12-13."""
-    post_smooth: int = 2
-    """Multigrid post-smoothing sweeps per level."""
+    pre_smooth: int | None = None
+    """Multigrid pre-smoothing red-black Gauss-Seidel sweeps per level. None: the device's default
+    (``smoothing_for``), V(1,1) on CUDA and V(2,2) on the CPU. Measured 2026-12-13 on the bench sequence (20 k
+    points): V(1,1) takes 8 V-cycles a frame instead of 6 and is faster on CUDA (H100 frame graph 1.10 vs 1.12 ms at
+    120 x 120 x 18, 3.64 vs 3.89 ms at 256 x 256 x 32, 19.2 vs 21.3 ms at 512 x 512 x 64) and on one CPU thread
+    (63.6 vs 65.6 ms), slower with ``cpu_threads=2`` (59.9 vs 55.4 ms; each V-cycle's launches pay the shards'
+    dispatch)."""
+    post_smooth: int | None = None
+    """Multigrid post-smoothing sweeps per level. None: the device's default, as ``pre_smooth``."""
     max_cycles: int = 200
     """Most multigrid V-cycles of one solve (``max_sweeps`` also applies)."""
     max_skipped_checks: int = 8
@@ -612,8 +614,10 @@ class PoissonConfig:
                  f"PoissonConfig.max_skipped_checks must be an integer >= 0, got {self.max_skipped_checks!r}")
         for name in ("pre_smooth", "post_smooth"):
             v = getattr(self, name)
-            _require(int(v) == v and v >= 0, f"PoissonConfig.{name} must be an integer >= 0, got {v!r}")
-        _require(self.pre_smooth + self.post_smooth >= 1, "PoissonConfig: pre_smooth + post_smooth must be >= 1")
+            _require(v is None or (int(v) == v and v >= 0),
+                     f"PoissonConfig.{name} must be None or an integer >= 0, got {v!r}")
+        _require(self.pre_smooth is None or self.post_smooth is None or self.pre_smooth + self.post_smooth >= 1,
+                 "PoissonConfig: pre_smooth + post_smooth must be >= 1")
         _require(self.omega is None or (math.isfinite(self.omega) and 0 < self.omega < 2),
                  f"PoissonConfig.omega must be None or lie in (0, 2), got {self.omega!r}")
         _require(self.dhdt_time_constant is None or (math.isfinite(self.dhdt_time_constant)
@@ -630,3 +634,10 @@ class PoissonConfig:
 
     def replace(self, **changes) -> "PoissonConfig":
         return dataclasses.replace(self, **changes)
+
+    def smoothing_for(self, is_cuda: bool) -> "PoissonConfig":
+        """This config with ``pre_smooth`` / ``post_smooth`` set: those left None take the device's default, 1 on
+        CUDA, 2 on the CPU (what a solver on that device runs; ``PoissonSafetyFunction.config``)."""
+        default = 1 if is_cuda else 2
+        return self.replace(pre_smooth=default if self.pre_smooth is None else self.pre_smooth,
+                            post_smooth=default if self.post_smooth is None else self.post_smooth)

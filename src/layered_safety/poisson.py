@@ -278,7 +278,8 @@ class PoissonSafetyFunction:
     Args:
         map_config: the grid (``size_cells``, ``resolution``); None: ``MapConfig()``.
         footprint: the robot's :class:`~layered_safety.Footprint` (``Footprint.circle(0)`` for a point robot).
-        config: solver parameters; None: ``PoissonConfig()``.
+        config: solver parameters; None: ``PoissonConfig()``. ``self.config`` is it with the device's smoothing
+            sweeps filled in where it leaves them None (``PoissonConfig.smoothing_for``).
         device: Warp device of every buffer and launch (None: Warp's current device).
         nworld: worlds per launch (1 for one robot; :meth:`update_batch` serves more).
         use_graph: capture the launch sequence as a CUDA graph (None: on CUDA devices only).
@@ -302,6 +303,8 @@ class PoissonSafetyFunction:
         if int(nworld) != nworld or nworld < 1:
             raise InputShapeError(f"nworld must be a positive integer, got {nworld!r}")
         self.device = resolve_device(device)
+        # The smoothing sweeps a config leaves to the device (None) are fixed here: config is what this solver runs.
+        self.config = self.config.smoothing_for(self.device.is_cuda)
         self.nworld = int(nworld)
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
         cfg, mc, dev, n = self.config, self.map_config, self.device, self.nworld
