@@ -28,6 +28,13 @@ FRAME_HAS_PREV = wp.constant(3)
 FRAME_DT = wp.constant(4)
 FRAME_ALPHA = wp.constant(5)
 FRAME_COLUMNS = 6
+CAPPED_REGISTERS = 64
+"""``cuda_max_registers`` of the kernels whose heavy path is rare (a cut cell's row beside many plain cells): without
+the cap the compiler sizes every thread for that path (69-108 registers), which leaves an SM few threads to hide
+the plain cells' loads with. Measured on an H200, 2026-12-13, at 512 x 512 x 64 (120 x 120 x 18), one launch
+inside a graph: residual norms 392 -> 296 us (15.9 -> 13.1), row packing 542 -> 291 (11.7 -> 10.9), right-hand
+side 463 -> 381 (10.5 -> 9.2), region statistics 242 -> 188 (17.3 -> 14.4); a cap of 32 was slower everywhere,
+and the restriction (80 registers) slower at 120 x 120 x 18 with the cap (5.7 -> 6.4 us), so it has none."""
 
 @wp.func
 def arm(p: float, inside: int, q: float, vq: wp.float64, dirichlet: int):
@@ -708,7 +715,7 @@ def residual_norms_slices(
     wp.atomic_add(b2_out, w, slice_squares(rhs, w, k))
 
 
-@wp.kernel
+@wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
 def residual_norms_cells(
     # In:
     s_min: wp.float64,
@@ -1474,7 +1481,7 @@ def measure_regions(
     wp.atomic_add(stats_out, w, k, 5, cross)
 
 
-@wp.kernel
+@wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
 def measure_regions_cells(
     # In:
     resolution: float,
@@ -1575,7 +1582,7 @@ def compute_forcing(
     forcing_out[w, k, 1] = wp.float64(f_obs)
 
 
-@wp.kernel
+@wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
 def assemble_rhs(
     # In:
     lanes: int,
@@ -2150,7 +2157,7 @@ def pack_cell(offset: int, s_min: wp.float64, phi: wp.array4d(dtype=float), arms
     diag_out[w, k, c] = W
 
 
-@wp.kernel
+@wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
 def pack_block_level(
     # In:
     offset: int,

@@ -4,6 +4,7 @@ memory a block asks for. A block size whose registers do not fit an SM's 65536, 
 without opting in, would fail only at launch on the device ("too many resources requested for launch")."""
 
 import json
+import re
 import struct
 
 import pytest
@@ -52,7 +53,7 @@ def cubin_resources(path):
     return out
 
 
-def forward_resources(kernel, tmp_path):
+def forward_resources(kernel, tmp_path, shared=True):
     try:
         paths = wp.compile_aot_module(kernel.module, arch=90, module_dir=str(tmp_path), use_ptx=False)
     except Exception as exc:  # no NVRTC in this Warp build
@@ -68,7 +69,7 @@ def forward_resources(kernel, tmp_path):
     assert len(fwd) == 1, list(res)
     (symbol, r), = fwd.items()
     r["shared"] = max(r.get("shared", 0), smem.get(symbol + "_smem_bytes", 0))
-    assert r["shared"] > 0 and r["registers"] > 0, (symbol, r, smem)
+    assert (r["shared"] > 0 or not shared) and r["registers"] > 0, (symbol, r, smem)
     return r
 
 
@@ -90,3 +91,21 @@ def test_block_vcycle_fits_its_block(tmp_path, nx, ny, levels, block):
     r = forward_resources(kp.slice_vcycle_kernel(nx, ny, levels, block), tmp_path)
     assert r["registers"] * block <= REGISTERS_PER_SM, (block, r)
     assert r["shared"] <= STATIC_SHARED, r
+
+
+def test_kernels_with_a_rare_heavy_path_keep_to_their_register_cap(tmp_path):
+    """The kernels built with ``cuda_max_registers=kernels.poisson.CAPPED_REGISTERS`` (see there: without the cap
+    each takes 69-108 registers, and is up to twice as slow on a large grid) get it from the compiler (one compile
+    of the module for all of them)."""
+    try:
+        paths = wp.compile_aot_module(kp.residual_norms_cells.module, arch=90, module_dir=str(tmp_path),
+                                      use_ptx=False)
+    except Exception as exc:  # no NVRTC in this Warp build
+        pytest.skip(f"cannot compile for sm_90 here: {type(exc).__name__}: {exc}")
+    res = {}
+    for p in map(str, paths):
+        if p.endswith(".cubin"):
+            res.update(cubin_resources(p))
+    for name in ("residual_norms_cells", "pack_block_level", "assemble_rhs", "measure_regions_cells"):
+        regs = [v["registers"] for k, v in res.items() if re.fullmatch(rf"_*{name}_[0-9a-f]+_cuda_kernel_forward", k)]
+        assert len(regs) == 1 and 0 < regs[0] <= kp.CAPPED_REGISTERS, (name, regs)

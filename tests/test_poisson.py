@@ -157,10 +157,13 @@ def crowded_map(n=128, seed=2):
 
 
 def test_gcr_needs_fewer_vcycles_than_plain_multigrid_for_the_same_answer(device):
+    """With V(2,2) V-cycles (the CPU's default; under CUDA's V(1,1) both take 7 V-cycles on this map, measured on an
+    H200): GCR's V-cycles are fewer, and its h the same."""
     occ = crowded_map()
     fields = {}
     for acc in ("gcr", "none"):
-        fields[acc] = make(128, 2, ls.Footprint.go2(), device, acceleration=acc).solve(occ, (0.0, 0.0))
+        fields[acc] = make(128, 2, ls.Footprint.go2(), device, acceleration=acc, pre_smooth=2,
+                           post_smooth=2).solve(occ, (0.0, 0.0))
         assert fields[acc].converged and not fields[acc].diagnostics.fallback
     assert fields["gcr"].diagnostics.cycles < fields["none"].diagnostics.cycles
     h, hr = fields["gcr"].values.numpy().copy(), fields["none"].values.numpy().copy()

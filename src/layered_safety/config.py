@@ -590,7 +590,8 @@ class PoissonConfig:
     """Multigrid only: "none" (plain V-cycles) or "gcr" (restarted GCR(4), each iteration one V-cycle as
     preconditioner plus four launches and about 20 extra float64 passes over the finest grid; V-cycles to 1e-6
     measured on the CPU, 2026-12-13: bench sequence 6-7 -> 5-6, crowded 128 x 128 maps 6 -> 5, so it rarely pays
-    since the coarse levels keep the fine domains (before that: 10-29 -> 8-9))."""
+    since the coarse levels keep the fine domains (before that: 10-29 -> 8-9)); these with V(2,2), while under
+    CUDA's default V(1,1) it saves none on the crowded map (7 V-cycles either way, H200, 2026-12-13)."""
 
     def __post_init__(self):
         _require(int(self.num_theta) == self.num_theta and self.num_theta >= 1,
