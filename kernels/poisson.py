@@ -954,24 +954,12 @@ def ghost_sign(dirichlet: int):
     return wp.float64(1.0)
 
 
-@wp.kernel
-def prolong_add(
-    # In:
-    scale: wp.float64,
-    e: wp.array4d(dtype=wp.float64),
-    dirichlet: wp.array2d(dtype=int),
-    active: wp.array(dtype=int),
-    # Out:
-    u_out: wp.array4d(dtype=wp.float64),
-):
-    """u += scale x bilinear interpolation of the cell-centred coarse correction (weights 9/16, 3/16, 3/16,
-    1/16; mirrored across the window border: odd for Dirichlet, even for Neumann). Launch over the fine grid."""
-    w, k, iy, ix = wp.tid()
-    # Every load before the first branch (latency-bound; see sweep_packed): the four coarse values at clamped
-    # indices, their mirror signs applied after (``coarse_value``: sgn * e, and 1 * e = e inside the grid).
-    act = active[w]
-    d = dirichlet[w, k]
-    old = u_out[w, k, iy, ix]
+@wp.func
+def prolonged_sum(e: wp.array4d(dtype=wp.float64), d: int, w: int, k: int, iy: int, ix: int):
+    """16 x the bilinear interpolation of the cell-centred coarse correction ``e`` at fine cell (iy, ix) (weights 9,
+    3, 3, 1; mirrored across the window border: odd for Dirichlet ``d`` = 1, even for Neumann). Every load comes
+    before the first branch (latency-bound; see sweep_packed): the four coarse values at clamped indices, their
+    mirror signs applied after (``coarse_value``: sgn * e, and 1 * e = e inside the grid)."""
     ny = e.shape[2]
     nx = e.shape[3]
     cy = iy // 2
@@ -990,33 +978,113 @@ def prolong_add(
     e1 = e[w, k, oyc, cxc]
     e2 = e[w, k, cyc, oxc]
     e3 = e[w, k, oyc, oxc]
+    if oy >= 0 and ox >= 0 and oy < ny and ox < nx:
+        return wp.float64(9.0) * e0 + wp.float64(3.0) * e1 + wp.float64(3.0) * e2 + e3
+    gs = ghost_sign(d)
+    one = wp.float64(1.0)
+    syc = one  # the mirror sign of each coarse row / column that lies outside the grid
+    syo = one
+    sxc = one
+    sxo = one
+    if cy != cyc:
+        syc = gs
+    if oy != oyc:
+        syo = gs
+    if cx != cxc:
+        sxc = gs
+    if ox != oxc:
+        sxo = gs
+    sc = syc * sxc
+    s1 = syo * sxc
+    s2 = syc * sxo
+    s3 = syo * sxo
+    return wp.float64(9.0) * (sc * e0) + wp.float64(3.0) * (s1 * e1) + wp.float64(3.0) * (s2 * e2) + s3 * e3
+
+
+@wp.func
+def corrected(u: wp.float64, scale: wp.float64, e: wp.array4d(dtype=wp.float64), d: int, w: int, k: int, iy: int,
+              ix: int):
+    """u of fine cell (iy, ix) + ``scale`` x the prolonged coarse correction: ``prolong_add``'s value."""
+    return u + scale * prolonged_sum(e, d, w, k, iy, ix) / wp.float64(16.0)
+
+
+@wp.kernel
+def prolong_add(
+    # In:
+    scale: wp.float64,
+    e: wp.array4d(dtype=wp.float64),
+    dirichlet: wp.array2d(dtype=int),
+    active: wp.array(dtype=int),
+    # Out:
+    u_out: wp.array4d(dtype=wp.float64),
+):
+    """u += scale x bilinear interpolation of the cell-centred coarse correction (``prolonged_sum``). Launch over the
+    fine grid."""
+    w, k, iy, ix = wp.tid()
+    act = active[w]
+    v = corrected(u_out[w, k, iy, ix], scale, e, dirichlet[w, k], w, k, iy, ix)
     if act == 0:
         return
-    v = wp.float64(0.0)
-    if oy >= 0 and ox >= 0 and oy < ny and ox < nx:
-        v = wp.float64(9.0) * e0 + wp.float64(3.0) * e1 + wp.float64(3.0) * e2 + e3
-    else:
-        gs = ghost_sign(d)
-        one = wp.float64(1.0)
-        syc = one  # the mirror sign of each coarse row / column that lies outside the grid
-        syo = one
-        sxc = one
-        sxo = one
-        if cy != cyc:
-            syc = gs
-        if oy != oyc:
-            syo = gs
-        if cx != cxc:
-            sxc = gs
-        if ox != oxc:
-            sxo = gs
-        sc = syc * sxc
-        s1 = syo * sxc
-        s2 = syc * sxo
-        s3 = syo * sxo
-        v = (wp.float64(9.0) * (sc * e0) + wp.float64(3.0) * (s1 * e1) + wp.float64(3.0) * (s2 * e2)
-             + s3 * e3)
-    u_out[w, k, iy, ix] = old + scale * v / wp.float64(16.0)
+    u_out[w, k, iy, ix] = v
+
+
+@wp.kernel
+def sweep_packed_corrected(
+    # In:
+    color: int,
+    omega: wp.float64,
+    scale: wp.float64,
+    e: wp.array4d(dtype=wp.float64),
+    dirichlet: wp.array2d(dtype=int),
+    regular: wp.array4d(dtype=wp.uint8),
+    rows: wp.array3d(dtype=wp.vec4d),
+    diag: wp.array3d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    active: wp.array(dtype=int),
+    # Out:
+    u_out: wp.array4d(dtype=wp.float64),
+):
+    """``prolong_add`` fused into the first sweep after it: the half sweep of ``color`` of ``sweep_packed`` on u +
+    the prolonged correction (``corrected``). ``color`` 0, the first half: the cell and its four neighbours are
+    corrected as they are read; 1, the second: only the cell (its neighbours are the first half's, corrected and
+    relaxed). The two launches give the bits of ``prolong_add`` + one ``sweep_packed`` sweep and leave every cell
+    corrected (a pinned cell: 0). Launch over [w, k, iy, half row]."""
+    w, k, iy, jx = wp.tid()
+    nx = u_out.shape[3]
+    ny = u_out.shape[2]
+    ix = 2 * jx + ((iy + color) % 2)
+    if ix >= nx:
+        return
+    act = active[w]
+    d = dirichlet[w, k]
+    reg = regular[w, k, iy, ix]
+    jl = wp.max(ix - 1, 0)
+    jr = wp.min(ix + 1, nx - 1)
+    jd = wp.max(iy - 1, 0)
+    ju = wp.min(iy + 1, ny - 1)
+    old = corrected(u_out[w, k, iy, ix], scale, e, d, w, k, iy, ix)
+    ul = u_out[w, k, iy, jl]
+    ur = u_out[w, k, iy, jr]
+    ud = u_out[w, k, jd, ix]
+    uu = u_out[w, k, ju, ix]
+    if color == 0:
+        ul = corrected(ul, scale, e, d, w, k, iy, jl)
+        ur = corrected(ur, scale, e, d, w, k, iy, jr)
+        ud = corrected(ud, scale, e, d, w, k, jd, ix)
+        uu = corrected(uu, scale, e, d, w, k, ju, ix)
+    b = rhs[w, k, iy, ix]
+    if act == 0:
+        return
+    if reg == wp.uint8(1):
+        S = ul + ur + ud + uu
+        u_out[w, k, iy, ix] = old + omega * ((S - b) / wp.float64(4.0) - old)
+        return
+    W = diag[w, k, iy * nx + ix]
+    if W == wp.float64(0.0):
+        u_out[w, k, iy, ix] = W
+        return
+    S = packed_sum_of(rows[w, k, iy * nx + ix], ul, ur, ud, uu)
+    u_out[w, k, iy, ix] = old + omega * ((S - b) / W - old)
 
 
 @wp.func_native(SLICE_ROWS + """

@@ -760,9 +760,11 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
     import layered_safety.poisson as P
 
     runs = []
-    for packed, cpu_rows in ((False, True), (True, True), (True, False)):
+    for packed, cpu_rows, fused in ((False, True, True), (True, True, True), (True, False, True),
+                                    (True, False, False)):
         monkeypatch.setattr(P, "_PACKED_ROWS", {"cuda": packed, "cpu": packed})
         monkeypatch.setattr(P, "_CPU_ROW_KERNELS", cpu_rows)
+        monkeypatch.setattr(P, "_FUSED_PROLONG", fused)
         monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})  # two per-cell levels above the block one
         mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
@@ -784,6 +786,10 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
             for a, b in zip(fa, fb):
                 assert a[1:] == b[1:] and a[3]
                 assert np.max(np.abs(a[0] - b[0])) <= 1e-10 * np.max(np.abs(a[0]))
+    # CUDA's per-cell kernels with the prolongation inside the first post-smoothing sweep: the same bits.
+    for fa, fb in zip(runs[2][0], runs[3][0]):
+        for a, b in zip(fa, fb):
+            np.testing.assert_array_equal(a[0], b[0])
     phi, h = runs[1][1], runs[1][0][-1][1][0]
     dirichlet = cfg.get("border", "dirichlet") == "dirichlet"
     A, b = reference_system(phi[1, 0], *reference_flux_forcing(phi[1, 0], dirichlet)[:2], dirichlet)
@@ -897,6 +903,58 @@ def test_packed_kernels_are_the_row_kernels(device, li):
         assert np.abs(ra).max() > 0 and np.all(ua == 0) and np.all(ub == 0) and np.all(ur == 0)
         np.testing.assert_allclose(rb, ra, rtol=0, atol=1e-12 * np.abs(ra).max())
         np.testing.assert_array_equal(rr, rb)
+
+
+@pytest.mark.parametrize("border", ["dirichlet", "neumann"])
+def test_prolongation_inside_the_first_sweep_is_prolong_then_sweep(device, border):
+    """``sweep_packed_corrected`` (colour 0 then 1) = ``prolong_add`` then one ``sweep_packed`` sweep, bit for bit,
+    on a level with cut, pinned and plain cells and odd coarse sizes at the border (mirror signs), with a world that
+    is inactive (left as it was by both)."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kpois
+
+    nx, ny = 76, 52
+    rng = np.random.default_rng(4)
+    maps = np.stack([random_map(rng, nx, blobs=b)[:ny, :nx] for b in (6, 11)]).astype(np.float32)
+    mc = ls.MapConfig(size_cells=(nx, ny), resolution=RES)
+    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3, border=border),
+                                   device=device, nworld=2)
+    psf.update_batch(maps, np.zeros((2, 2)), 0.0)
+    top, coarse, n, K = psf._levels[0], psf._levels[1], 2, 3
+    phi = top.phi.numpy()
+    phi[0, 1, 10, 15] = 0.0  # a pinned cell (phi = 0)
+    top.phi.assign(phi)
+    s_min = wp.float64(psf.config.min_fraction)
+    plain = wp.zeros(top.u.shape, dtype=wp.uint8, device=device)
+    wp.launch(kpois.mark_regular, dim=top.u.shape, device=device, inputs=[nx, top.phi, *psf._arms(top)],
+              outputs=[plain])
+    rows = wp.zeros((n, K, nx * ny), dtype=wp.vec4d, device=device)
+    diag = wp.zeros((n, K, nx * ny), dtype=wp.float64, device=device)
+    wp.launch(kpois.pack_block_level, dim=top.u.shape, device=device,
+              inputs=[0, s_min, top.phi, *psf._arms(top), psf._dirichlet, 1, plain], outputs=[rows, diag])
+    d = diag.numpy().reshape(top.u.shape)
+    off = plain.numpy() != 1
+    assert (d[off] == 0).any() and (d[off] != 4).any() and (~off).any()
+    active = wp.array([1, 0], dtype=int, device=device)
+    e = wp.array(rng.normal(size=coarse.u.shape), dtype=wp.float64, device=device)
+    u0 = rng.normal(size=top.u.shape)
+    scale, om = wp.float64(1.1), wp.float64(1.3)
+    dim = (n, K, ny, (nx + 1) // 2)
+    ua = wp.array(u0, dtype=wp.float64, device=device)
+    wp.launch(kpois.prolong_add, dim=top.u.shape, device=device, inputs=[scale, e, psf._dirichlet, active],
+              outputs=[ua])
+    for color in (0, 1):
+        wp.launch(kpois.sweep_packed, dim=dim, device=device,
+                  inputs=[color, om, plain, rows, diag, top.rhs, active], outputs=[ua])
+    ub = wp.array(u0, dtype=wp.float64, device=device)
+    for color in (0, 1):
+        wp.launch(kpois.sweep_packed_corrected, dim=dim, device=device,
+                  inputs=[color, om, scale, e, psf._dirichlet, plain, rows, diag, top.rhs, active], outputs=[ub])
+    a, b = ua.numpy(), ub.numpy()
+    assert not np.allclose(a[0], u0[0]) and np.all(a[0][(d[0] == 0) & off[0]] == 0)
+    np.testing.assert_array_equal(a[1], u0[1])
+    np.testing.assert_array_equal(b, a)
 
 
 @pytest.mark.parametrize("sweeps,tile", [(1, 16), (2, 16), (3, 16), (2, 8), (4, 32)])

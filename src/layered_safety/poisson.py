@@ -180,6 +180,10 @@ session, H100, same run) 1024 / 512 / 256 threads make no difference: 1.807 / 1.
 6.91 / 6.85 / 6.86 ms at 256^2 (the kernel is 26 us a launch either way)."""
 _BLOCK_DIM = 256
 """Threads per block of the reductions on CUDA (residual norms, region statistics, GCR's dot products)."""
+_FUSED_PROLONG = True
+"""On CUDA's per-cell levels, the prolongation of the coarse correction inside the first post-smoothing sweep
+(``kernels.poisson.sweep_packed_corrected``: the same bits as ``prolong_add`` then ``sweep_packed``, one pass over
+the level fewer a V-cycle)."""
 _REDUCE_BLOCKS_PER_SM = 8
 """On CUDA, blocks of ``_BLOCK_DIM`` threads per SM of the device that the reductions over every cell (residual
 norms, region statistics) launch at most, in all: on a larger grid each thread adds several cells, so the block
@@ -1121,8 +1125,15 @@ class PoissonSafetyFunction:
                       inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular, self._off_cells,
                               self._off_count, skip], outputs=[self._r2, self._b2])
 
-    def _relax(self, level: _Level | None, sweeps: int, omega: float) -> None:
-        """``sweeps`` red-black SOR sweeps of ``level`` (None: the finest) with relaxation ``omega``."""
+    def _fused_prolong(self, level: _Level) -> bool:
+        """Whether ``level``'s prolongation runs inside its first post-smoothing sweep (``sweep_packed_corrected``:
+        CUDA's per-cell levels on packed rows, where ``_FUSED_PROLONG`` says so)."""
+        return (_FUSED_PROLONG and level.packed is not None and not self._cpu_rows)
+
+    def _relax(self, level: _Level | None, sweeps: int, omega: float, correction: _Level | None = None) -> None:
+        """``sweeps`` red-black SOR sweeps of ``level`` (None: the finest) with relaxation ``omega``; with
+        ``correction`` (the next coarser level, ``_fused_prolong``) the first sweep adds its prolonged u first, as
+        ``_prolong`` would."""
         level = self._levels[0] if level is None else level
         n, K, dev = self.nworld, self.config.num_theta, self.device
         dim = (n, K, level.ny, (level.nx + 1) // 2)
@@ -1130,6 +1141,14 @@ class PoissonSafetyFunction:
         om = wp.float64(omega)
         if sweeps <= 0:
             return
+        if correction is not None:
+            for color in (0, 1):
+                wp.launch(kpois.sweep_packed_corrected, dim=dim, device=dev,
+                          inputs=[color, om, wp.float64(self._correction_scale), correction.u, self._dirichlet,
+                                  level.regular, *level.packed, level.rhs, self._active], outputs=[level.u])
+            sweeps -= 1
+            if sweeps == 0:
+                return
         if level.packed is not None and self._cpu_rows:  # a thread a slice, rows in C++
             wp.launch(kpois.sweep_slices_packed, dim=(n, K), device=dev,
                       inputs=[sweeps, om, level.regular, *level.packed, level.rhs, self._active],
@@ -1192,6 +1211,9 @@ class PoissonSafetyFunction:
         self._relax(lev, cfg.pre_smooth, self._smooth_omega)
         self._restrict(lev, coarse)
         self._vcycle(li + 1)
+        if self._fused_prolong(lev) and cfg.post_smooth > 0:  # the prolongation inside the first sweep
+            self._relax(lev, cfg.post_smooth, self._smooth_omega, correction=coarse)
+            return
         self._prolong(li)
         self._relax(lev, cfg.post_smooth, self._smooth_omega)
 
