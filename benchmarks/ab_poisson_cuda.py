@@ -21,8 +21,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
   c2, c3     2 / 3 V-cycles (each with its norms and check) per iteration of the convergence loop
   tol3, tol9 tolerance 1e-3 / 1e-9 instead of 1e-6: fewer / more V-cycles, so the frame's cost per V-cycle is the
              slope between them
-  unfused    the prolongation as its own launch before the post-smoothing sweeps (default: inside the first,
-             poisson._FUSED_PROLONG)
+  fused      the prolongation inside the first post-smoothing sweep (poisson._FUSED_PROLONG; default: its own
+             launch before them)
   rb4, rb16, rbfull  the reductions over every cell (residual norms, region statistics) with at most 4 / 16 blocks
              an SM / one cell a thread (default 8 blocks an SM, poisson._REDUCE_BLOCKS_PER_SM)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
@@ -78,7 +78,7 @@ VARIANTS = {"default": {},
             "c3": {"_CYCLES_PER_CHECK": 3},
             "tol3": {"config": {"tolerance": 1e-3}},
             "tol9": {"config": {"tolerance": 1e-9}},
-            "unfused": {"_FUSED_PROLONG": False},
+            "fused": {"_FUSED_PROLONG": True},
             "rb4": {"_REDUCE_BLOCKS_PER_SM": 4},
             "rb16": {"_REDUCE_BLOCKS_PER_SM": 16},
             "rbfull": {"_REDUCE_BLOCKS_PER_SM": 1 << 30},

@@ -180,10 +180,13 @@ session, H100, same run) 1024 / 512 / 256 threads make no difference: 1.807 / 1.
 6.91 / 6.85 / 6.86 ms at 256^2 (the kernel is 26 us a launch either way)."""
 _BLOCK_DIM = 256
 """Threads per block of the reductions on CUDA (residual norms, region statistics, GCR's dot products)."""
-_FUSED_PROLONG = True
+_FUSED_PROLONG = False
 """On CUDA's per-cell levels, the prolongation of the coarse correction inside the first post-smoothing sweep
 (``kernels.poisson.sweep_packed_corrected``: the same bits as ``prolong_add`` then ``sweep_packed``, one pass over
-the level fewer a V-cycle)."""
+the level fewer a V-cycle). Opt-in: it loses (H200, 2026-12-13, frame graph with / without: 1.102 / 1.112 ms at
+120 x 120 x 18, 3.78 / 3.43 ms at 256 x 256 x 32, 20.5 / 17.1 ms at 512 x 512 x 64). Each cell of the first half
+sweep prolongs five values (90 registers against the plain sweep's 32): 419 us a launch at 512 x 512 x 64 against
+125 + 192 us for the sweep and the prolongation it replaces."""
 _REDUCE_BLOCKS_PER_SM = 8
 """On CUDA, blocks of ``_BLOCK_DIM`` threads per SM of the device that the reductions over every cell (residual
 norms, region statistics) launch at most, in all: on a larger grid each thread adds several cells, so the block
