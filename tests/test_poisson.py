@@ -786,10 +786,14 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
             for a, b in zip(fa, fb):
                 assert a[1:] == b[1:] and a[3]
                 assert np.max(np.abs(a[0] - b[0])) <= 1e-10 * np.max(np.abs(a[0]))
-    # CUDA's per-cell kernels with the prolongation inside the first post-smoothing sweep: the same bits.
+    # CUDA's per-cell kernels with the prolongation inside the first post-smoothing sweep: the same bits (but where
+    # GCR's dot products add their blocks' partials by atomics on CUDA, in an order that varies from run to run).
     for fa, fb in zip(runs[2][0], runs[3][0]):
         for a, b in zip(fa, fb):
-            np.testing.assert_array_equal(a[0], b[0])
+            if cfg.get("acceleration") == "gcr" and psf.device.is_cuda:
+                np.testing.assert_allclose(a[0], b[0], rtol=1e-13, atol=1e-15)
+            else:
+                np.testing.assert_array_equal(a[0], b[0])
     phi, h = runs[1][1], runs[1][0][-1][1][0]
     dirichlet = cfg.get("border", "dirichlet") == "dirichlet"
     A, b = reference_system(phi[1, 0], *reference_flux_forcing(phi[1, 0], dirichlet)[:2], dirichlet)
