@@ -34,7 +34,10 @@ the cap the compiler sizes every thread for that path (69-108 registers), which 
 the plain cells' loads with. Measured on an H200, 2026-12-13, at 512 x 512 x 64 (120 x 120 x 18), one launch
 inside a graph: residual norms 392 -> 296 us (15.9 -> 13.1), row packing 542 -> 291 (11.7 -> 10.9), right-hand
 side 463 -> 381 (10.5 -> 9.2), region statistics 242 -> 188 (17.3 -> 14.4); a cap of 32 was slower everywhere,
-and the restriction (80 registers) slower at 120 x 120 x 18 with the cap (5.7 -> 6.4 us), so it has none."""
+and the restriction (80 registers) slower at 120 x 120 x 18 with the cap (5.7 -> 6.4 us), so it has none. The
+tiled coarse arms (only used from 16 finest cells a coarse side, i.e. on the large grids), H100: its four launches
+at 512 x 512 x 64 1235 -> 1083 us, its three at 256 x 256 x 32 205 -> 181 us; the other coarse-arms kernels gain
+at those sizes too (by 18-38 %) but lose 4-16 % at 120 x 120 x 18, so they have no cap."""
 
 @wp.func
 def arm(p: float, inside: int, q: float, vq: wp.float64, dirichlet: int):
@@ -1412,7 +1415,7 @@ def coarse_arms_split(
     arms_out[w, k, iy, t] = walked_arm(block, no_walk_depth(bound, block), phi0, phi_c, w, k, iy, ix, a)
 
 
-@wp.kernel(module="unique", enable_backward=False)
+@wp.kernel(module="unique", enable_backward=False, cuda_max_registers=CAPPED_REGISTERS)
 def coarse_arms_tiled(
     # In:
     block: int,

@@ -102,10 +102,12 @@ def test_kernels_with_a_rare_heavy_path_keep_to_their_register_cap(tmp_path):
                                       use_ptx=False)
     except Exception as exc:  # no NVRTC in this Warp build
         pytest.skip(f"cannot compile for sm_90 here: {type(exc).__name__}: {exc}")
+    paths += wp.compile_aot_module(kp.coarse_arms_tiled.module, arch=90, module_dir=str(tmp_path), use_ptx=False)
     res = {}
     for p in map(str, paths):
         if p.endswith(".cubin"):
             res.update(cubin_resources(p))
-    for name in ("residual_norms_cells", "pack_block_level", "assemble_rhs", "measure_regions_cells"):
+    for name in ("residual_norms_cells", "pack_block_level", "assemble_rhs", "measure_regions_cells",
+                 "coarse_arms_tiled"):
         regs = [v["registers"] for k, v in res.items() if re.fullmatch(rf"_*{name}_[0-9a-f]+_cuda_kernel_forward", k)]
         assert len(regs) == 1 and 0 < regs[0] <= kp.CAPPED_REGISTERS, (name, regs)
