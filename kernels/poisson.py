@@ -2000,7 +2000,7 @@ def row_weights(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp
                 vu: wp.float64, s_min: wp.float64):
     """``sw_row``'s row as data: (the weights of the four neighbours' values, -x, +x, -y, +y; W), from arms whose
     value ``v`` is 1 for a plain link and 0 for a cut or border arm (whose end value is 0). W = 0: pinned (as
-    ``arms_row``, a row without active arms too). ``packed_sum`` then gives ``sw_row``'s S with the same
+    ``arms_row``, a row without active arms too). ``packed_sum_of`` then gives ``sw_row``'s S with the same
     operations in the same order."""
     two = wp.float64(2.0)
     zero = wp.float64(0.0)
@@ -2016,34 +2016,24 @@ def row_weights(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp
 
 
 @wp.func
-def packed_sum(R: wp.array(dtype=wp.vec4d), U: wp.array(dtype=wp.float64), slot: int, nx: int):
-    """S of the packed row at ``slot`` of a level stored row-major (``nx`` cells a row) in the 1-D arrays: only
-    linked neighbours are read (a link never leaves the window)."""
-    c = R[slot]
-    zero = wp.float64(0.0)
-    ul = zero
-    ur = zero
-    ud = zero
-    uu = zero
-    if c[0] != zero:
-        ul = U[slot - 1]
-    if c[1] != zero:
-        ur = U[slot + 1]
-    if c[2] != zero:
-        ud = U[slot - nx]
-    if c[3] != zero:
-        uu = U[slot + nx]
-    return c[0] * ul + c[1] * ur + c[2] * ud + c[3] * uu
-
-
-@wp.func
 def packed_residual(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
                     B: wp.array(dtype=wp.float64), slot: int, nx: int):
-    """``row_residual`` of the packed row at ``slot`` (``packed_sum``; W = ``D[slot]``, 0: pinned)."""
+    """``row_residual`` of the packed row at ``slot`` of a level stored row-major (``nx`` cells a row) in the 1-D
+    arrays (``packed_sum_of``; W = ``D[slot]``, 0: pinned). Every load
+    comes before the first branch (the block V-cycle's passes wait on their loads): the neighbours at indices
+    clamped to the storage, which ``packed_sum_of`` drops where the row has no link."""
+    last = U.shape[0] - 1
     W = D[slot]
+    c = R[slot]
+    uc = U[slot]
+    ul = U[wp.max(slot - 1, 0)]
+    ur = U[wp.min(slot + 1, last)]
+    ud = U[wp.max(slot - nx, 0)]
+    uu = U[wp.min(slot + nx, last)]
+    b = B[slot]
     if W == wp.float64(0.0):
-        return -U[slot]
-    return B[slot] - (packed_sum(R, U, slot, nx) - W * U[slot])
+        return -uc
+    return b - (packed_sum_of(c, ul, ur, ud, uu) - W * uc)
 
 
 @wp.func
@@ -2093,13 +2083,21 @@ def block_barrier(flag: Any):
 @wp.func
 def packed_relax(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
                  B: wp.array(dtype=wp.float64), slot: int, nx: int, om: wp.float64):
-    """SOR update of the packed row at ``slot`` in place (``relax_cell``'s arithmetic; W = 0: pinned, u = 0)."""
+    """SOR update of the packed row at ``slot`` in place (``relax_cell``'s arithmetic; W = 0: pinned, u = 0), its
+    loads first as in ``packed_residual``."""
+    last = U.shape[0] - 1
     W = D[slot]
+    c = R[slot]
+    old = U[slot]
+    ul = U[wp.max(slot - 1, 0)]
+    ur = U[wp.min(slot + 1, last)]
+    ud = U[wp.max(slot - nx, 0)]
+    uu = U[wp.min(slot + nx, last)]
+    b = B[slot]
     if W == wp.float64(0.0):
         U[slot] = W
     else:
-        old = U[slot]
-        U[slot] = old + om * ((packed_sum(R, U, slot, nx) - B[slot]) / W - old)
+        U[slot] = old + om * ((packed_sum_of(c, ul, ur, ud, uu) - b) / W - old)
 
 
 @wp.func
