@@ -23,8 +23,9 @@ Variants of the committed code, switched at run time through module knobs (no fi
              slope between them
   fused      the prolongation inside the first post-smoothing sweep (poisson._FUSED_PROLONG; default: its own
              launch before them)
-  rb4, rb16, rbfull  the reductions over every cell (residual norms, region statistics) with at most 4 / 16 blocks
-             an SM / one cell a thread (default 8 blocks an SM, poisson._REDUCE_BLOCKS_PER_SM)
+  rb8, rb16, rbfull  the reductions over every cell (residual norms, region statistics) with at most 8 / 16 blocks
+             an SM / one cell a thread (default 4 blocks an SM, poisson._REDUCE_BLOCKS_PER_SM; 8 before
+             2026-12-13 22:30 UTC); rb4: 4
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
              ~51 KB of shared memory, above the 48 KB gate: falls back to per-cell sweeps unless
@@ -80,6 +81,7 @@ VARIANTS = {"default": {},
             "tol9": {"config": {"tolerance": 1e-9}},
             "fused": {"_FUSED_PROLONG": True},
             "rb4": {"_REDUCE_BLOCKS_PER_SM": 4},
+            "rb8": {"_REDUCE_BLOCKS_PER_SM": 8},
             "rb16": {"_REDUCE_BLOCKS_PER_SM": 16},
             "rbfull": {"_REDUCE_BLOCKS_PER_SM": 1 << 30},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},

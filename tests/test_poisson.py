@@ -1231,7 +1231,7 @@ def test_reductions_launch_one_cell_a_thread_up_to_a_budget_of_blocks_an_sm():
 
     gpu = SimpleNamespace(sm_count=132)
     budget = P._REDUCE_BLOCKS_PER_SM * 132
-    assert P._reduce_blocks(gpu, 120 * 120 * 18, 1) == -(-120 * 120 * 18 // P._BLOCK_DIM) <= budget
+    assert P._reduce_blocks(gpu, 100 * P._BLOCK_DIM - 7, 1) == 100 <= budget
     assert P._reduce_blocks(gpu, 512 * 512 * 64, 1) == budget
     assert P._reduce_blocks(gpu, 512 * 512, 64) == budget // 64
     assert P._reduce_blocks(gpu, 512 * 512, 10 * budget) == 1

@@ -187,10 +187,13 @@ the level fewer a V-cycle). Opt-in: it loses (H200, 2026-12-13, frame graph with
 120 x 120 x 18, 3.78 / 3.43 ms at 256 x 256 x 32, 20.5 / 17.1 ms at 512 x 512 x 64). Each cell of the first half
 sweep prolongs five values (90 registers against the plain sweep's 32): 419 us a launch at 512 x 512 x 64 against
 125 + 192 us for the sweep and the prolongation it replaces."""
-_REDUCE_BLOCKS_PER_SM = 8
+_REDUCE_BLOCKS_PER_SM = 4
 """On CUDA, blocks of ``_BLOCK_DIM`` threads per SM of the device that the reductions over every cell (residual
 norms, region statistics) launch at most, in all: on a larger grid each thread adds several cells, so the block
-reductions and the partial sums stay few (``_reduce_blocks``)."""
+reductions and the partial sums stay few (``_reduce_blocks``). 4: what fits an SM at once under the kernels'
+register cap (4 x 256 threads x 64 registers = 65536). H100, 2026-12-13, frame graph with 4 / 8 / 16 / one cell a
+thread: 1.102 / 1.123 / 1.122 / 1.123 ms at 120 x 120 x 18, 3.868 / 3.894 / 3.951 / 4.287 ms at 256 x 256 x 32,
+21.32 / 21.28 / 21.29 / 24.77 ms at 512 x 512 x 64 (before the register cap)."""
 _SCATTER_LANES = 2048
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
 cells (their count is known on the device only)."""
