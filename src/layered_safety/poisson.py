@@ -116,9 +116,15 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   passes where that paid (the plain-cell masks, the coarse phi, the warm start's shift, dh/dt, the packed
   derivatives: ``*_rows`` kernels, chosen by ``_cpu_rows``); no block V-cycle there.
 * on CUDA the per-cell kernels issue every load a cell may need before their first branch (``sweep_packed``,
-  ``restrict_residual_packed``, ``prolong_add``): a launch there is latency-bound, and a load that waits on
+  ``restrict_residual_packed``, ``prolong_add``, ``residual_norms_cells``, and the block V-cycle's
+  ``packed_relax`` / ``packed_residual``): a launch there is latency-bound, and a load that waits on
   another (the active flag, then the mask, then the neighbours) costs a round trip to L2 (8 / 16 % of a frame's
   graph at 120^2 / 256^2 on an H200, 2026-12-13).
+* on CUDA the reductions over every cell (residual norms, region statistics) launch at most
+  ``_REDUCE_BLOCKS_PER_SM`` blocks an SM, each thread adding its cells in a fixed order, and the kernels whose
+  heavy path is rare (a cut cell's row beside plain cells) are built with a register cap
+  (``kernels.poisson.CAPPED_REGISTERS``), so an SM holds enough threads to hide the plain cells' loads; CUDA smooths
+  with V(1,1), the CPU with V(2,2) (``PoissonConfig.pre_smooth`` / ``post_smooth`` None).
 
 The convergence loop is a ``wp.capture_while`` on a device flag (checked on the host each V-cycle on the CPU).
 
