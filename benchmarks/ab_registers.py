@@ -43,14 +43,14 @@ def cases(psf):
         "shift_initial_guess": (kp.shift_initial_guess, dict(
             dim=top.u.shape, inputs=[top.nx, psf._u_prev, top.phi, psf._forcing, psf._forcing_prev, psf._frame],
             outputs=[top.u])),
-        "sweep_packed": (kp.sweep_packed, dict(dim=half, inputs=[0, wp.float64(1.0), top.regular, *top.packed,
-                                                                 top.rhs, psf._active], outputs=[top.u])),
-        "restrict_residual_packed": (kp.restrict_residual_packed, dict(
-            dim=lev1.u.shape, inputs=[top.regular, *top.packed, top.u, top.rhs], outputs=[lev1.rhs, lev1.u])),
         "prolong_add": (kp.prolong_add, dict(dim=top.u.shape, inputs=[wp.float64(1.0), lev1.u, psf._dirichlet,
                                                                       psf._active], outputs=[top.u])),
     }
-    if top.packed is not None:
+    if top.packed is not None:  # the finest level relaxed by per-cell launches on packed rows
+        out["sweep_packed"] = (kp.sweep_packed, dict(dim=half, inputs=[0, wp.float64(1.0), top.regular, *top.packed,
+                                                                       top.rhs, psf._active], outputs=[top.u]))
+        out["restrict_residual_packed"] = (kp.restrict_residual_packed, dict(
+            dim=lev1.u.shape, inputs=[top.regular, *top.packed, top.u, top.rhs], outputs=[lev1.rhs, lev1.u]))
         out["pack_block_level"] = (kp.pack_block_level, dict(
             dim=top.u.shape, inputs=[0, s_min, top.phi, *psf._arms(top), psf._dirichlet, 1, top.regular],
             outputs=list(top.packed)))

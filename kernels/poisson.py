@@ -2021,7 +2021,9 @@ def packed_residual(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), 
     """``row_residual`` of the packed row at ``slot`` of a level stored row-major (``nx`` cells a row) in the 1-D
     arrays (``packed_sum_of``; W = ``D[slot]``, 0: pinned). Every load
     comes before the first branch (the block V-cycle's passes wait on their loads): the neighbours at indices
-    clamped to the storage, which ``packed_sum_of`` drops where the row has no link."""
+    clamped to the storage. Where the row has no link that value may be another row's, another level's, or a
+    cell of the colour being relaxed (another thread may be writing it): only ``packed_sum_of`` replacing it by 0
+    (not multiplying it by a 0 weight, which would let a NaN or inf through) keeps it out of the result."""
     last = U.shape[0] - 1
     W = D[slot]
     c = R[slot]

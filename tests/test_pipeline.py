@@ -193,16 +193,26 @@ def test_stage_profile_puts_every_launch_of_a_frame_in_a_stage(device):
     assert rec["cycles"] >= 1
 
 
-def test_bench_pipeline_times_the_graphs_of_its_own_frames(device):
+def test_bench_pipeline_times_the_graphs_of_its_own_frames(device, monkeypatch):
     """On CUDA ``graph`` / ``cold_graph`` are the device times of the timed frames themselves (one per frame,
     each inside that frame's wall time), not replays of one captured frame, which would solve a converged field
-    again; the CPU has no graph and reports none."""
-    from layered_safety.bench import bench_pipeline
+    again; every graph they replay (both buffer parities, warm and cold) is captured in the warm-up, so no timed
+    frame includes a capture. The CPU has no graph and reports none."""
+    from layered_safety import bench
 
-    rec = bench_pipeline(device, 48, 40, 2, 3000, frames=4, warmup=1, bandwidth=1e11)
+    captured = []
+    timer = bench.frame_graph_timer
+
+    def spy(pipe):
+        captured.append(set(pipe._graphs))
+        return timer(pipe)
+
+    monkeypatch.setattr(bench, "frame_graph_timer", spy)
+    rec = bench.bench_pipeline(device, 48, 40, 2, 3000, frames=4, warmup=1, bandwidth=1e11)
     if not wp.get_device(device).is_cuda:
-        assert "graph" not in rec and "stages" not in rec
+        assert "graph" not in rec and "stages" not in rec and captured == []
         return
+    assert captured == [{(0, False), (1, False), (0, True), (1, True)}]
     assert rec["graph"]["n"] == rec["wall"]["n"] == 4 and rec["cold_graph"]["n"] == rec["cold_wall"]["n"] == 3
     assert 0.0 < rec["graph"]["median_ms"] <= rec["wall"]["median_ms"]
     assert 0.0 < rec["cold_graph"]["median_ms"] <= rec["cold_wall"]["median_ms"]

@@ -912,8 +912,9 @@ def test_packed_kernels_are_the_row_kernels(device, li):
 @pytest.mark.parametrize("border", ["dirichlet", "neumann"])
 def test_prolongation_inside_the_first_sweep_is_prolong_then_sweep(device, border):
     """``sweep_packed_corrected`` (colour 0 then 1) = ``prolong_add`` then one ``sweep_packed`` sweep, bit for bit,
-    on a level with cut, pinned and plain cells and odd coarse sizes at the border (mirror signs), with a world that
-    is inactive (left as it was by both)."""
+    on a level with cut, pinned and plain cells and coarse cells at both borders (mirror signs), on rows packed off
+    the plain-cell mask only (the plain cells' rows NaN: never read), with a world that is inactive (left as it was
+    by both)."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kpois
@@ -933,13 +934,13 @@ def test_prolongation_inside_the_first_sweep_is_prolong_then_sweep(device, borde
     plain = wp.zeros(top.u.shape, dtype=wp.uint8, device=device)
     wp.launch(kpois.mark_regular, dim=top.u.shape, device=device, inputs=[nx, top.phi, *psf._arms(top)],
               outputs=[plain])
-    rows = wp.zeros((n, K, nx * ny), dtype=wp.vec4d, device=device)
-    diag = wp.zeros((n, K, nx * ny), dtype=wp.float64, device=device)
+    rows = wp.full((n, K, nx * ny), wp.vec4d(*([np.nan] * 4)), dtype=wp.vec4d, device=device)
+    diag = wp.full((n, K, nx * ny), np.nan, dtype=wp.float64, device=device)
     wp.launch(kpois.pack_block_level, dim=top.u.shape, device=device,
               inputs=[0, s_min, top.phi, *psf._arms(top), psf._dirichlet, 1, plain], outputs=[rows, diag])
     d = diag.numpy().reshape(top.u.shape)
     off = plain.numpy() != 1
-    assert (d[off] == 0).any() and (d[off] != 4).any() and (~off).any()
+    assert (d[off] == 0).any() and (d[off] != 4).any() and (~off).any() and np.isnan(d[~off]).all()
     active = wp.array([1, 0], dtype=int, device=device)
     e = wp.array(rng.normal(size=coarse.u.shape), dtype=wp.float64, device=device)
     u0 = rng.normal(size=top.u.shape)

@@ -129,14 +129,15 @@ def frame_graph_timer(pipe):
     """From now on CUDA events bracket each replay of ``pipe``'s frame graph (a CUDA
     :class:`~layered_safety.pipeline.PerceptionPipeline`): returns a function giving the device time of the last
     frame's replay, seconds (valid once that frame has synchronised). The frames are the caller's own, each with
-    its own cloud and warm start, unlike :func:`time_graph`'s replays of one captured frame."""
+    its own cloud and warm start, unlike :func:`time_graph`'s replays of one captured frame. The events bracket the
+    graph's launch only: a frame whose graph is captured first is timed without the capture."""
     device = pipe.device
     start, end = wp.Event(device, enable_timing=True), wp.Event(device, enable_timing=True)
-    replay = pipe._replay
 
     def timed_replay():
+        graph = pipe._frame_graph()
         device.stream.record_event(start)
-        replay()
+        wp.capture_launch(graph)
         device.stream.record_event(end)
 
     pipe._replay = timed_replay
@@ -297,6 +298,13 @@ def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, fr
     src = _Frames(clouds)
     t0 = time.perf_counter()
     for _ in range(warmup):
+        pipe.update(*src.next())
+    # A cold frame of each buffer parity, then warm ones again: every graph the timed frames replay is captured
+    # (graphs are keyed by (parity, cold start)), so no timed frame pays for a capture.
+    for _ in range(2):
+        pipe.poisson.reset()
+        pipe.update(*src.next())
+    for _ in range(max(warmup, 2)):
         pipe.update(*src.next())
     wp.synchronize_device(device)
     warm_s = time.perf_counter() - t0

@@ -560,7 +560,8 @@ class PoissonConfig:
     """SOR sweeps between two residual checks."""
     pre_smooth: int | None = None
     """Multigrid pre-smoothing red-black Gauss-Seidel sweeps per level. None: the device's default
-    (``smoothing_for``), V(1,1) on CUDA and V(2,2) on the CPU. Measured 2026-12-13 on the bench sequence (20 k
+    (``smoothing_for``), V(1,1) on CUDA and V(2,2) on the CPU (the faster with ``cpu_threads=2``, the setting that
+    meets the CPU's 50 ms; on one CPU thread V(1,1) is ~3 % faster). Measured 2026-12-13 on the bench sequence (20 k
     points): V(1,1) takes 8 V-cycles a frame instead of 6 and is faster on CUDA (H100 frame graph 1.10 vs 1.12 ms at
     120 x 120 x 18, 3.64 vs 3.89 ms at 256 x 256 x 32, 19.2 vs 21.3 ms at 512 x 512 x 64) and on one CPU thread
     (63.6 vs 65.6 ms), slower with ``cpu_threads=2`` (59.9 vs 55.4 ms; each V-cycle's launches pay the shards'

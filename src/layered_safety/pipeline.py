@@ -176,6 +176,10 @@ class PerceptionPipeline:
         if not self.use_graph:
             self._launch()
             return
+        wp.capture_launch(self._frame_graph())
+
+    def _frame_graph(self):
+        """This frame's captured graph (captured on first use of its key)."""
         key = (self.mapper._cur, bool(getattr(self.poisson, "_cold_start", False)))
         graph = self._graphs.get(key)
         if graph is None:
@@ -186,4 +190,4 @@ class PerceptionPipeline:
             with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
                 self._launch()
             graph = self._graphs[key] = capture.graph
-        wp.capture_launch(graph)
+        return graph

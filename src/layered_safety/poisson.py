@@ -196,8 +196,9 @@ sweep prolongs five values (90 registers against the plain sweep's 32): 419 us a
 _REDUCE_BLOCKS_PER_SM = 4
 """On CUDA, blocks of ``_BLOCK_DIM`` threads per SM of the device that the reductions over every cell (residual
 norms, region statistics) launch at most, in all: on a larger grid each thread adds several cells, so the block
-reductions and the partial sums stay few (``_reduce_blocks``). 4: what fits an SM at once under the kernels'
-register cap (4 x 256 threads x 64 registers = 65536). H100, 2026-12-13, frame graph with 4 / 8 / 16 / one cell a
+reductions and the partial sums stay few (``_reduce_blocks``). The sums are the same bits every run on one card
+model; their last bits depend on the count of SMs (the cells each thread adds). 4: what fits an SM at once under
+the kernels' register cap (4 x 256 threads x 64 registers = 65536). H100, 2026-12-13, frame graph with 4 / 8 / 16 / one cell a
 thread: 1.102 / 1.123 / 1.122 / 1.123 ms at 120 x 120 x 18, 3.868 / 3.894 / 3.951 / 4.287 ms at 256 x 256 x 32,
 21.32 / 21.28 / 21.29 / 24.77 ms at 512 x 512 x 64 (before the register cap)."""
 _SCATTER_LANES = 2048
