@@ -206,6 +206,20 @@ def stencil_fine(phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64), 
 
 
 @wp.func
+def clamped_neighbours(iy: int, ix: int, ny: int, nx: int):
+    """(-x, +x) columns and (-y, +y) rows of cell (iy, ix)'s neighbours, clamped to the grid: the kernels that load
+    every value before their first branch read there, and an edge cell's row ignores the clamped one."""
+    return wp.max(ix - 1, 0), wp.min(ix + 1, nx - 1), wp.max(iy - 1, 0), wp.min(iy + 1, ny - 1)
+
+
+@wp.func
+def sor_value(old: wp.float64, S: wp.float64, b: wp.float64, W: wp.float64, omega: wp.float64):
+    """The SOR update of one unpinned row S - W h = b: old + omega ((S - b) / W - old) (every Warp form of the
+    sweeps; the C++ rows spell it out in the same order)."""
+    return old + omega * ((S - b) / W - old)
+
+
+@wp.func
 def relax_cell(omega: wp.float64, s_min: wp.float64, phi: wp.array4d(dtype=float), arms: wp.array4d(dtype=wp.vec4),
                use_arms: int, rhs: wp.array4d(dtype=wp.float64), dirichlet: int, u: wp.array4d(dtype=wp.float64),
                w: int, k: int, iy: int, ix: int):
@@ -214,8 +228,7 @@ def relax_cell(omega: wp.float64, s_min: wp.float64, phi: wp.array4d(dtype=float
     if pinned == 1:
         u[w, k, iy, ix] = wp.float64(0.0)
     else:
-        old = u[w, k, iy, ix]
-        u[w, k, iy, ix] = old + omega * ((S - rhs[w, k, iy, ix]) / W - old)
+        u[w, k, iy, ix] = sor_value(u[w, k, iy, ix], S, rhs[w, k, iy, ix], W, omega)
 
 
 @wp.kernel
@@ -273,6 +286,20 @@ def packed_value_residual(reg: wp.uint8, rows: wp.array3d(dtype=wp.vec4d), diag:
     if W == wp.float64(0.0):
         return -uc
     return b - (packed_sum_of(rows[w, k, i], ul, ur, ud, uu) - W * uc)
+
+
+@wp.func
+def packed_relaxed(reg: wp.uint8, rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=wp.float64), w: int,
+                   k: int, i: int, b: wp.float64, old: wp.float64, ul: wp.float64, ur: wp.float64, ud: wp.float64,
+                   uu: wp.float64, omega: wp.float64):
+    """The SOR value of cell ``i`` (row-major) of a per-cell level on its mask byte and u values already loaded
+    (``sweep_packed``; pinned: 0); the packed row is read only for a cell off the plain-cell mask."""
+    if reg == wp.uint8(1):
+        return sor_value(old, ul + ur + ud + uu, b, wp.float64(4.0), omega)
+    W = diag[w, k, i]
+    if W == wp.float64(0.0):
+        return W
+    return sor_value(old, packed_sum_of(rows[w, k, i], ul, ur, ud, uu), b, W, omega)
 
 
 @wp.kernel
@@ -423,24 +450,16 @@ def sweep_packed(
     # indices (an edge cell is never plain, and its packed row gives an unlinked arm weight 0).
     act = active[w]
     reg = regular[w, k, iy, ix]
+    jl, jr, jd, ju = clamped_neighbours(iy, ix, u_out.shape[2], nx)
     old = u_out[w, k, iy, ix]
-    ul = u_out[w, k, iy, wp.max(ix - 1, 0)]
-    ur = u_out[w, k, iy, wp.min(ix + 1, nx - 1)]
-    ud = u_out[w, k, wp.max(iy - 1, 0), ix]
-    uu = u_out[w, k, wp.min(iy + 1, u_out.shape[2] - 1), ix]
+    ul = u_out[w, k, iy, jl]
+    ur = u_out[w, k, iy, jr]
+    ud = u_out[w, k, jd, ix]
+    uu = u_out[w, k, ju, ix]
     b = rhs[w, k, iy, ix]
     if act == 0:
         return
-    if reg == wp.uint8(1):
-        S = ul + ur + ud + uu
-        u_out[w, k, iy, ix] = old + omega * ((S - b) / wp.float64(4.0) - old)
-        return
-    W = diag[w, k, iy * nx + ix]
-    if W == wp.float64(0.0):
-        u_out[w, k, iy, ix] = W
-        return
-    S = packed_sum_of(rows[w, k, iy * nx + ix], ul, ur, ud, uu)
-    u_out[w, k, iy, ix] = old + omega * ((S - b) / W - old)
+    u_out[w, k, iy, ix] = packed_relaxed(reg, rows, diag, w, k, iy * nx + ix, b, old, ul, ur, ud, uu, omega)
 
 
 # The CPU's row loops on packed rows, in C++ (``kernels.native``).
@@ -540,7 +559,7 @@ def sweep_slices(
                     if regular[w, k, iy, ix] == wp.uint8(1):
                         old = u_out[w, k, iy, ix]
                         S = u_out[w, k, iy, ix - 1] + u_out[w, k, iy, ix + 1] + u_out[w, k, iy - 1, ix] + u_out[w, k, iy + 1, ix]
-                        u_out[w, k, iy, ix] = old + omega * ((S - rhs[w, k, iy, ix]) / wp.float64(4.0) - old)
+                        u_out[w, k, iy, ix] = sor_value(old, S, rhs[w, k, iy, ix], wp.float64(4.0), omega)
                     else:
                         relax_cell(omega, s_min, phi, arms, use_arms, rhs, d, u_out, w, k, iy, ix)
 
@@ -752,10 +771,7 @@ def residual_norms_cells(
         ix = rem - iy * nx
         # Every value the row may need is loaded before the first branch (as in sweep_packed): neighbours at
         # clamped indices, which the row ignores at the grid's edge.
-        jl = wp.max(ix - 1, 0)
-        jr = wp.min(ix + 1, nx - 1)
-        jd = wp.max(iy - 1, 0)
-        ju = wp.min(iy + 1, ny - 1)
+        jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
         d = dirichlet[w, k]
         p = phi[w, k, iy, ix]
         ql = phi[w, k, iy, jl]
@@ -1061,10 +1077,7 @@ def sweep_packed_corrected(
     act = active[w]
     d = dirichlet[w, k]
     reg = regular[w, k, iy, ix]
-    jl = wp.max(ix - 1, 0)
-    jr = wp.min(ix + 1, nx - 1)
-    jd = wp.max(iy - 1, 0)
-    ju = wp.min(iy + 1, ny - 1)
+    jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
     old = corrected(u_out[w, k, iy, ix], scale, e, d, w, k, iy, ix)
     ul = u_out[w, k, iy, jl]
     ur = u_out[w, k, iy, jr]
@@ -1078,16 +1091,7 @@ def sweep_packed_corrected(
     b = rhs[w, k, iy, ix]
     if act == 0:
         return
-    if reg == wp.uint8(1):
-        S = ul + ur + ud + uu
-        u_out[w, k, iy, ix] = old + omega * ((S - b) / wp.float64(4.0) - old)
-        return
-    W = diag[w, k, iy * nx + ix]
-    if W == wp.float64(0.0):
-        u_out[w, k, iy, ix] = W
-        return
-    S = packed_sum_of(rows[w, k, iy * nx + ix], ul, ur, ud, uu)
-    u_out[w, k, iy, ix] = old + omega * ((S - b) / W - old)
+    u_out[w, k, iy, ix] = packed_relaxed(reg, rows, diag, w, k, iy * nx + ix, b, old, ul, ur, ud, uu, omega)
 
 
 @wp.func_native(SLICE_ROWS + """
@@ -2016,23 +2020,24 @@ def row_weights(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp
 
 
 @wp.func
+def packed_row_values(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
+                      B: wp.array(dtype=wp.float64), slot: int, nx: int):
+    """(W, the row's weights, u, its four neighbours' u (-x, +x, -y, +y), b) of the packed row at ``slot`` of a
+    level stored row-major (``nx`` cells a row) in the 1-D arrays, all loaded before any branch (the block
+    V-cycle's passes wait on their loads): the neighbours at indices clamped to the storage. Where the row has no
+    link that value may be another row's, another level's, or a cell of the colour being relaxed (another thread
+    may be writing it): only ``packed_sum_of`` replacing it by 0 (not multiplying it by a 0 weight, which would let
+    a NaN or inf through) keeps it out of the result."""
+    last = U.shape[0] - 1
+    return (D[slot], R[slot], U[slot], U[wp.max(slot - 1, 0)], U[wp.min(slot + 1, last)], U[wp.max(slot - nx, 0)],
+            U[wp.min(slot + nx, last)], B[slot])
+
+
+@wp.func
 def packed_residual(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
                     B: wp.array(dtype=wp.float64), slot: int, nx: int):
-    """``row_residual`` of the packed row at ``slot`` of a level stored row-major (``nx`` cells a row) in the 1-D
-    arrays (``packed_sum_of``; W = ``D[slot]``, 0: pinned). Every load
-    comes before the first branch (the block V-cycle's passes wait on their loads): the neighbours at indices
-    clamped to the storage. Where the row has no link that value may be another row's, another level's, or a
-    cell of the colour being relaxed (another thread may be writing it): only ``packed_sum_of`` replacing it by 0
-    (not multiplying it by a 0 weight, which would let a NaN or inf through) keeps it out of the result."""
-    last = U.shape[0] - 1
-    W = D[slot]
-    c = R[slot]
-    uc = U[slot]
-    ul = U[wp.max(slot - 1, 0)]
-    ur = U[wp.min(slot + 1, last)]
-    ud = U[wp.max(slot - nx, 0)]
-    uu = U[wp.min(slot + nx, last)]
-    b = B[slot]
+    """``row_residual`` of the packed row at ``slot`` (``packed_row_values``, ``packed_sum_of``; W = 0: pinned)."""
+    W, c, uc, ul, ur, ud, uu, b = packed_row_values(R, D, U, B, slot, nx)
     if W == wp.float64(0.0):
         return -uc
     return b - (packed_sum_of(c, ul, ur, ud, uu) - W * uc)
@@ -2085,21 +2090,13 @@ def block_barrier(flag: Any):
 @wp.func
 def packed_relax(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
                  B: wp.array(dtype=wp.float64), slot: int, nx: int, om: wp.float64):
-    """SOR update of the packed row at ``slot`` in place (``relax_cell``'s arithmetic; W = 0: pinned, u = 0), its
-    loads first as in ``packed_residual``."""
-    last = U.shape[0] - 1
-    W = D[slot]
-    c = R[slot]
-    old = U[slot]
-    ul = U[wp.max(slot - 1, 0)]
-    ur = U[wp.min(slot + 1, last)]
-    ud = U[wp.max(slot - nx, 0)]
-    uu = U[wp.min(slot + nx, last)]
-    b = B[slot]
+    """SOR update of the packed row at ``slot`` in place (``relax_cell``'s arithmetic on ``packed_row_values``;
+    W = 0: pinned, u = 0)."""
+    W, c, old, ul, ur, ud, uu, b = packed_row_values(R, D, U, B, slot, nx)
     if W == wp.float64(0.0):
         U[slot] = W
     else:
-        U[slot] = old + om * ((packed_sum_of(c, ul, ur, ud, uu) - b) / W - old)
+        U[slot] = sor_value(old, packed_sum_of(c, ul, ur, ud, uu), b, W, om)
 
 
 @wp.func
@@ -2544,7 +2541,7 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
                             if pinned == 1:
                                 v = zero
                             else:
-                                v = v + omega * ((S - B[c]) / W - v)
+                                v = sor_value(v, S, B[c], W, omega)
                     U[slot] = v
         R = wp.tile_zeros(shape=TILE_SLOTS, dtype=wp.float64, storage="shared")
         r2 = zero

@@ -261,7 +261,7 @@ def _reduce_blocks(device, cells: int, groups: int) -> int:
     cell a thread where that fits in ``_REDUCE_BLOCKS_PER_SM`` blocks an SM in all, else that many blocks (at least
     one a group), each thread adding several cells."""
     full = -(-cells // _BLOCK_DIM)
-    budget = _REDUCE_BLOCKS_PER_SM * max(int(getattr(device, "sm_count", 0) or 0), 1)
+    budget = _REDUCE_BLOCKS_PER_SM * max(device.sm_count, 1)
     return max(1, min(full, budget // max(groups, 1)))
 
 
@@ -1141,7 +1141,7 @@ class PoissonSafetyFunction:
     def _fused_prolong(self, level: _Level) -> bool:
         """Whether ``level``'s prolongation runs inside its first post-smoothing sweep (``sweep_packed_corrected``:
         CUDA's per-cell levels on packed rows, where ``_FUSED_PROLONG`` says so)."""
-        return (_FUSED_PROLONG and level.packed is not None and not self._cpu_rows)
+        return _FUSED_PROLONG and level.packed is not None and not self._cpu_rows
 
     def _relax(self, level: _Level | None, sweeps: int, omega: float, correction: _Level | None = None) -> None:
         """``sweeps`` red-black SOR sweeps of ``level`` (None: the finest) with relaxation ``omega``; with
