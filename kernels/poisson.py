@@ -1688,8 +1688,8 @@ def assemble_rhs(
         rhs_out[w, k, iy, ix] = wp.float64(resolution) * wp.float64(resolution) * f
 
 
-@wp.kernel
-def check_convergence(
+@wp.func
+def convergence_check(
     # In:
     tolerance: wp.float64,
     mg_sweeps: int,
@@ -1711,7 +1711,9 @@ def check_convergence(
 ):
     """After one chunk (a V-cycle or ``check_every`` SOR sweeps): per-world relative residual and active flag
     (``r2`` and ``b2`` are read and zeroed), then the loop state [continue, mode (1 multigrid, 0 SOR), sweeps,
-    cycles, fallback, slow cycles, cycles at the last check, checks in the loop].
+    cycles, fallback, slow cycles, cycles at the last check, checks in the loop]; ``mode_out[0]`` = 1 while the
+    multigrid loop goes on (continue and multigrid: the condition of the solver's first loop; the SOR loop after it
+    runs while ``state_out[0]``).
     Multigrid falls back to SOR after ``slow_limit`` cycles in a row that shrink the worst residual by less than
     ``slow_ratio`` (or grow it).
 
@@ -1725,7 +1727,7 @@ def check_convergence(
     (the error's smoothest part remains), so the estimate errs towards checking early; the loop still stops only
     at a check, on the residual of the iterate it returns.
     Does nothing once the loop has ended (``state_out[0]`` = 0: a chunk of several cycles, see
-    ``poisson._CYCLES_PER_CHECK``). Launch with dim 1."""
+    ``poisson._CYCLES_PER_CHECK``). One thread (``check_convergence``, ``reduce_check_convergence``)."""
     if state_out[0] == 0:
         return
     nw = r2.shape[0]
@@ -1791,7 +1793,75 @@ def check_convergence(
     state_out[6] = state_out[3]
     state_out[7] = state_out[7] + 1
     state_out[0] = go
-    mode_out[0] = state_out[1]
+    mode_out[0] = go * state_out[1]  # the multigrid loop's condition (the SOR loop's is state_out[0])
+
+
+@wp.kernel
+def check_convergence(
+
+    # In:
+    tolerance: wp.float64,
+    mg_sweeps: int,
+    sor_sweeps: int,
+    max_sweeps: int,
+    max_cycles: int,
+    slow_ratio: wp.float64,
+    slow_limit: int,
+    max_skip: int,
+    min_rate: wp.float64,
+    r2: wp.array(dtype=wp.float64),
+    b2: wp.array(dtype=wp.float64),
+    # Out:
+    state_out: wp.array(dtype=int),
+    rel_out: wp.array(dtype=wp.float64),
+    active_out: wp.array(dtype=int),
+    mode_out: wp.array(dtype=int),
+    skip_out: wp.array(dtype=int),
+):
+    """``convergence_check`` after one chunk (its norms already in ``r2`` / ``b2``). Launch with dim 1."""
+    convergence_check(tolerance, mg_sweeps, sor_sweeps, max_sweeps, max_cycles, slow_ratio, slow_limit, max_skip, min_rate, r2, b2, state_out, rel_out, active_out, mode_out, skip_out)
+
+
+@wp.kernel
+def reduce_check_convergence(
+    parts: wp.array3d(dtype=wp.float64),
+
+    # In:
+    tolerance: wp.float64,
+    mg_sweeps: int,
+    sor_sweeps: int,
+    max_sweeps: int,
+    max_cycles: int,
+    slow_ratio: wp.float64,
+    slow_limit: int,
+    max_skip: int,
+    min_rate: wp.float64,
+    r2: wp.array(dtype=wp.float64),
+    b2: wp.array(dtype=wp.float64),
+    # Out:
+    state_out: wp.array(dtype=int),
+    rel_out: wp.array(dtype=wp.float64),
+    active_out: wp.array(dtype=int),
+    mode_out: wp.array(dtype=int),
+    skip_out: wp.array(dtype=int),
+):
+    """``reduce_norms`` of ``residual_norms_cells``' partials into ``r2`` / ``b2`` (skipped while ``skip_out[0]`` >
+    0), then ``convergence_check`` by thread 0: one launch instead of two a check (CUDA). Launch with
+    ``wp.launch_tiled`` over [1]."""
+    _one, lane = wp.tid()
+    if skip_out[0] == 0:  # the same for every thread of the block
+        for w in range(parts.shape[0]):
+            sr = wp.float64(0.0)
+            sb = wp.float64(0.0)
+            for b in range(lane, parts.shape[1], wp.block_dim()):
+                sr += parts[w, b, 0]
+                sb += parts[w, b, 1]
+            wp.tile_atomic_add(r2, wp.tile_sum(wp.tile(sr)), offset=w)
+            wp.tile_atomic_add(b2, wp.tile_sum(wp.tile(sb)), offset=w)
+    flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
+    block_barrier(flag)  # the sums are in r2 / b2 for thread 0
+    if lane == 0:
+        convergence_check(tolerance, mg_sweeps, sor_sweeps, max_sweeps, max_cycles, slow_ratio, slow_limit, max_skip, min_rate, r2, b2, state_out, rel_out, active_out, mode_out, skip_out)
 
 
 @wp.kernel
@@ -1834,7 +1904,7 @@ def start_solve(
     state_out[5] = 0
     state_out[6] = cycles0
     state_out[7] = 0
-    mode_out[0] = use_multigrid
+    mode_out[0] = go * use_multigrid
     skip_out[0] = 0
 
 

@@ -1,6 +1,7 @@
 """Poisson safety function: the discrete system against scipy spsolve, a manufactured solution, the lifted
 geometry, signs, time derivative and warm start, bad input. References are written plainly here."""
 
+import functools
 import math
 
 import numpy as np
@@ -1677,11 +1678,12 @@ def test_assemble_rhs_on_the_plain_cell_mask_equals_the_full_rows(device):
     assert top.regular.numpy().any() and np.any(out[0] == 0.0) and np.all(out[0] != 7.0)
 
 
-def _check(device, rel_prev, rel, cycles_done, interval, checks, skip=0, sweeps=None, max_sweeps=20000,
-           max_cycles=200, max_skip=8):
+def _check_once(device, rel_prev, rel, cycles_done, interval, checks, skip=0, sweeps=None, max_sweeps=20000,
+           max_cycles=200, max_skip=8, fused=False):
     """One ``check_convergence`` of a one-world multigrid loop: the previous check's residual ``rel_prev`` after
-    ``cycles_done - interval`` V-cycles, this one's ``rel`` after ``cycles_done`` (4 sweeps each). Returns
-    (state, rel, active, skip) after it."""
+    ``cycles_done - interval`` V-cycles, this one's ``rel`` after ``cycles_done`` (4 sweeps each). ``fused``: the
+    CUDA form, ``reduce_check_convergence``, whose norms come as 300 per-block partials (||r||^2 in the last one,
+    ||b||^2 = 1 spread over the first three; exact sums). Returns (state, rel, active, skip) after it."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kp
@@ -1691,18 +1693,34 @@ def _check(device, rel_prev, rel, cycles_done, interval, checks, skip=0, sweeps=
     state = wp.array([1, 1, sweeps, done, 0, 0, cycles_done - interval, checks], dtype=int, device=device)
     arrays = [wp.array([rel * rel], dtype=wp.float64, device=device), wp.array([1.0], dtype=wp.float64, device=device)]
     out = [state, wp.array([rel_prev], dtype=wp.float64, device=device), wp.array([1], dtype=int, device=device),
-           wp.array([1], dtype=int, device=device), wp.array([skip], dtype=int, device=device)]
-    wp.launch(kp.check_convergence, dim=1, device=device,
-              inputs=[wp.float64(1e-6), 4, 20, max_sweeps, max_cycles, wp.float64(0.7), 2, max_skip, wp.float64(2.0),
-                      *arrays], outputs=out)
+           wp.array([1], dtype=int, device=device),
+           wp.array([skip], dtype=int, device=device)]
+    inputs = [wp.float64(1e-6), 4, 20, max_sweeps, max_cycles, wp.float64(0.7), 2, max_skip, wp.float64(2.0)]
+    if fused:
+        parts = np.zeros((1, 300, 2))
+        parts[0, -1, 0] = rel * rel
+        parts[0, :3, 1] = (0.5, 0.25, 0.25)
+        arrays = [wp.zeros(1, dtype=wp.float64, device=device) for _ in range(2)]
+        bd = 256 if wp.get_device(device).is_cuda else 1  # Warp runs blocks of one thread on the CPU
+        wp.launch_tiled(kp.reduce_check_convergence, dim=(1,), block_dim=bd, device=device,
+                        inputs=[wp.array(parts, dtype=wp.float64, device=device), *inputs, *arrays], outputs=out)
+    else:
+        wp.launch(kp.check_convergence, dim=1, device=device, inputs=[*inputs, *arrays], outputs=out)
+    if fused or not skip:  # read and zeroed, or (fused, skipped) never added
+        assert arrays[0].numpy()[0] == 0.0 and arrays[1].numpy()[0] == 0.0
+    # the multigrid loop's condition: it goes on while the solve does, as multigrid
+    assert out[3].numpy()[0] == out[0].numpy()[0] * out[0].numpy()[1]
     return out[0].numpy(), out[1].numpy()[0], out[2].numpy()[0], out[4].numpy()[0]
 
 
-def test_check_convergence_skips_what_the_rate_predicts_within_its_caps(device):
+@pytest.mark.parametrize("fused", [False, True])
+def test_check_convergence_skips_what_the_rate_predicts_within_its_caps(device, fused):
     """The skip count of ``check_convergence``: n - 1 for the n V-cycles the last interval's rate says the tolerance
     still needs, at most twice that interval, ``max_skip``, short of the sweep and cycle caps; none at the loop's
     first check, below the minimum rate, or while the residual grows; a skipped cycle is only counted; a stall over a
-    skipped interval counts each of its cycles as slow (the SOR fallback)."""
+    skipped interval counts each of its cycles as slow (the SOR fallback). The same with the norms' reduction in the
+    check's launch (``fused``, CUDA's form)."""
+    _check = functools.partial(_check_once, fused=fused)
     # rate 10 after one cycle, 2e-3 -> 1e-6 needs 4 more (log 2000 / log 10 = 3.3): 3, capped at 2 x 1
     state, rel, active, skip = _check(device, 2e-2, 2e-3, cycles_done=2, interval=1, checks=1)
     assert skip == 2 and rel == 2e-3 and active == 1 and state[0] == 1 and tuple(state[6:]) == (2, 2)

@@ -168,8 +168,8 @@ _SLOW_LIMIT = 2
 """... and this many slow cycles in a row switch the solve to SOR."""
 _CYCLES_PER_CHECK = 1
 """V-cycles (each with its residual norms and check) per iteration of the convergence loop's
-``capture_while``: more amortise the loop's conditional node over several cycles, at the cost of up to this many
-minus one no-op cycles after convergence."""
+multigrid loop's ``capture_while``: more amortise the loop's conditional node over several cycles; the later ones
+of an iteration sit in a ``capture_if`` on the loop's condition (convergence or an SOR fallback skips them)."""
 _BLOCK_CELLS = {"cuda": 1024, "cpu": 0}
 """By device kind: the coarse end of the hierarchy, from the first level of at most this many cells per slice
 down, runs as one block V-cycle per launch, one thread block per (world, slice). A value at least the finest
@@ -885,7 +885,12 @@ class PoissonSafetyFunction:
         if self._gcr is not None:
             self._gcr_cycles0 = int(fmg)
             self._krylov_start()
-        wp.capture_while(self._state[:1], self._solve_chunk)  # the condition must be one int (state[0])
+        # Two loops, each on one int: V-cycles (or GCR iterations) while the multigrid goes on (``_mode``), then SOR
+        # sweeps while the solve goes on (``_state[0]``: the "sor" solver, or the multigrid's fallback; no iteration
+        # after a converged multigrid). One conditional node an iteration: a ``capture_if`` between the two bodies
+        # inside one loop cost ~9 us an iteration on an H100 (benchmarks/bench_graph_conditionals.py).
+        wp.capture_while(self._mode, self._solve_chunk, multigrid=True)
+        wp.capture_while(self._state[:1], self._solve_chunk, multigrid=False)
 
         # dh/dt, then the packed derivatives (these read neighbouring slices: each shard reads every slice of dh/dt
         # once all are written, and writes its own).
@@ -1083,27 +1088,40 @@ class PoissonSafetyFunction:
                   inputs=[wp.float64(self._correction_scale), coarse.u, self._dirichlet, self._active],
                   outputs=[lev.u])
 
-    def _solve_chunk(self) -> None:
-        """The body of the convergence loop: ``_CYCLES_PER_CHECK`` times a V-cycle (or an SOR chunk), the residual
-        norms and the check (which does nothing once the loop has ended, and ends it with every world inactive,
-        so the chunk's later cycles leave h as it is: the kernels that write it return at once for an inactive
-        world)."""
-        for _ in range(_CYCLES_PER_CHECK):
-            self._solve_step()
+    def _solve_chunk(self, multigrid: bool) -> None:
+        """The body of a convergence loop (``multigrid``: the V-cycle loop, else the SOR loop): ``_CYCLES_PER_CHECK``
+        times a V-cycle (or an SOR chunk), the residual norms and the check (which does nothing once the loop has
+        ended, and ends it with every world inactive, so the chunk's later cycles leave h as it is: the kernels that
+        write it return at once for an inactive world)."""
+        self._solve_step(multigrid)
+        for _ in range(_CYCLES_PER_CHECK - 1):  # a chunk's later V-cycles only while the multigrid goes on
+            if multigrid:
+                wp.capture_if(self._mode, on_true=self._solve_step, multigrid=True)
+            else:
+                self._solve_step(False)
 
-    def _solve_step(self) -> None:
+    def _solve_step(self, multigrid: bool) -> None:
         cfg = self.config
-        wp.capture_if(self._mode, on_true=self._vcycle_top if self._gcr is None else self._gcr_step,
-                      on_false=self._sor_chunk)
+        if not multigrid:
+            self._sor_chunk()
+        elif self._gcr is None:
+            self._vcycle_top()
+        else:
+            self._gcr_step()
+        # CUDA: the norms' partials are added by the check's own launch (``reduce_check_convergence``)
+        fused_check = self.device.is_cuda and not self._fused_norms
         if not self._fused_norms:
-            self._norms(self._skip)
-        wp.launch(kpois.check_convergence, dim=1, device=self.device,
-                  inputs=[wp.float64(cfg.tolerance),
-                          cfg.pre_smooth + cfg.post_smooth if len(self._levels) > 1 else self._coarsest_sweeps,
-                          cfg.check_every,
-                          cfg.max_sweeps, cfg.max_cycles, wp.float64(self._slow_ratio), self._slow_limit,
-                          self._max_skip, wp.float64(_SKIP_MIN_RATE), self._r2, self._b2],
-                  outputs=[self._state, self._rel, self._active, self._mode, self._skip])
+            self._norms(self._skip, reduce=not fused_check)
+        inputs = [wp.float64(cfg.tolerance),
+                  cfg.pre_smooth + cfg.post_smooth if len(self._levels) > 1 else self._coarsest_sweeps,
+                  cfg.check_every, cfg.max_sweeps, cfg.max_cycles, wp.float64(self._slow_ratio), self._slow_limit,
+                  self._max_skip, wp.float64(_SKIP_MIN_RATE), self._r2, self._b2]
+        outputs = [self._state, self._rel, self._active, self._mode, self._skip]
+        if fused_check:
+            wp.launch_tiled(kpois.reduce_check_convergence, dim=(1,), block_dim=_BLOCK_DIM, device=self.device,
+                            inputs=[self._norm_parts, *inputs], outputs=outputs)
+        else:
+            wp.launch(kpois.check_convergence, dim=1, device=self.device, inputs=inputs, outputs=outputs)
 
     @property
     def _max_skip(self) -> int:
@@ -1113,9 +1131,10 @@ class PoissonSafetyFunction:
             return 0
         return self.config.max_skipped_checks
 
-    def _norms(self, skip=None) -> None:
+    def _norms(self, skip=None, reduce: bool = True) -> None:
         """Accumulate ||b - A u||^2 and ||b||^2 per world into ``_r2``/``_b2``, which ``start_solve`` and
-        ``check_convergence`` read and zero again; nothing while ``skip[0]`` > 0 (default: never skipped)."""
+        ``check_convergence`` read and zero again; nothing while ``skip[0]`` > 0 (default: never skipped). CUDA,
+        ``reduce`` False: only the per-block partials into ``_norm_parts`` (``reduce_check_convergence`` adds them)."""
         skip = self._no_skip if skip is None else skip
         if self._shards:
             for sh in self._shards:
@@ -1131,6 +1150,8 @@ class PoissonSafetyFunction:
             wp.launch_tiled(kpois.residual_norms_cells, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM,
                             device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, skip],
                             outputs=[self._norm_parts])
+            if not reduce:
+                return
             wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=dev,
                             inputs=[self._norm_parts, skip], outputs=[self._r2, self._b2])
         else:
