@@ -320,6 +320,15 @@ def restrict_residual_packed(
     packed rows of the cells off the mask after it.
     Launch over the coarse grid."""
     w, k, iy, ix = wp.tid()
+    restrict_packed_at(regular, rows, diag, u, rhs, rhs_coarse_out, u_coarse_out, w, k, iy, ix)
+
+
+@wp.func
+def restrict_packed_at(regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dtype=wp.vec4d),
+                       diag: wp.array3d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64),
+                       rhs: wp.array4d(dtype=wp.float64), rhs_coarse_out: wp.array4d(dtype=wp.float64),
+                       u_coarse_out: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int):
+    """``restrict_residual_packed``'s thread: coarse cell (w, k, iy, ix)."""
     nx = u.shape[3]
     ny = u.shape[2]
     fy = 2 * iy
@@ -441,6 +450,15 @@ def sweep_packed(
     packed row, so no thread rebuilds a cut-cell row from phi (divisions on every cut cell, every half sweep,
     and the registers of both row forms). The same values as ``sweep``. Launch over [w, k, iy, half row]."""
     w, k, iy, jx = wp.tid()
+    sweep_packed_at(color, omega, regular, rows, diag, rhs, active, u_out, w, k, iy, jx)
+
+
+@wp.func
+def sweep_packed_at(color: int, omega: wp.float64, regular: wp.array4d(dtype=wp.uint8),
+                    rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=wp.float64),
+                    rhs: wp.array4d(dtype=wp.float64), active: wp.array(dtype=int), u_out: wp.array4d(dtype=wp.float64),
+                    w: int, k: int, iy: int, jx: int):
+    """``sweep_packed``'s thread (w, k, iy, jx): cell jx of row iy's cells of colour ``color``."""
     nx = u_out.shape[3]
     ix = 2 * jx + ((iy + color) % 2)
     if ix >= nx:
@@ -737,6 +755,37 @@ def residual_norms_slices(
     wp.atomic_add(b2_out, w, slice_squares(rhs, w, k))
 
 
+@wp.func
+def cell_norm_terms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
+                    rhs: wp.array4d(dtype=wp.float64), dirichlet: wp.array2d(dtype=int), w: int, i: int):
+    """(residual, right-hand side) of the finest level's cell ``i`` (row-major over [k, iy, ix]) of world w, for
+    the residual norms (``residual_norms_cells``)."""
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    k = i // (ny * nx)
+    rem = i - k * ny * nx
+    iy = rem // nx
+    ix = rem - iy * nx
+    # Every value the row may need is loaded before the first branch (as in sweep_packed): neighbours at
+    # clamped indices, which the row ignores at the grid's edge.
+    jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
+    d = dirichlet[w, k]
+    p = phi[w, k, iy, ix]
+    ql = phi[w, k, iy, jl]
+    qr = phi[w, k, iy, jr]
+    qd = phi[w, k, jd, ix]
+    qu = phi[w, k, ju, ix]
+    uc = u[w, k, iy, ix]
+    ul = u[w, k, iy, jl]
+    ur = u[w, k, iy, jr]
+    ud = u[w, k, jd, ix]
+    uu = u[w, k, ju, ix]
+    b = rhs[w, k, iy, ix]
+    r = fine_residual_of(s_min, p, ql, qr, qd, qu, uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1),
+                         int(iy > 0), int(iy < ny - 1), d)
+    return r, b
+
+
 @wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
 def residual_norms_cells(
     # In:
@@ -765,27 +814,7 @@ def residual_norms_cells(
     r2 = wp.float64(0.0)
     b2 = wp.float64(0.0)
     for i in range(blk * wp.block_dim() + lane, K * ny * nx, parts_out.shape[1] * wp.block_dim()):
-        k = i // (ny * nx)
-        rem = i - k * ny * nx
-        iy = rem // nx
-        ix = rem - iy * nx
-        # Every value the row may need is loaded before the first branch (as in sweep_packed): neighbours at
-        # clamped indices, which the row ignores at the grid's edge.
-        jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
-        d = dirichlet[w, k]
-        p = phi[w, k, iy, ix]
-        ql = phi[w, k, iy, jl]
-        qr = phi[w, k, iy, jr]
-        qd = phi[w, k, jd, ix]
-        qu = phi[w, k, ju, ix]
-        uc = u[w, k, iy, ix]
-        ul = u[w, k, iy, jl]
-        ur = u[w, k, iy, jr]
-        ud = u[w, k, jd, ix]
-        uu = u[w, k, ju, ix]
-        b = rhs[w, k, iy, ix]
-        r = fine_residual_of(s_min, p, ql, qr, qd, qu, uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1),
-                             int(iy > 0), int(iy < ny - 1), d)
+        r, b = cell_norm_terms(s_min, phi, u, rhs, dirichlet, w, i)
         r2 += r * r
         b2 += b * b
     wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
@@ -1040,6 +1069,13 @@ def prolong_add(
     """u += scale x bilinear interpolation of the cell-centred coarse correction (``prolonged_sum``). Launch over the
     fine grid."""
     w, k, iy, ix = wp.tid()
+    prolong_at(scale, e, dirichlet, active, u_out, w, k, iy, ix)
+
+
+@wp.func
+def prolong_at(scale: wp.float64, e: wp.array4d(dtype=wp.float64), dirichlet: wp.array2d(dtype=int),
+               active: wp.array(dtype=int), u_out: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int):
+    """``prolong_add``'s thread: fine cell (w, k, iy, ix)."""
     act = active[w]
     v = corrected(u_out[w, k, iy, ix], scale, e, dirichlet[w, k], w, k, iy, ix)
     if act == 0:
@@ -2366,14 +2402,19 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
     ||b||^2 of its finest level, per slice, to ``norm_parts_out[w, k]`` (``reduce_norms`` adds them). Launch with
     ``wp.launch_tiled`` over [w, k] and ``block_dim`` threads a block (CUDA: the kernel's launch bound, so the
     compiler keeps to 65536 / block_dim registers a thread). Cached per (shape, block_dim)."""
+    return _slice_vcycle(nx0, ny0, levels, block_dim)[1]
+
+
+def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int):
+    """(``slice_vcycle_body``, ``slice_vcycle``) of ``slice_vcycle_kernel``: the function one thread block runs for one
+    (world, slice), which the grid V-cycle (``grid_vcycle_kernel``) calls too, and the kernel."""
     key = (int(nx0), int(ny0), int(levels), int(block_dim))
     if key in _SLICE_VCYCLE_KERNELS:
         return _SLICE_VCYCLE_KERNELS[key]
     NX0, NY0, LEVELS, _ = key
 
-    @wp.kernel(module="unique", enable_backward=False, launch_bounds=key[3])
-    def slice_vcycle(
-        # In:
+    @wp.func
+    def slice_vcycle_body(
         cycles: int,
         fmg: int,
         pre_smooth: int,
@@ -2385,24 +2426,21 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
         norms: int,
         rhs: wp.array4d(dtype=wp.float64),
         dirichlet: wp.array2d(dtype=int),
-        active: wp.array(dtype=int),
         r_s: wp.array3d(dtype=wp.vec4d),
         d_s: wp.array3d(dtype=wp.float64),
         u_s: wp.array3d(dtype=wp.float64),
         b_s: wp.array3d(dtype=wp.float64),
-        # Out:
         u_out: wp.array4d(dtype=wp.float64),
-        norm_parts_out: wp.array3d(dtype=wp.float64),
+        w: int,
+        k: int,
+        lane: int,
+        bd: int,
+        flag: Any,
     ):
-        w, k, lane = wp.tid()
-        if active[w] == 0:
-            if norms == 1:  # an inactive world's slices add nothing (reduce_norms reads every partial)
-                wp.tile_store(norm_parts_out[w, k], wp.tile_zeros(shape=2, dtype=wp.float64))
-            return
-        bd = wp.block_dim()
+        """The block V-cycle of slice (w, k) by the ``bd`` threads of one block (``lane``: this thread); returns
+        this thread's share of the slice's ||b - A u||^2 and ||b||^2 with ``norms`` = 1 (else 0, 0)."""
         gs = ghost_sign(dirichlet[w, k])
         zero = wp.float64(0.0)
-        flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
         R = r_s[w, k]
         D = d_s[w, k]
         U = u_s[w, k]
@@ -2470,12 +2508,311 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
                 r = packed_residual(R, D, U, B, c, NX0)
                 r2 += r * r
                 b2 += B[c] * B[c]
+        return r2, b2
+
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=key[3])
+    def slice_vcycle(
+        # In:
+        cycles: int,
+        fmg: int,
+        pre_smooth: int,
+        post_smooth: int,
+        coarse_sweeps: int,
+        smooth_omega: wp.float64,
+        coarse_omega: wp.float64,
+        correction_scale: wp.float64,
+        norms: int,
+        rhs: wp.array4d(dtype=wp.float64),
+        dirichlet: wp.array2d(dtype=int),
+        active: wp.array(dtype=int),
+        r_s: wp.array3d(dtype=wp.vec4d),
+        d_s: wp.array3d(dtype=wp.float64),
+        u_s: wp.array3d(dtype=wp.float64),
+        b_s: wp.array3d(dtype=wp.float64),
+        # Out:
+        u_out: wp.array4d(dtype=wp.float64),
+        norm_parts_out: wp.array3d(dtype=wp.float64),
+    ):
+        w, k, lane = wp.tid()
+        if active[w] == 0:
+            if norms == 1:  # an inactive world's slices add nothing (reduce_norms reads every partial)
+                wp.tile_store(norm_parts_out[w, k], wp.tile_zeros(shape=2, dtype=wp.float64))
+            return
+        flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
+        r2, b2 = slice_vcycle_body(cycles, fmg, pre_smooth, post_smooth, coarse_sweeps, smooth_omega, coarse_omega,
+                                   correction_scale, norms, rhs, dirichlet, r_s, d_s, u_s, b_s, u_out, w, k, lane,
+                                   wp.block_dim(), flag)
         if norms == 1:  # this slice's sums; reduce_norms adds the slices in a fixed order
             wp.tile_store(norm_parts_out[w, k], wp.tile_sum(wp.tile(r2)), offset=0)
             wp.tile_store(norm_parts_out[w, k], wp.tile_sum(wp.tile(b2)), offset=1)
 
-    _SLICE_VCYCLE_KERNELS[key] = slice_vcycle
-    return slice_vcycle
+    _SLICE_VCYCLE_KERNELS[key] = (slice_vcycle_body, slice_vcycle)
+    return _SLICE_VCYCLE_KERNELS[key]
+
+
+# ---------------------------------------------------------------------------------------------------------------
+# Grid V-cycle: one V-cycle of every level as one persistent launch (CUDA: one block an SM, every block resident),
+# its passes separated by grid barriers instead of kernel boundaries; the per-cell levels' cells by grid-stride
+# loops over the per-launch kernels' own per-cell functions, the block level's slices by the block V-cycle's body.
+
+GRID_LEVELS = 4
+"""Most per-cell levels above the block level that ``grid_vcycle_kernel`` takes (``CellLevel`` arguments L0..L3;
+L4 .. : the block level)."""
+GRID_BARRIER_TIMEOUT_NS = 50_000_000
+"""A grid barrier that has waited this long (ns) gives up: the blocks of the launch are not all resident (e.g. an
+MPS SM limit, or another persistent kernel beside it), so it would wait for ever. It switches the solve to its SOR
+fallback (``state[1]`` = 0, ``state[4]`` = 1: the diagnostics say ``fallback``) and the launch goes on unsynchronised;
+the SOR loop then solves from whatever u it left (red-black SOR converges from any start)."""
+
+
+@wp.struct
+class CellLevel:
+    """One level's arrays as the grid V-cycle reads them: u, the right-hand side, the plain-cell mask and the packed
+    rows (``pack_block_level``; of the block level only u and rhs are read)."""
+
+    u: wp.array4d(dtype=wp.float64)
+    rhs: wp.array4d(dtype=wp.float64)
+    regular: wp.array4d(dtype=wp.uint8)
+    rows: wp.array3d(dtype=wp.vec4d)
+    diag: wp.array3d(dtype=wp.float64)
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    __syncthreads();
+    if (threadIdx.x == 0) {
+        int* c = (int*)counter.data;
+        __threadfence();
+        atomicAdd(c, 1);
+        const int target = epoch * static_cast<int>(gridDim.x);
+        unsigned long long t0, t;
+        asm volatile("mov.u64 %0, %%globaltimer;" : "=l"(t0));
+        while (*((volatile int*)c) < target) {
+            __nanosleep(32);
+            asm volatile("mov.u64 %0, %%globaltimer;" : "=l"(t));
+            if (t - t0 > static_cast<unsigned long long>(timeout_ns)) {
+                int* st = (int*)state.data;
+                atomicExch(st + 1, 0);
+                atomicExch(st + 4, 1);
+                break;
+            }
+        }
+        __threadfence();
+    }
+    __syncthreads();
+#endif
+""")
+def grid_barrier(counter: wp.array(dtype=int), epoch: int, timeout_ns: int, state: wp.array(dtype=int)):
+    """Every thread of the launch waits here for every other (CUDA; a no-op on the CPU, where the grid V-cycle runs
+    as one block of one thread): the ``epoch``-th barrier of the launch (1, 2, ...; ``counter[0]`` = 0 when the
+    launch starts, ``grid_exit`` leaves it so). Thread 0 of each block publishes the block's writes (fence), arrives
+    (atomic add) and waits on a volatile read of the count; the fence after it orders the block's later reads after
+    every arrival. See ``GRID_BARRIER_TIMEOUT_NS`` for a barrier that cannot complete."""
+    ...
+
+
+@wp.func_native("""
+#if defined(__CUDA_ARCH__)
+    __syncthreads();
+    if (threadIdx.x == 0) {
+        int* c = (int*)counter.data;
+        __threadfence();
+        if (atomicAdd(c + 1, 1) == static_cast<int>(gridDim.x) - 1) {
+            atomicExch(c, 0);
+            atomicExch(c + 1, 0);
+        }
+    }
+#endif
+""")
+def grid_exit(counter: wp.array(dtype=int)):
+    """The end of a grid V-cycle's launch: the last block out zeroes the barrier's count (``counter[0]``) and the
+    exit count (``counter[1]``), once every block has passed every barrier, for the next launch."""
+    ...
+
+
+@wp.func
+def grid_half_sweep(L: CellLevel, color: int, omega: wp.float64, active: wp.array(dtype=int), start: int,
+                    stride: int):
+    """``sweep_packed`` of one colour over level L, cells start, start + stride, ... of its launch grid."""
+    K = L.u.shape[1]
+    ny = L.u.shape[2]
+    hx = (L.u.shape[3] + 1) // 2
+    for c in range(start, L.u.shape[0] * K * ny * hx, stride):
+        jx = c % hx
+        r = c // hx
+        iy = r % ny
+        r = r // ny
+        sweep_packed_at(color, omega, L.regular, L.rows, L.diag, L.rhs, active, L.u, r // K, r % K, iy, jx)
+
+
+@wp.func
+def grid_restrict(F: CellLevel, C: CellLevel, start: int, stride: int):
+    """``restrict_residual_packed`` from F to C (its rhs; its u = 0), coarse cells start, start + stride, ..."""
+    K = C.u.shape[1]
+    ny = C.u.shape[2]
+    nx = C.u.shape[3]
+    for c in range(start, C.u.shape[0] * K * ny * nx, stride):
+        ix = c % nx
+        r = c // nx
+        iy = r % ny
+        r = r // ny
+        restrict_packed_at(F.regular, F.rows, F.diag, F.u, F.rhs, C.rhs, C.u, r // K, r % K, iy, ix)
+
+
+@wp.func
+def grid_prolong(F: CellLevel, C: CellLevel, scale: wp.float64, dirichlet: wp.array2d(dtype=int),
+                 active: wp.array(dtype=int), start: int, stride: int):
+    """``prolong_add`` of C's u into F's, fine cells start, start + stride, ..."""
+    K = F.u.shape[1]
+    ny = F.u.shape[2]
+    nx = F.u.shape[3]
+    for c in range(start, F.u.shape[0] * K * ny * nx, stride):
+        ix = c % nx
+        r = c // nx
+        iy = r % ny
+        r = r // ny
+        prolong_at(scale, C.u, dirichlet, active, F.u, r // K, r % K, iy, ix)
+
+
+@wp.func
+def grid_level_pass(kind: int, li: int, color: int, omega: wp.float64, scale: wp.float64,
+                    dirichlet: wp.array2d(dtype=int), active: wp.array(dtype=int), L0: CellLevel, L1: CellLevel,
+                    L2: CellLevel, L3: CellLevel, L4: CellLevel, start: int, stride: int):
+    """One pass of per-cell level ``li`` (0-3; level li + 1 is the next coarser, L4 the block level at most):
+    ``kind`` 0 a half sweep of ``color``, 1 the restriction to level li + 1, 2 the prolongation from it."""
+    if li == 0:
+        if kind == 0:
+            grid_half_sweep(L0, color, omega, active, start, stride)
+        elif kind == 1:
+            grid_restrict(L0, L1, start, stride)
+        else:
+            grid_prolong(L0, L1, scale, dirichlet, active, start, stride)
+    elif li == 1:
+        if kind == 0:
+            grid_half_sweep(L1, color, omega, active, start, stride)
+        elif kind == 1:
+            grid_restrict(L1, L2, start, stride)
+        else:
+            grid_prolong(L1, L2, scale, dirichlet, active, start, stride)
+    elif li == 2:
+        if kind == 0:
+            grid_half_sweep(L2, color, omega, active, start, stride)
+        elif kind == 1:
+            grid_restrict(L2, L3, start, stride)
+        else:
+            grid_prolong(L2, L3, scale, dirichlet, active, start, stride)
+    else:
+        if kind == 0:
+            grid_half_sweep(L3, color, omega, active, start, stride)
+        elif kind == 1:
+            grid_restrict(L3, L4, start, stride)
+        else:
+            grid_prolong(L3, L4, scale, dirichlet, active, start, stride)
+
+
+_GRID_VCYCLE_KERNELS = {}
+
+
+def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_dim: int):
+    """The kernel of one V-cycle over every level in one launch: ``levels`` (1 .. ``GRID_LEVELS``) per-cell levels
+    (L0 the finest, as ``CellLevel``; L[levels] the block level, whose slices ``block_nx`` x ``block_ny`` and
+    ``block_levels`` levels down are ``slice_vcycle_kernel``'s), then optionally the finest level's residual norms.
+    The same passes in the same order as the per-level launches (``PoissonSafetyFunction._vcycle``): on level 0 ..
+    levels - 1 ``pre_smooth`` red-black sweeps (``sweep_packed``) and the restriction (``restrict_residual_packed``),
+    the block level's slices one block each (``slice_vcycle_body``; block-uniform), then up each level the
+    prolongation (``prolong_add``) and ``post_smooth`` sweeps; so the same bits (a colour's cells, a restriction's or
+    a prolongation's are independent: any thread may take any of them). With ``norms`` = 1 and ``skip[0]`` = 0 each
+    block writes its partial ||b - A u||^2 and ||b||^2 of world w (``cell_norm_terms`` on the finest phi) to
+    ``parts_out[w, block]`` (``reduce_check_convergence`` adds them).
+    Launch with ``wp.launch_tiled`` over [blocks] and ``block_dim`` threads (the launch bound): on CUDA every block
+    must be resident at once (one block an SM; ``grid_barrier``), on the CPU one block (of Warp's one thread)."""
+    key = (int(block_nx), int(block_ny), int(block_levels), int(block_dim))
+    if key in _GRID_VCYCLE_KERNELS:
+        return _GRID_VCYCLE_KERNELS[key]
+    body = _slice_vcycle(*key)[0]
+
+    @wp.kernel(module="unique", enable_backward=False, launch_bounds=key[3])
+    def grid_vcycle(
+        # In:
+        levels: int,
+        pre_smooth: int,
+        post_smooth: int,
+        coarse_sweeps: int,
+        smooth_omega: wp.float64,
+        coarse_omega: wp.float64,
+        correction_scale: wp.float64,
+        norms: int,
+        s_min: wp.float64,
+        phi: wp.array4d(dtype=float),
+        dirichlet: wp.array2d(dtype=int),
+        active: wp.array(dtype=int),
+        skip: wp.array(dtype=int),
+        L0: CellLevel,
+        L1: CellLevel,
+        L2: CellLevel,
+        L3: CellLevel,
+        L4: CellLevel,
+        block: CellLevel,
+        r_s: wp.array3d(dtype=wp.vec4d),
+        d_s: wp.array3d(dtype=wp.float64),
+        u_s: wp.array3d(dtype=wp.float64),
+        b_s: wp.array3d(dtype=wp.float64),
+        timeout_ns: int,
+        # Out:
+        counter: wp.array(dtype=int),
+        state: wp.array(dtype=int),
+        parts_out: wp.array3d(dtype=wp.float64),
+    ):
+        blk, lane = wp.tid()
+        bd = wp.block_dim()
+        blocks = parts_out.shape[1]
+        start = blk * bd + lane
+        stride = blocks * bd
+        flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
+        zero = wp.float64(0.0)
+        epoch = int(0)
+        for li in range(levels):  # down
+            for s in range(2 * pre_smooth):
+                grid_level_pass(0, li, s % 2, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
+                epoch += 1
+                grid_barrier(counter, epoch, timeout_ns, state)
+            grid_level_pass(1, li, 0, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
+            epoch += 1
+            grid_barrier(counter, epoch, timeout_ns, state)
+        nslices = active.shape[0] * dirichlet.shape[1]
+        for sl in range(blk, nslices, blocks):  # the block level: a slice a block
+            w = sl // dirichlet.shape[1]
+            if active[w] != 0:
+                body(1, 0, pre_smooth, post_smooth, coarse_sweeps, smooth_omega, coarse_omega, correction_scale, 0,
+                     block.rhs, dirichlet, r_s, d_s, u_s, b_s, block.u, w, sl % dirichlet.shape[1], lane, bd, flag)
+        epoch += 1
+        grid_barrier(counter, epoch, timeout_ns, state)
+        for up in range(levels):  # up
+            li = levels - 1 - up
+            grid_level_pass(2, li, 0, smooth_omega, correction_scale, dirichlet, active, L0, L1, L2, L3, L4, start,
+                            stride)
+            epoch += 1
+            grid_barrier(counter, epoch, timeout_ns, state)
+            for s in range(2 * post_smooth):
+                grid_level_pass(0, li, s % 2, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
+                if s < 2 * post_smooth - 1 or li > 0 or norms == 1:
+                    epoch += 1
+                    grid_barrier(counter, epoch, timeout_ns, state)
+        if norms == 1 and skip[0] == 0:
+            cells = phi.shape[1] * phi.shape[2] * phi.shape[3]
+            for w in range(active.shape[0]):
+                r2 = zero
+                b2 = zero
+                for i in range(start, cells, stride):
+                    r, b = cell_norm_terms(s_min, phi, L0.u, L0.rhs, dirichlet, w, i)
+                    r2 += r * r
+                    b2 += b * b
+                wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
+                wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(b2)), offset=1)
+        grid_exit(counter)
+
+    _GRID_VCYCLE_KERNELS[key] = grid_vcycle
+    return grid_vcycle
 
 
 # ---------------------------------------------------------------------------------------------------------------

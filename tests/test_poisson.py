@@ -1291,6 +1291,39 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
     assert np.allclose(out["rows"][2], out["cells"][2], rtol=1e-4, atol=1e-6) and np.all(out["rows"][2][..., 5] > 0)
 
 
+@pytest.mark.parametrize("cfg", [{}, {"pre_smooth": 1, "post_smooth": 1}, {"border": "neumann"}])
+def test_grid_vcycle_is_the_per_level_launches(device, monkeypatch, cfg):
+    """Every V-cycle of the loop as one launch of ``grid_vcycle_kernel`` (``_GRID_VCYCLE``; on CUDA one block an SM
+    with grid barriers, on the CPU one thread): the same h bit for bit, V-cycles and sweeps as the per-level
+    launches (CUDA's per-cell kernels, ``_CPU_ROW_KERNELS`` off), over two worlds, a cold and two warm frames, three
+    per-cell levels above the block level."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
+    runs = []
+    for grid in (False, True):
+        monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": (1 << 40) * grid, "cpu": (1 << 40) * grid})
+        mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
+                                       device=device, nworld=2)
+        assert (psf._grid is not None) == grid and psf._block_level == 3
+        rng = np.random.default_rng(9)
+        maps = np.stack([random_map(rng, 72, blobs=3 + 4 * w)[:56, :72] for w in range(2)]).astype(np.float32)
+        frames = []
+        for t in range(3):
+            if t:
+                maps[0, 5:9, 5 + t:12 + t] = 1.0
+            fields = psf.update_batch(maps, np.zeros((2, 2)), 0.1 * t)
+            frames.append([(f.values.numpy().copy(), f.diagnostics.cycles, f.diagnostics.sweeps, f.converged,
+                            f.diagnostics.fallback) for f in fields])
+        runs.append(frames)
+    for fa, fb in zip(*runs):
+        for a, b in zip(fa, fb):
+            assert a[1:] == b[1:] and a[3] and not a[4] and a[1] >= 3
+            np.testing.assert_array_equal(a[0], b[0])
+
+
 def test_multigrid_with_the_tile_smoother_on_every_device(device, monkeypatch):
     """The whole solve through the tile smoother (also on the CPU) matches spsolve."""
     import layered_safety.poisson as P

@@ -176,6 +176,11 @@ down, runs as one block V-cycle per launch, one thread block per (world, slice).
 level's cells makes every V-cycle one launch; 0: none (every level by the per-level kernels). Off on the CPU since
 its packed rows' C++ row loops (2026-12-13, 120 x 120 x 18, frames interleaved): 87.1 ms a frame with every level
 by the slice kernels against 95.1 ms with the block V-cycle from 30 x 30 down (same cycles)."""
+_GRID_VCYCLE = {"cuda": 0, "cpu": 0}
+"""By device kind: the most cells of the finest level (all worlds) up to which each V-cycle of the convergence loop
+is one persistent launch (``kernels.poisson.grid_vcycle_kernel``: the per-level launches' passes separated by grid
+barriers, every block resident) instead of ~20 launches; 0: never. The same passes, so the same h bit for bit
+(tested on the CPU, where it runs as one thread)."""
 _SLICE_BLOCK_DIM = 1024
 """Threads per block of the block V-cycle (``kernels.poisson.slice_vcycle_kernel``; its launch bound, so the compiler
 keeps to 64 registers a thread; 256 would leave it its ~255). On an H100 (2026-12-13, benchmarks/RESULTS.md) 1024
@@ -501,6 +506,7 @@ class PoissonSafetyFunction:
             self._init_gcr()
             self._fused_norms = False  # a GCR step ends with its own iterate: the norms are a launch of their own
         self._unused4 = wp.zeros((1, 1, 1, 1), dtype=wp.float64, device=dev)  # for outputs a launch does not write
+        self._grid = self._make_grid_vcycle()
         # Every slice's h, dh/dt and field (a cpu_threads shard's derivatives read its neighbours' slices) and the
         # first slice of this solver's (a shard's k0).
         self._all_slices, self._k0 = (self._u, self._dhdt, self._field), 0
@@ -515,6 +521,42 @@ class PoissonSafetyFunction:
         self._lattice_reset = np.zeros(n, dtype=bool)
         self._generation = 0
         self._last_seconds = 0.0
+
+    def _make_grid_vcycle(self) -> dict | None:
+        """The grid V-cycle's kernel and arrays where ``_GRID_VCYCLE`` selects it (else None): the levels above the
+        block level per-cell and packed (at most ``kernels.poisson.GRID_LEVELS``), multigrid without GCR, no tile
+        smoother."""
+        dev, cfg, bl = self.device, self.config, self._block_level
+        limit = _GRID_VCYCLE["cuda" if dev.is_cuda else "cpu"]
+        top = self._levels[0]
+        if not (limit and self.nworld * cfg.num_theta * top.nx * top.ny <= limit and cfg.solver == "multigrid"
+                and self._gcr is None and not self._tile_smoother and bl is not None and 0 < bl <= kpois.GRID_LEVELS
+                and all(lev.packed is not None for lev in self._levels[:bl])):
+            return None
+        structs = []
+        for lev in self._levels[:bl + 1]:  # the block level's rows are in the block scratch (not read from here)
+            st = kpois.CellLevel()
+            st.u, st.rhs, st.regular = lev.u, lev.rhs, lev.regular
+            st.rows, st.diag = lev.packed if lev.packed is not None else self._block_scratch[:2]
+            structs.append(st)
+        structs += [structs[-1]] * (kpois.GRID_LEVELS + 1 - len(structs))
+        blocks = dev.sm_count if dev.is_cuda else 1  # one block an SM: every block resident (grid_barrier)
+        b = self._levels[bl]
+        return {"kernel": kpois.grid_vcycle_kernel(b.nx, b.ny, len(self._levels) - bl, self._slice_block_dim),
+                "blocks": blocks, "levels": structs, "counter": wp.zeros(2, dtype=int, device=dev),
+                "parts": wp.zeros((self.nworld, blocks, 2), dtype=wp.float64, device=dev)}
+
+    def _grid_vcycle(self) -> None:
+        """One V-cycle of every level and the finest level's residual norms' partials (``_grid["parts"]``, unless
+        skipped) in one launch (``kernels.poisson.grid_vcycle_kernel``)."""
+        g, cfg, top = self._grid, self.config, self._levels[0]
+        wp.launch_tiled(g["kernel"], dim=(g["blocks"],), block_dim=self._slice_block_dim, device=self.device,
+                        inputs=[self._block_level, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
+                                wp.float64(self._smooth_omega), wp.float64(self._levels[-1].omega),
+                                wp.float64(self._correction_scale), 1, wp.float64(cfg.min_fraction), top.phi,
+                                self._dirichlet, self._active, self._skip, *g["levels"],
+                                g["levels"][self._block_level], *self._block_scratch, kpois.GRID_BARRIER_TIMEOUT_NS],
+                        outputs=[g["counter"], self._state, g["parts"]])
 
     # ------------------------------------------------------------------ CPU threads
     def _make_shards(self, cpu_threads):
@@ -1108,9 +1150,11 @@ class PoissonSafetyFunction:
             self._vcycle_top()
         else:
             self._gcr_step()
-        # CUDA: the norms' partials are added by the check's own launch (``reduce_check_convergence``)
-        fused_check = self.device.is_cuda and not self._fused_norms
-        if not self._fused_norms:
+        # CUDA: the norms' partials are added by the check's own launch (``reduce_check_convergence``), as are the
+        # grid V-cycle's (which computes them itself)
+        grid = multigrid and self._grid is not None
+        fused_check = (self.device.is_cuda and not self._fused_norms) or grid
+        if not self._fused_norms and not grid:
             self._norms(self._skip, reduce=not fused_check)
         inputs = [wp.float64(cfg.tolerance),
                   cfg.pre_smooth + cfg.post_smooth if len(self._levels) > 1 else self._coarsest_sweeps,
@@ -1119,7 +1163,7 @@ class PoissonSafetyFunction:
         outputs = [self._state, self._rel, self._active, self._mode, self._skip]
         if fused_check:
             wp.launch_tiled(kpois.reduce_check_convergence, dim=(1,), block_dim=_BLOCK_DIM, device=self.device,
-                            inputs=[self._norm_parts, *inputs], outputs=outputs)
+                            inputs=[self._grid["parts"] if grid else self._norm_parts, *inputs], outputs=outputs)
         else:
             wp.launch(kpois.check_convergence, dim=1, device=self.device, inputs=inputs, outputs=outputs)
 
@@ -1222,6 +1266,9 @@ class PoissonSafetyFunction:
     def _vcycle_top(self) -> None:
         if self._shards:
             self._on_shards("_vcycle", 0)
+            return
+        if self._grid is not None:
+            self._grid_vcycle()
             return
         self._vcycle(0, norms=self._fused_norms)
 
