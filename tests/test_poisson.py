@@ -1324,6 +1324,34 @@ def test_grid_vcycle_is_the_per_level_launches(device, monkeypatch, cfg):
             np.testing.assert_array_equal(a[0], b[0])
 
 
+def test_grid_vcycle_whose_blocks_cannot_all_be_resident_falls_back_to_sor(device, monkeypatch):
+    """CUDA: a grid V-cycle launched with 16 times the blocks an SM holds (so its grid barriers can never complete)
+    ends anyway: each barrier gives up after its timeout and switches the solve to SOR, which converges from what
+    the launch left; the diagnostics say ``fallback``, and h is the per-level launches' solution to the tolerance."""
+    import warp as wp
+
+    import layered_safety.kernels.poisson as kp
+    import layered_safety.poisson as P
+
+    if not wp.get_device(device).is_cuda:
+        pytest.skip("the CPU runs the grid V-cycle as one thread: no barrier waits")
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
+    monkeypatch.setattr(kp, "GRID_BARRIER_TIMEOUT_NS", 1_000_000)
+    rng = np.random.default_rng(9)
+    occ = random_map(rng, 72, blobs=4)[:56, :72].astype(np.float32)
+    h = {}
+    for grid, per_sm in ((False, 1), (True, 16)):
+        monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": (1 << 40) * grid, "cpu": 0})
+        monkeypatch.setattr(P, "_GRID_BLOCKS_PER_SM", per_sm)
+        mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2), device=device)
+        assert (psf._grid is not None) == grid
+        f = psf.solve(occ, (0.0, 0.0))
+        assert f.converged and f.diagnostics.fallback == grid
+        h[grid] = f.values.numpy()
+    np.testing.assert_allclose(h[True], h[False], atol=2e-3 * np.abs(h[False]).max())
+
+
 def test_multigrid_with_the_tile_smoother_on_every_device(device, monkeypatch):
     """The whole solve through the tile smoother (also on the CPU) matches spsolve."""
     import layered_safety.poisson as P

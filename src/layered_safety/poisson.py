@@ -181,6 +181,9 @@ _GRID_VCYCLE = {"cuda": 0, "cpu": 0}
 is one persistent launch (``kernels.poisson.grid_vcycle_kernel``: the per-level launches' passes separated by grid
 barriers, every block resident) instead of ~20 launches; 0: never. The same passes, so the same h bit for bit
 (tested on the CPU, where it runs as one thread)."""
+_GRID_BLOCKS_PER_SM = 1
+"""Blocks of ``_SLICE_BLOCK_DIM`` threads an SM of the grid V-cycle's launch: 1, the most an SM holds at the kernel's
+64 registers a thread (more: blocks that wait for others to finish, so its barriers time out; a test does that)."""
 _SLICE_BLOCK_DIM = 1024
 """Threads per block of the block V-cycle (``kernels.poisson.slice_vcycle_kernel``; its launch bound, so the compiler
 keeps to 64 registers a thread; 256 would leave it its ~255). On an H100 (2026-12-13, benchmarks/RESULTS.md) 1024
@@ -540,7 +543,7 @@ class PoissonSafetyFunction:
             st.rows, st.diag = lev.packed if lev.packed is not None else self._block_scratch[:2]
             structs.append(st)
         structs += [structs[-1]] * (kpois.GRID_LEVELS + 1 - len(structs))
-        blocks = dev.sm_count if dev.is_cuda else 1  # one block an SM: every block resident (grid_barrier)
+        blocks = dev.sm_count * _GRID_BLOCKS_PER_SM if dev.is_cuda else 1  # every block resident (grid_barrier)
         b = self._levels[bl]
         return {"kernel": kpois.grid_vcycle_kernel(b.nx, b.ny, len(self._levels) - bl, self._slice_block_dim),
                 "blocks": blocks, "levels": structs, "counter": wp.zeros(2, dtype=int, device=dev),
