@@ -2714,9 +2714,11 @@ _GRID_VCYCLE_KERNELS = {}
 
 
 def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_dim: int):
-    """The kernel of one V-cycle over every level in one launch: ``levels`` (1 .. ``GRID_LEVELS``) per-cell levels
-    (L0 the finest, as ``CellLevel``; L[levels] the block level, whose slices ``block_nx`` x ``block_ny`` and
-    ``block_levels`` levels down are ``slice_vcycle_kernel``'s), then optionally the finest level's residual norms.
+    """The kernel of one V-cycle over every level from ``top`` down in one launch: ``levels`` (1 .. ``GRID_LEVELS``)
+    per-cell levels (L0 the finest, as ``CellLevel``; L[levels] the block level, whose slices ``block_nx`` x
+    ``block_ny`` and ``block_levels`` levels down are ``slice_vcycle_kernel``'s), then optionally the finest level's
+    residual norms; with ``prolong_first`` = 1 level top first gets the prolonged correction of the next coarser
+    level (the full-multigrid start's step, ``PoissonSafetyFunction._full_multigrid``).
     The same passes in the same order as the per-level launches (``PoissonSafetyFunction._vcycle``): on level 0 ..
     levels - 1 ``pre_smooth`` red-black sweeps (``sweep_packed``) and the restriction (``restrict_residual_packed``),
     the block level's slices one block each (``slice_vcycle_body``; block-uniform), then up each level the
@@ -2734,6 +2736,8 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
     @wp.kernel(module="unique", enable_backward=False, launch_bounds=key[3])
     def grid_vcycle(
         # In:
+        top: int,
+        prolong_first: int,
         levels: int,
         pre_smooth: int,
         post_smooth: int,
@@ -2771,7 +2775,12 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
         flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
         zero = wp.float64(0.0)
         epoch = int(0)
-        for li in range(levels):  # down
+        if prolong_first == 1:  # the full-multigrid start: level top's u (0) += the prolonged coarser solution
+            grid_level_pass(2, top, 0, smooth_omega, correction_scale, dirichlet, active, L0, L1, L2, L3, L4, start,
+                            stride)
+            epoch += 1
+            grid_barrier(counter, epoch, timeout_ns, state)
+        for li in range(top, levels):  # down
             for s in range(2 * pre_smooth):
                 grid_level_pass(0, li, s % 2, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
                 epoch += 1
@@ -2787,7 +2796,7 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
                      block.rhs, dirichlet, r_s, d_s, u_s, b_s, block.u, w, sl % dirichlet.shape[1], lane, bd, flag)
         epoch += 1
         grid_barrier(counter, epoch, timeout_ns, state)
-        for up in range(levels):  # up
+        for up in range(levels - top):  # up
             li = levels - 1 - up
             grid_level_pass(2, li, 0, smooth_omega, correction_scale, dirichlet, active, L0, L1, L2, L3, L4, start,
                             stride)
@@ -2795,7 +2804,7 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
             grid_barrier(counter, epoch, timeout_ns, state)
             for s in range(2 * post_smooth):
                 grid_level_pass(0, li, s % 2, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
-                if s < 2 * post_smooth - 1 or li > 0 or norms == 1:
+                if s < 2 * post_smooth - 1 or li > top or norms == 1:
                     epoch += 1
                     grid_barrier(counter, epoch, timeout_ns, state)
         if norms == 1 and skip[0] == 0:

@@ -115,6 +115,12 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   operations in the same order and are tested bit for bit against them), and so are the frame's element-wise
   passes where that paid (the plain-cell masks, the coarse phi, the warm start's shift, dh/dt, the packed
   derivatives: ``*_rows`` kernels, chosen by ``_cpu_rows``); no block V-cycle there.
+* on CUDA, with ``_GRID_VCYCLE``, each V-cycle of the convergence loop is one persistent launch instead
+  (``kernels.poisson.grid_vcycle_kernel``): one block of ``_SLICE_BLOCK_DIM`` threads an SM, every block resident,
+  the per-level launches' passes (their per-cell functions, ``sweep_packed_at``, ``restrict_packed_at``,
+  ``prolong_at``, and the block V-cycle's body for the block level's slices) separated by grid barriers, the finest
+  level's norms' partials at its end: the same bits as the per-level launches. A barrier that cannot complete (the
+  blocks not all resident) times out and switches the solve to its SOR fallback (``diagnostics.fallback``).
 * on CUDA the per-cell kernels issue every load a cell may need before their first branch (``sweep_packed``,
   ``restrict_residual_packed``, ``prolong_add``, ``residual_norms_cells``, and the block V-cycle's
   ``packed_relax`` / ``packed_residual``): a launch there is latency-bound, and a load that waits on
@@ -549,14 +555,15 @@ class PoissonSafetyFunction:
                 "blocks": blocks, "levels": structs, "counter": wp.zeros(2, dtype=int, device=dev),
                 "parts": wp.zeros((self.nworld, blocks, 2), dtype=wp.float64, device=dev)}
 
-    def _grid_vcycle(self) -> None:
-        """One V-cycle of every level and the finest level's residual norms' partials (``_grid["parts"]``, unless
-        skipped) in one launch (``kernels.poisson.grid_vcycle_kernel``)."""
+    def _grid_vcycle(self, li: int = 0, prolong_first: bool = False, norms: bool = True) -> None:
+        """One V-cycle of every level from ``li`` down (with ``prolong_first``, after ``_prolong(li)``) and, with
+        ``norms``, the finest level's residual norms' partials (``_grid["parts"]``, unless skipped) in one launch
+        (``kernels.poisson.grid_vcycle_kernel``)."""
         g, cfg, top = self._grid, self.config, self._levels[0]
         wp.launch_tiled(g["kernel"], dim=(g["blocks"],), block_dim=self._slice_block_dim, device=self.device,
-                        inputs=[self._block_level, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
+                        inputs=[li, int(prolong_first), self._block_level, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
                                 wp.float64(self._smooth_omega), wp.float64(self._levels[-1].omega),
-                                wp.float64(self._correction_scale), 1, wp.float64(cfg.min_fraction), top.phi,
+                                wp.float64(self._correction_scale), int(norms), wp.float64(cfg.min_fraction), top.phi,
                                 self._dirichlet, self._active, self._skip, *g["levels"],
                                 g["levels"][self._block_level], *self._block_scratch, kpois.GRID_BARRIER_TIMEOUT_NS],
                         outputs=[g["counter"], self._state, g["parts"]])
@@ -1092,6 +1099,9 @@ class PoissonSafetyFunction:
             self._levels[0].u.zero_()
         self._vcycle(bottom, norms=bottom == 0 and self._fused_norms)
         for li in range(bottom - 1, -1, -1):
+            if self._grid is not None:  # the prolongation and the V-cycle in one launch
+                self._grid_vcycle(li, prolong_first=True, norms=False)
+                continue
             self._prolong(li)
             self._vcycle(li, norms=li == 0 and self._fused_norms)
 
