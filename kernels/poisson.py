@@ -1773,8 +1773,9 @@ def convergence_check(
         state_out[3] = state_out[3] + 1
     else:
         state_out[2] = state_out[2] + sor_sweeps
-    if skip_out[0] > 0:  # a V-cycle without norms: counted above, nothing else
+    if skip_out[0] > 0:  # a V-cycle without norms: counted above, nothing else (but a switch to SOR: see below)
         skip_out[0] = skip_out[0] - 1
+        mode_out[0] = state_out[0] * state_out[1]  # (the grid V-cycle's barrier timeout may have set SOR)
         return
     cycles = int(1)  # V-cycles since the previous check
     if mode == 1:
@@ -2559,10 +2560,13 @@ GRID_LEVELS = 4
 """Most per-cell levels above the block level that ``grid_vcycle_kernel`` takes (``CellLevel`` arguments L0..L3;
 L4 .. : the block level)."""
 GRID_BARRIER_TIMEOUT_NS = 50_000_000
-"""A grid barrier that has waited this long (ns) gives up: the blocks of the launch are not all resident (e.g. an
-MPS SM limit, or another persistent kernel beside it), so it would wait for ever. It switches the solve to its SOR
-fallback (``state[1]`` = 0, ``state[4]`` = 1: the diagnostics say ``fallback``) and the launch goes on unsynchronised;
-the SOR loop then solves from whatever u it left (red-black SOR converges from any start)."""
+"""A grid barrier that has waited this long (ns, wall time) gives up: the blocks of the launch are not all resident
+(e.g. an MPS SM limit, or another persistent kernel beside it), so it would wait for ever (or, rarely, the context
+was switched out for that long). It switches the solve to its SOR fallback (``state[1]`` = 0, ``state[4]`` = 1: the
+diagnostics say ``fallback``) and the launch goes on unsynchronised; its residual norms then report an infinite
+residual (no convergence on that u), and the SOR loop solves from whatever u the launch left (red-black SOR converges
+from any start), to the tolerance on its own norms. (A timeout inside a full-multigrid start is not recorded:
+``start_solve`` resets the state, and the loop's first grid V-cycle times out in turn.)"""
 
 
 @wp.struct
@@ -2578,6 +2582,7 @@ class CellLevel:
 
 
 @wp.func_native("""
+    int late = 0;
 #if defined(__CUDA_ARCH__)
     __syncthreads();
     if (threadIdx.x == 0) {
@@ -2594,20 +2599,23 @@ class CellLevel:
                 int* st = (int*)state.data;
                 atomicExch(st + 1, 0);
                 atomicExch(st + 4, 1);
+                late = 1;
                 break;
             }
         }
         __threadfence();
     }
-    __syncthreads();
+    late = __syncthreads_or(late);
 #endif
+    return late;
 """)
-def grid_barrier(counter: wp.array(dtype=int), epoch: int, timeout_ns: int, state: wp.array(dtype=int)):
+def grid_barrier(counter: wp.array(dtype=int), epoch: int, timeout_ns: int, state: wp.array(dtype=int)) -> int:
     """Every thread of the launch waits here for every other (CUDA; a no-op on the CPU, where the grid V-cycle runs
     as one block of one thread): the ``epoch``-th barrier of the launch (1, 2, ...; ``counter[0]`` = 0 when the
     launch starts, ``grid_exit`` leaves it so). Thread 0 of each block publishes the block's writes (fence), arrives
     (atomic add) and waits on a volatile read of the count; the fence after it orders the block's later reads after
-    every arrival. See ``GRID_BARRIER_TIMEOUT_NS`` for a barrier that cannot complete."""
+    every arrival. Returns 1 (to every thread of the block) where this block's wait timed out
+    (``GRID_BARRIER_TIMEOUT_NS``), else 0."""
     ...
 
 
@@ -2618,6 +2626,7 @@ def grid_barrier(counter: wp.array(dtype=int), epoch: int, timeout_ns: int, stat
         int* c = (int*)counter.data;
         __threadfence();
         if (atomicAdd(c + 1, 1) == static_cast<int>(gridDim.x) - 1) {
+            __threadfence();
             atomicExch(c, 0);
             atomicExch(c + 1, 0);
         }
@@ -2775,19 +2784,20 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
         flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
         zero = wp.float64(0.0)
         epoch = int(0)
+        late = int(0)  # a barrier of this block timed out: this launch's u is not to be certified
         if prolong_first == 1:  # the full-multigrid start: level top's u (0) += the prolonged coarser solution
             grid_level_pass(2, top, 0, smooth_omega, correction_scale, dirichlet, active, L0, L1, L2, L3, L4, start,
                             stride)
             epoch += 1
-            grid_barrier(counter, epoch, timeout_ns, state)
+            late = late | grid_barrier(counter, epoch, timeout_ns, state)
         for li in range(top, levels):  # down
             for s in range(2 * pre_smooth):
                 grid_level_pass(0, li, s % 2, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
                 epoch += 1
-                grid_barrier(counter, epoch, timeout_ns, state)
+                late = late | grid_barrier(counter, epoch, timeout_ns, state)
             grid_level_pass(1, li, 0, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
             epoch += 1
-            grid_barrier(counter, epoch, timeout_ns, state)
+            late = late | grid_barrier(counter, epoch, timeout_ns, state)
         nslices = active.shape[0] * dirichlet.shape[1]
         for sl in range(blk, nslices, blocks):  # the block level: a slice a block
             w = sl // dirichlet.shape[1]
@@ -2795,18 +2805,18 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
                 body(1, 0, pre_smooth, post_smooth, coarse_sweeps, smooth_omega, coarse_omega, correction_scale, 0,
                      block.rhs, dirichlet, r_s, d_s, u_s, b_s, block.u, w, sl % dirichlet.shape[1], lane, bd, flag)
         epoch += 1
-        grid_barrier(counter, epoch, timeout_ns, state)
+        late = late | grid_barrier(counter, epoch, timeout_ns, state)
         for up in range(levels - top):  # up
             li = levels - 1 - up
             grid_level_pass(2, li, 0, smooth_omega, correction_scale, dirichlet, active, L0, L1, L2, L3, L4, start,
                             stride)
             epoch += 1
-            grid_barrier(counter, epoch, timeout_ns, state)
+            late = late | grid_barrier(counter, epoch, timeout_ns, state)
             for s in range(2 * post_smooth):
                 grid_level_pass(0, li, s % 2, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
                 if s < 2 * post_smooth - 1 or li > top or norms == 1:
                     epoch += 1
-                    grid_barrier(counter, epoch, timeout_ns, state)
+                    late = late | grid_barrier(counter, epoch, timeout_ns, state)
         if norms == 1 and skip[0] == 0:
             cells = phi.shape[1] * phi.shape[2] * phi.shape[3]
             for w in range(active.shape[0]):
@@ -2816,6 +2826,8 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
                     r, b = cell_norm_terms(s_min, phi, L0.u, L0.rhs, dirichlet, w, i)
                     r2 += r * r
                     b2 += b * b
+                if late != 0:
+                    r2 = wp.float64(wp.inf)
                 wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
                 wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(b2)), offset=1)
         grid_exit(counter)

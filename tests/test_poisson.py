@@ -1324,6 +1324,35 @@ def test_grid_vcycle_is_the_per_level_launches(device, monkeypatch, cfg):
             np.testing.assert_array_equal(a[0], b[0])
 
 
+@pytest.mark.cpu_only("cpu_threads shards")
+def test_grid_vcycle_leaves_cpu_threads_to_the_per_level_path(monkeypatch):
+    """``cpu_threads`` shards (copies of the solver, each on its slices) run the per-level V-cycles: with the grid
+    V-cycle selected, a sharded solver has none, and its frames (cold and warm) are those of the same solver without
+    it, bit for bit (a grid V-cycle there would read norms no launch wrote, or launch over every slice from each
+    shard)."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
+    runs = []
+    for grid in (False, True):
+        monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": 0, "cpu": (1 << 40) * grid})
+        mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=4),
+                                       device="cpu", cpu_threads=2)
+        assert psf._shards and psf._grid is None and all(sh._grid is None for sh in psf._shards)
+        occ = random_map(np.random.default_rng(3), 72, blobs=4)[:56, :72].astype(np.float32)
+        frames = []
+        for t in range(2):
+            occ[5:9, 5 + t:12 + t] = 1.0
+            f = psf.solve(occ, (0.0, 0.0), t=0.1 * t)
+            frames.append((f.values.numpy().copy(), f.diagnostics.cycles, f.converged))
+        runs.append(frames)
+    for a, b in zip(*runs):
+        assert a[1:] == b[1:] and a[2]
+        np.testing.assert_array_equal(a[0], b[0])
+
+
 def test_grid_vcycle_whose_blocks_cannot_all_be_resident_falls_back_to_sor(device, monkeypatch):
     """CUDA: a grid V-cycle launched with 16 times the blocks an SM holds (so its grid barriers can never complete)
     ends anyway: each barrier gives up after its timeout and switches the solve to SOR, which converges from what

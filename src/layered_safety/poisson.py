@@ -119,8 +119,9 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   (``kernels.poisson.grid_vcycle_kernel``): one block of ``_SLICE_BLOCK_DIM`` threads an SM, every block resident,
   the per-level launches' passes (their per-cell functions, ``sweep_packed_at``, ``restrict_packed_at``,
   ``prolong_at``, and the block V-cycle's body for the block level's slices) separated by grid barriers, the finest
-  level's norms' partials at its end: the same bits as the per-level launches. A barrier that cannot complete (the
-  blocks not all resident) times out and switches the solve to its SOR fallback (``diagnostics.fallback``).
+  level's norms' partials at its end: the same V-cycles bit for bit as the per-level launches (the norms add in
+  another order). A barrier that cannot complete (the blocks not all resident) times out and switches the solve to
+  its SOR fallback (``diagnostics.fallback``); that launch's norms say infinity, so only SOR's certify the solve.
 * on CUDA the per-cell kernels issue every load a cell may need before their first branch (``sweep_packed``,
   ``restrict_residual_packed``, ``prolong_add``, ``residual_norms_cells``, and the block V-cycle's
   ``packed_relax`` / ``packed_residual``): a launch there is latency-bound, and a load that waits on
@@ -185,8 +186,10 @@ by the slice kernels against 95.1 ms with the block V-cycle from 30 x 30 down (s
 _GRID_VCYCLE = {"cuda": 0, "cpu": 0}
 """By device kind: the most cells of the finest level (all worlds) up to which each V-cycle of the convergence loop
 is one persistent launch (``kernels.poisson.grid_vcycle_kernel``: the per-level launches' passes separated by grid
-barriers, every block resident) instead of ~20 launches; 0: never. The same passes, so the same h bit for bit
-(tested on the CPU, where it runs as one thread)."""
+barriers, every block resident) instead of ~20 launches; 0: never. The same passes, so the same V-cycles bit for bit
+(tested on the CPU, where it runs as one thread); its residual norms add the cells in another order (per block of its
+launch), so their last bits differ, and a solve whose residual lands within that rounding of the tolerance may stop a
+V-cycle apart."""
 _GRID_BLOCKS_PER_SM = 1
 """Blocks of ``_SLICE_BLOCK_DIM`` threads an SM of the grid V-cycle's launch: 1, the most an SM holds at the kernel's
 64 registers a thread (more: blocks that wait for others to finish, so its barriers time out; a test does that)."""
@@ -515,11 +518,12 @@ class PoissonSafetyFunction:
             self._init_gcr()
             self._fused_norms = False  # a GCR step ends with its own iterate: the norms are a launch of their own
         self._unused4 = wp.zeros((1, 1, 1, 1), dtype=wp.float64, device=dev)  # for outputs a launch does not write
-        self._grid = self._make_grid_vcycle()
+        self._grid = None  # (the cpu_threads shards, copies of this solver, run the per-level path)
         # Every slice's h, dh/dt and field (a cpu_threads shard's derivatives read its neighbours' slices) and the
         # first slice of this solver's (a shard's k0).
         self._all_slices, self._k0 = (self._u, self._dhdt, self._field), 0
         self._shards, self._pool = self._make_shards(cpu_threads)
+        self._grid = None if self._shards else self._make_grid_vcycle()
         self._graph_failed = False
         self._query_cache = _QueryCache(dev)
 
@@ -534,7 +538,7 @@ class PoissonSafetyFunction:
     def _make_grid_vcycle(self) -> dict | None:
         """The grid V-cycle's kernel and arrays where ``_GRID_VCYCLE`` selects it (else None): the levels above the
         block level per-cell and packed (at most ``kernels.poisson.GRID_LEVELS``), multigrid without GCR, no tile
-        smoother."""
+        smoother, no ``cpu_threads`` shards."""
         dev, cfg, bl = self.device, self.config, self._block_level
         limit = _GRID_VCYCLE["cuda" if dev.is_cuda else "cpu"]
         top = self._levels[0]
