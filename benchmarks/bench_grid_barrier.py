@@ -6,8 +6,8 @@ launch by a barrier. This measures, on the card, per pass:
 
 * ``graph``: a kernel node of a captured graph that does one pass (read a neighbour, write a cell) over n cells;
 * ``barrier``: the same pass inside one launch of ``blocks`` x ``block_dim`` threads (grid-stride), the passes
-  separated by a grid barrier (block barrier, then thread 0 of each block: fence, atomic arrival, spin on a
-  volatile read, fence; then a block barrier).
+  separated by the grid V-cycle's grid barrier (``kernels.poisson.grid_barrier``); each launch also pays one
+  memset of the barrier's counter, spread over its passes.
 
     python benchmarks/bench_grid_barrier.py [cells=129600] [passes=200]
 
@@ -20,31 +20,9 @@ import sys
 import numpy as np
 import warp as wp
 
+from layered_safety.kernels.poisson import grid_barrier
+
 wp.config.quiet = True
-
-
-@wp.func_native("""
-#if defined(__CUDA_ARCH__)
-    __syncthreads();
-    if (threadIdx.x == 0) {
-        int* c = (int*)counter.data;
-        __threadfence();
-        atomicAdd(c, 1);
-        const int target = epoch * static_cast<int>(gridDim.x);
-        long long spins = 0;
-        while (*((volatile int*)c) < target) {
-            __nanosleep(20);
-            if (++spins > (1LL << 24)) { atomicExch((int*)failed.data, 1); break; }
-        }
-        __threadfence();
-    }
-    __syncthreads();
-#endif
-""")
-def grid_barrier(counter: wp.array(dtype=int), epoch: int, failed: wp.array(dtype=int)):
-    """Every thread of the launch waits here (CUDA, all blocks resident): the ``epoch``-th barrier of the launch
-    (1, 2, ...; ``counter`` 0 at the launch's start). A barrier that waits past ~2^24 spins sets ``failed[0]``."""
-    ...
 
 
 @wp.kernel
@@ -56,7 +34,7 @@ def one_pass(src: wp.array(dtype=wp.float64), dst: wp.array(dtype=wp.float64)):
 
 @wp.kernel(module="unique")
 def passes_in_one_launch(passes: int, a: wp.array(dtype=wp.float64), b: wp.array(dtype=wp.float64),
-                         counter: wp.array(dtype=int), failed: wp.array(dtype=int)):
+                         counter: wp.array(dtype=int), state: wp.array(dtype=int)):
     blk, lane = wp.tid()
     n = a.shape[0]
     stride = wp.block_dim() * counter.shape[0]
@@ -66,7 +44,7 @@ def passes_in_one_launch(passes: int, a: wp.array(dtype=wp.float64), b: wp.array
                 b[i] = wp.float64(0.5) * (a[i] + a[(i + 1) % n])
             else:
                 a[i] = wp.float64(0.5) * (b[i] + b[(i + 1) % n])
-        grid_barrier(counter, p + 1, failed)
+        grid_barrier(counter, p + 1, 50000000, state)
 
 
 def main():
@@ -103,12 +81,12 @@ def main():
     for per_sm, bd in ((1, 1024), (1, 512), (2, 512), (1, 256), (4, 256)):
         blocks = per_sm * sms
         counter = wp.zeros(blocks, dtype=int, device=dev)  # [0] is the barrier's; the length is the grid
-        failed = wp.zeros(1, dtype=int, device=dev)
+        state = wp.zeros(8, dtype=int, device=dev)  # [4] = 1: a barrier timed out (kernels.poisson.grid_barrier)
 
         def run():
             counter.zero_()
             wp.launch_tiled(passes_in_one_launch, dim=(blocks,), block_dim=bd, device=dev,
-                            inputs=[passes, a, b, counter, failed])
+                            inputs=[passes, a, b, counter, state])
 
         a.assign(a0)
         run()
@@ -117,7 +95,7 @@ def main():
         us = timed(run) * 1e3 / passes
         rows[f"barrier_{blocks}x{bd}_us_per_pass"] = us
         rows[f"barrier_{blocks}x{bd}_same_bits"] = same
-        rows[f"barrier_{blocks}x{bd}_failed"] = int(failed.numpy()[0])
+        rows[f"barrier_{blocks}x{bd}_timed_out"] = int(state.numpy()[4])
     for k, v in rows.items():
         print(f"{k:40s} {v}")
     out = os.environ.get("OUT", "/tmp")
