@@ -26,6 +26,7 @@ Variants of the committed code, switched at run time through module knobs (no fi
   rb8, rb16, rbfull  the reductions over every cell (residual norms, region statistics) with at most 8 / 16 blocks
              an SM / one cell a thread (default 4 blocks an SM, poisson._REDUCE_BLOCKS_PER_SM; 8 before
              2026-12-13 22:30 UTC); rb4: 4
+  bshared, bglobal  the block V-cycle's u and b in shared memory / in global scratch (poisson._BLOCK_SHARED)
   grid       every V-cycle of the convergence loop one persistent launch (poisson._GRID_VCYCLE; grid barriers)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
@@ -86,6 +87,7 @@ VARIANTS = {"default": {},
             "rb16": {"_REDUCE_BLOCKS_PER_SM": 16},
             "rbfull": {"_REDUCE_BLOCKS_PER_SM": 1 << 30},
             "grid": {"_GRID_VCYCLE": {"cuda": 1 << 40, "cpu": 0}},
+            "bshared": {"_BLOCK_SHARED": True}, "bglobal": {"_BLOCK_SHARED": False},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},
             "tile_s3": {**TILE, "config": {"pre_smooth": 3, "post_smooth": 3}},
             "tile_t32": {**TILE, "_TILE": 32, "_TILE_BLOCK_DIM": 512}}

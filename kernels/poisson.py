@@ -2386,7 +2386,7 @@ def pack_level_rows(
 _SLICE_VCYCLE_KERNELS = {}
 
 
-def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
+def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool = False):
     """The kernel running ``cycles`` V-cycles (the solver launches one a time) over ``levels`` levels whose finest is
     ``nx0`` x ``ny0`` (each coarser one half as large on both axes): the same smoothing, restriction and
     prolongation as the per-level kernels, every level in global scratch arrays (``r_s``/``d_s``/``u_s``/``b_s``:
@@ -2403,16 +2403,42 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int):
     ||b||^2 of its finest level, per slice, to ``norm_parts_out[w, k]`` (``reduce_norms`` adds them). Launch with
     ``wp.launch_tiled`` over [w, k] and ``block_dim`` threads a block (CUDA: the kernel's launch bound, so the
     compiler keeps to 65536 / block_dim registers a thread). Cached per (shape, block_dim)."""
-    return _slice_vcycle(nx0, ny0, levels, block_dim)[1]
+    return _slice_vcycle(nx0, ny0, levels, block_dim, shared)[1]
 
 
-def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int):
+BLOCK_SHARED_BYTES = 48 * 1024
+"""The block V-cycle keeps its levels' u and b in shared memory (``slice_vcycle_kernel(shared=True)``) only where
+they fit this (static shared memory; the packed rows stay in global scratch, read-only in a launch)."""
+
+
+def block_shared_fits(nx0: int, ny0: int, levels: int) -> bool:
+    """Whether the u and b of a block V-cycle's levels (``nx0`` x ``ny0`` and ``levels`` - 1 halvings) fit
+    ``BLOCK_SHARED_BYTES``."""
+    return 16 * sum((nx0 >> lev) * (ny0 >> lev) for lev in range(levels)) <= BLOCK_SHARED_BYTES
+
+
+def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool = False):
     """(``slice_vcycle_body``, ``slice_vcycle``) of ``slice_vcycle_kernel``: the function one thread block runs for one
-    (world, slice), which the grid V-cycle (``grid_vcycle_kernel``) calls too, and the kernel."""
-    key = (int(nx0), int(ny0), int(levels), int(block_dim))
+    (world, slice), which the grid V-cycle (``grid_vcycle_kernel``) calls too, and the kernel. ``shared`` (where
+    ``block_shared_fits``): u and b of the levels in the block's shared memory on CUDA instead of the global scratch
+    ``u_s`` / ``b_s`` (which the CPU keeps using)."""
+    shared = bool(shared) and block_shared_fits(nx0, ny0, levels)
+    key = (int(nx0), int(ny0), int(levels), int(block_dim), shared)
     if key in _SLICE_VCYCLE_KERNELS:
         return _SLICE_VCYCLE_KERNELS[key]
-    NX0, NY0, LEVELS, _ = key
+    NX0, NY0, LEVELS, _, _ = key
+    CELLS = sum((NX0 >> lev) * (NY0 >> lev) for lev in range(LEVELS))
+
+    on_cuda = (f"__shared__ double scratch[2 * {CELLS}];\n    return (uint64_t)(scratch + which * {CELLS});" if shared
+               else "return (uint64_t)fallback.data;")
+
+    snippet = f"#if defined(__CUDA_ARCH__)\n    {on_cuda}\n#else\n    return (uint64_t)fallback.data;\n#endif\n"
+
+    @wp.func_native(snippet)
+    def scratch_ptr(fallback: wp.array(dtype=wp.float64), which: int) -> wp.uint64:
+        """The address of the block's u (``which`` 0) or b (1) of every level: shared memory (``shared``, CUDA) or
+        the slice's global scratch ``fallback``."""
+        ...
 
     @wp.func
     def slice_vcycle_body(
@@ -2444,8 +2470,8 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int):
         zero = wp.float64(0.0)
         R = r_s[w, k]
         D = d_s[w, k]
-        U = u_s[w, k]
-        B = b_s[w, k]
+        U = wp.array(ptr=scratch_ptr(u_s[w, k], 0), shape=(CELLS,), dtype=wp.float64)
+        B = wp.array(ptr=scratch_ptr(b_s[w, k], 1), shape=(CELLS,), dtype=wp.float64)
         n0 = NX0 * NY0
         for c in range(lane, n0, bd):
             iy = c // NX0
@@ -2722,7 +2748,7 @@ def grid_level_pass(kind: int, li: int, color: int, omega: wp.float64, scale: wp
 _GRID_VCYCLE_KERNELS = {}
 
 
-def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_dim: int):
+def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_dim: int, shared: bool = False):
     """The kernel of one V-cycle over every level from ``top`` down in one launch: ``levels`` (1 .. ``GRID_LEVELS``)
     per-cell levels (L0 the finest, as ``CellLevel``; L[levels] the block level, whose slices ``block_nx`` x
     ``block_ny`` and ``block_levels`` levels down are ``slice_vcycle_kernel``'s), then optionally the finest level's
@@ -2737,7 +2763,7 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
     ``parts_out[w, block]`` (``reduce_check_convergence`` adds them).
     Launch with ``wp.launch_tiled`` over [blocks] and ``block_dim`` threads (the launch bound): on CUDA every block
     must be resident at once (one block an SM; ``grid_barrier``), on the CPU one block (of Warp's one thread)."""
-    key = (int(block_nx), int(block_ny), int(block_levels), int(block_dim))
+    key = (int(block_nx), int(block_ny), int(block_levels), int(block_dim), bool(shared))
     if key in _GRID_VCYCLE_KERNELS:
         return _GRID_VCYCLE_KERNELS[key]
     body = _slice_vcycle(*key)[0]

@@ -1324,6 +1324,37 @@ def test_grid_vcycle_is_the_per_level_launches(device, monkeypatch, cfg):
             np.testing.assert_array_equal(a[0], b[0])
 
 
+def test_block_vcycle_in_shared_memory_is_the_global_scratch_one(device, monkeypatch):
+    """CUDA: the block V-cycle with its levels' u and b in shared memory (``_BLOCK_SHARED``) gives the bits of the
+    one in global scratch: whole solves, cold and warm, two worlds, V(1,1) and V(2,2)."""
+    import warp as wp
+
+    import layered_safety.poisson as P
+
+    if not wp.get_device(device).is_cuda:
+        pytest.skip("the CPU's block V-cycle always works in global scratch")
+    runs = []
+    for shared in (False, True):
+        monkeypatch.setattr(P, "_BLOCK_SHARED", shared)
+        frames = []
+        for smooth in (1, 2):
+            mc = ls.MapConfig(size_cells=(120, 120), resolution=RES)
+            psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1),
+                                           ls.PoissonConfig(num_theta=3, pre_smooth=smooth, post_smooth=smooth),
+                                           device=device, nworld=2)
+            assert psf._block_level is not None and psf._block_level > 0
+            rng = np.random.default_rng(5)
+            maps = np.stack([random_map(rng, 120, blobs=4 + 3 * w) for w in range(2)]).astype(np.float32)
+            for t in range(2):
+                maps[0, 10:14, 10 + t:20 + t] = 1.0
+                for f in psf.update_batch(maps, np.zeros((2, 2)), 0.1 * t):
+                    frames.append((f.values.numpy().copy(), f.diagnostics.cycles, f.converged))
+        runs.append(frames)
+    for a, b in zip(*runs):
+        assert a[1:] == b[1:] and a[2]
+        np.testing.assert_array_equal(a[0], b[0])
+
+
 @pytest.mark.cpu_only("cpu_threads shards")
 def test_grid_vcycle_leaves_cpu_threads_to_the_per_level_path(monkeypatch):
     """``cpu_threads`` shards (copies of the solver, each on its slices) run the per-level V-cycles: with the grid

@@ -190,6 +190,9 @@ barriers, every block resident) instead of ~20 launches; 0: never. The same pass
 (tested on the CPU, where it runs as one thread); its residual norms add the cells in another order (per block of its
 launch), so their last bits differ, and a solve whose residual lands within that rounding of the tolerance may stop a
 V-cycle apart."""
+_BLOCK_SHARED = False
+"""The block V-cycle's u and b of every level in the block's shared memory (CUDA, where they fit
+``kernels.poisson.BLOCK_SHARED_BYTES``) instead of global scratch (the packed rows stay there)."""
 _GRID_BLOCKS_PER_SM = 1
 """Blocks of ``_SLICE_BLOCK_DIM`` threads an SM of the grid V-cycle's launch: 1, the most an SM holds at the kernel's
 64 registers a thread (more: blocks that wait for others to finish, so its barriers time out; a test does that)."""
@@ -456,7 +459,7 @@ class PoissonSafetyFunction:
             nlev = len(self._levels) - self._block_level
             cells = sum(lev.nx * lev.ny for lev in self._levels[self._block_level:])
             self._slice_block_dim = _SLICE_BLOCK_DIM  # the kernel's launch bound: launches use this one
-            self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, self._slice_block_dim)
+            self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, self._slice_block_dim, _BLOCK_SHARED)
             self._block_scratch = (wp.zeros((n, K, cells), dtype=wp.vec4d, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
@@ -555,7 +558,8 @@ class PoissonSafetyFunction:
         structs += [structs[-1]] * (kpois.GRID_LEVELS + 1 - len(structs))
         blocks = dev.sm_count * _GRID_BLOCKS_PER_SM if dev.is_cuda else 1  # every block resident (grid_barrier)
         b = self._levels[bl]
-        return {"kernel": kpois.grid_vcycle_kernel(b.nx, b.ny, len(self._levels) - bl, self._slice_block_dim),
+        return {"kernel": kpois.grid_vcycle_kernel(b.nx, b.ny, len(self._levels) - bl, self._slice_block_dim,
+                                                   _BLOCK_SHARED),
                 "blocks": blocks, "levels": structs, "counter": wp.zeros(2, dtype=int, device=dev),
                 "parts": wp.zeros((self.nworld, blocks, 2), dtype=wp.float64, device=dev)}
 
