@@ -836,6 +836,15 @@ def reduce_norms(
     w, lane = wp.tid()
     if skip[0] > 0:
         return
+    add_norm_parts(parts, w, lane, r2_out, b2_out)
+
+
+@wp.func
+def add_norm_parts(parts: wp.array3d(dtype=wp.float64), w: int, lane: int, r2_out: wp.array(dtype=wp.float64),
+                   b2_out: wp.array(dtype=wp.float64)):
+    """World w's per-block partials (``parts[w, :, 0]`` ||r||^2, ``[.., 1]`` ||b||^2) added into ``r2_out[w]`` /
+    ``b2_out[w]`` by the block (``lane``: this thread): a fixed stride per thread, then a block reduction, one add
+    per world (``reduce_norms``, ``reduce_check_convergence``)."""
     r2 = wp.float64(0.0)
     b2 = wp.float64(0.0)
     for b in range(lane, parts.shape[1], wp.block_dim()):
@@ -1888,17 +1897,12 @@ def reduce_check_convergence(
     _one, lane = wp.tid()
     if skip_out[0] == 0:  # the same for every thread of the block
         for w in range(parts.shape[0]):
-            sr = wp.float64(0.0)
-            sb = wp.float64(0.0)
-            for b in range(lane, parts.shape[1], wp.block_dim()):
-                sr += parts[w, b, 0]
-                sb += parts[w, b, 1]
-            wp.tile_atomic_add(r2, wp.tile_sum(wp.tile(sr)), offset=w)
-            wp.tile_atomic_add(b2, wp.tile_sum(wp.tile(sb)), offset=w)
+            add_norm_parts(parts, w, lane, r2, b2)
     flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
     block_barrier(flag)  # the sums are in r2 / b2 for thread 0
     if lane == 0:
-        convergence_check(tolerance, mg_sweeps, sor_sweeps, max_sweeps, max_cycles, slow_ratio, slow_limit, max_skip, min_rate, r2, b2, state_out, rel_out, active_out, mode_out, skip_out)
+        convergence_check(tolerance, mg_sweeps, sor_sweeps, max_sweeps, max_cycles, slow_ratio, slow_limit, max_skip,
+                          min_rate, r2, b2, state_out, rel_out, active_out, mode_out, skip_out)
 
 
 @wp.kernel
@@ -2666,6 +2670,14 @@ def grid_exit(counter: wp.array(dtype=int)):
 
 
 @wp.func
+def grid_cell(c: int, K: int, ny: int, nx: int):
+    """(w, k, iy, ix) of flat index ``c`` of a [w, k, iy, ix] launch grid of K x ny x nx cells a world."""
+    r = c // nx
+    q = r // ny
+    return q // K, q % K, r % ny, c % nx
+
+
+@wp.func
 def grid_half_sweep(L: CellLevel, color: int, omega: wp.float64, active: wp.array(dtype=int), start: int,
                     stride: int):
     """``sweep_packed`` of one colour over level L, cells start, start + stride, ... of its launch grid."""
@@ -2673,11 +2685,8 @@ def grid_half_sweep(L: CellLevel, color: int, omega: wp.float64, active: wp.arra
     ny = L.u.shape[2]
     hx = (L.u.shape[3] + 1) // 2
     for c in range(start, L.u.shape[0] * K * ny * hx, stride):
-        jx = c % hx
-        r = c // hx
-        iy = r % ny
-        r = r // ny
-        sweep_packed_at(color, omega, L.regular, L.rows, L.diag, L.rhs, active, L.u, r // K, r % K, iy, jx)
+        w, k, iy, jx = grid_cell(c, K, ny, hx)
+        sweep_packed_at(color, omega, L.regular, L.rows, L.diag, L.rhs, active, L.u, w, k, iy, jx)
 
 
 @wp.func
@@ -2687,11 +2696,8 @@ def grid_restrict(F: CellLevel, C: CellLevel, start: int, stride: int):
     ny = C.u.shape[2]
     nx = C.u.shape[3]
     for c in range(start, C.u.shape[0] * K * ny * nx, stride):
-        ix = c % nx
-        r = c // nx
-        iy = r % ny
-        r = r // ny
-        restrict_packed_at(F.regular, F.rows, F.diag, F.u, F.rhs, C.rhs, C.u, r // K, r % K, iy, ix)
+        w, k, iy, ix = grid_cell(c, K, ny, nx)
+        restrict_packed_at(F.regular, F.rows, F.diag, F.u, F.rhs, C.rhs, C.u, w, k, iy, ix)
 
 
 @wp.func
@@ -2702,11 +2708,8 @@ def grid_prolong(F: CellLevel, C: CellLevel, scale: wp.float64, dirichlet: wp.ar
     ny = F.u.shape[2]
     nx = F.u.shape[3]
     for c in range(start, F.u.shape[0] * K * ny * nx, stride):
-        ix = c % nx
-        r = c // nx
-        iy = r % ny
-        r = r // ny
-        prolong_at(scale, C.u, dirichlet, active, F.u, r // K, r % K, iy, ix)
+        w, k, iy, ix = grid_cell(c, K, ny, nx)
+        prolong_at(scale, C.u, dirichlet, active, F.u, w, k, iy, ix)
 
 
 @wp.func
@@ -2745,12 +2748,19 @@ def grid_level_pass(kind: int, li: int, color: int, omega: wp.float64, scale: wp
             grid_prolong(L3, L4, scale, dirichlet, active, start, stride)
 
 
+@wp.func
+def grid_sync(counter: wp.array(dtype=int), epoch: int, timeout_ns: int, state: wp.array(dtype=int), late: int):
+    """The grid V-cycle's next barrier (``grid_barrier`` number ``epoch`` + 1): (that number, ``late`` or whether
+    this one timed out)."""
+    return epoch + 1, late | grid_barrier(counter, epoch + 1, timeout_ns, state)
+
+
 _GRID_VCYCLE_KERNELS = {}
 
 
 def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_dim: int, shared: bool = False):
     """The kernel of one V-cycle over every level from ``top`` down in one launch: ``levels`` (1 .. ``GRID_LEVELS``)
-    per-cell levels (L0 the finest, as ``CellLevel``; L[levels] the block level, whose slices ``block_nx`` x
+    per-cell levels (L0 the finest, as ``CellLevel``; L[levels] .. L4 the block level, whose slices ``block_nx`` x
     ``block_ny`` and ``block_levels`` levels down are ``slice_vcycle_kernel``'s), then optionally the finest level's
     residual norms; with ``prolong_first`` = 1 level top first gets the prolonged correction of the next coarser
     level (the full-multigrid start's step, ``PoissonSafetyFunction._full_multigrid``).
@@ -2791,7 +2801,6 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
         L2: CellLevel,
         L3: CellLevel,
         L4: CellLevel,
-        block: CellLevel,
         r_s: wp.array3d(dtype=wp.vec4d),
         d_s: wp.array3d(dtype=wp.float64),
         u_s: wp.array3d(dtype=wp.float64),
@@ -2814,35 +2823,29 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
         if prolong_first == 1:  # the full-multigrid start: level top's u (0) += the prolonged coarser solution
             grid_level_pass(2, top, 0, smooth_omega, correction_scale, dirichlet, active, L0, L1, L2, L3, L4, start,
                             stride)
-            epoch += 1
-            late = late | grid_barrier(counter, epoch, timeout_ns, state)
+            epoch, late = grid_sync(counter, epoch, timeout_ns, state, late)
         for li in range(top, levels):  # down
             for s in range(2 * pre_smooth):
                 grid_level_pass(0, li, s % 2, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
-                epoch += 1
-                late = late | grid_barrier(counter, epoch, timeout_ns, state)
+                epoch, late = grid_sync(counter, epoch, timeout_ns, state, late)
             grid_level_pass(1, li, 0, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
-            epoch += 1
-            late = late | grid_barrier(counter, epoch, timeout_ns, state)
+            epoch, late = grid_sync(counter, epoch, timeout_ns, state, late)
         nslices = active.shape[0] * dirichlet.shape[1]
         for sl in range(blk, nslices, blocks):  # the block level: a slice a block
             w = sl // dirichlet.shape[1]
             if active[w] != 0:
                 body(1, 0, pre_smooth, post_smooth, coarse_sweeps, smooth_omega, coarse_omega, correction_scale, 0,
-                     block.rhs, dirichlet, r_s, d_s, u_s, b_s, block.u, w, sl % dirichlet.shape[1], lane, bd, flag)
-        epoch += 1
-        late = late | grid_barrier(counter, epoch, timeout_ns, state)
+                     L4.rhs, dirichlet, r_s, d_s, u_s, b_s, L4.u, w, sl % dirichlet.shape[1], lane, bd, flag)
+        epoch, late = grid_sync(counter, epoch, timeout_ns, state, late)
         for up in range(levels - top):  # up
             li = levels - 1 - up
             grid_level_pass(2, li, 0, smooth_omega, correction_scale, dirichlet, active, L0, L1, L2, L3, L4, start,
                             stride)
-            epoch += 1
-            late = late | grid_barrier(counter, epoch, timeout_ns, state)
+            epoch, late = grid_sync(counter, epoch, timeout_ns, state, late)
             for s in range(2 * post_smooth):
                 grid_level_pass(0, li, s % 2, smooth_omega, zero, dirichlet, active, L0, L1, L2, L3, L4, start, stride)
                 if s < 2 * post_smooth - 1 or li > top or norms == 1:
-                    epoch += 1
-                    late = late | grid_barrier(counter, epoch, timeout_ns, state)
+                    epoch, late = grid_sync(counter, epoch, timeout_ns, state, late)
         if norms == 1 and skip[0] == 0:
             cells = phi.shape[1] * phi.shape[2] * phi.shape[3]
             for w in range(active.shape[0]):

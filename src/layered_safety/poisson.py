@@ -555,7 +555,7 @@ class PoissonSafetyFunction:
             st.u, st.rhs, st.regular = lev.u, lev.rhs, lev.regular
             st.rows, st.diag = lev.packed if lev.packed is not None else self._block_scratch[:2]
             structs.append(st)
-        structs += [structs[-1]] * (kpois.GRID_LEVELS + 1 - len(structs))
+        structs += [structs[-1]] * (kpois.GRID_LEVELS + 1 - len(structs))  # L[bl] .. L4: the block level
         blocks = dev.sm_count * _GRID_BLOCKS_PER_SM if dev.is_cuda else 1  # every block resident (grid_barrier)
         b = self._levels[bl]
         return {"kernel": kpois.grid_vcycle_kernel(b.nx, b.ny, len(self._levels) - bl, self._slice_block_dim,
@@ -569,11 +569,11 @@ class PoissonSafetyFunction:
         (``kernels.poisson.grid_vcycle_kernel``)."""
         g, cfg, top = self._grid, self.config, self._levels[0]
         wp.launch_tiled(g["kernel"], dim=(g["blocks"],), block_dim=self._slice_block_dim, device=self.device,
-                        inputs=[li, int(prolong_first), self._block_level, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
-                                wp.float64(self._smooth_omega), wp.float64(self._levels[-1].omega),
-                                wp.float64(self._correction_scale), int(norms), wp.float64(cfg.min_fraction), top.phi,
-                                self._dirichlet, self._active, self._skip, *g["levels"],
-                                g["levels"][self._block_level], *self._block_scratch, kpois.GRID_BARRIER_TIMEOUT_NS],
+                        inputs=[li, int(prolong_first), self._block_level, cfg.pre_smooth, cfg.post_smooth,
+                                self._coarsest_sweeps, wp.float64(self._smooth_omega),
+                                wp.float64(self._levels[-1].omega), wp.float64(self._correction_scale), int(norms),
+                                wp.float64(cfg.min_fraction), top.phi, self._dirichlet, self._active, self._skip,
+                                *g["levels"], *self._block_scratch, kpois.GRID_BARRIER_TIMEOUT_NS],
                         outputs=[g["counter"], self._state, g["parts"]])
 
     # ------------------------------------------------------------------ CPU threads
