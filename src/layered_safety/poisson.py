@@ -948,7 +948,7 @@ class PoissonSafetyFunction:
         # Two loops, each on one int: V-cycles (or GCR iterations) while the multigrid goes on (``_mode``), then SOR
         # sweeps while the solve goes on (``_state[0]``: the "sor" solver, or the multigrid's fallback; no iteration
         # after a converged multigrid). One conditional node an iteration: a ``capture_if`` between the two bodies
-        # inside one loop cost ~9 us an iteration on an H100 (benchmarks/bench_graph_conditionals.py).
+        # inside one loop cost 9.3 us an iteration on an H100, fifth session (benchmarks/bench_graph_conditionals.py).
         wp.capture_while(self._mode, self._solve_chunk, multigrid=True)
         wp.capture_while(self._state[:1], self._solve_chunk, multigrid=False)
 
