@@ -59,7 +59,8 @@ def cases(psf):
         args = [block, psf.clamp_value, top.phi, coarse.phi]
         if block >= P._ARMS_TILED_BLOCK:
             out[f"coarse_arms_tiled{li}"] = (kp.coarse_arms_tiled, dict(
-                dim=(n, K, coarse.ny * coarse.nx), block_dim=128, inputs=args, outputs=[coarse.arms]))
+                dim=(n, K, coarse.ny * coarse.nx), block_dim=P._arms_tiled_threads(block), inputs=args,
+                outputs=[coarse.arms]))
         elif block >= P._ARMS_SPLIT_BLOCK and coarse.arms_flat is not None:
             out[f"coarse_arms_split{li}"] = (kp.coarse_arms_split, dict(
                 dim=(n, K, coarse.ny, 4 * coarse.nx), inputs=args, outputs=[coarse.arms_flat]))

@@ -1475,38 +1475,50 @@ def coarse_arms_tiled(
     arms_out: wp.array4d(dtype=wp.vec4),
 ):
     """``coarse_arms`` with one thread block a coarse cell: its threads share the 4 x ``block`` fine lines, and
-    block reductions (fixed order) add them up, so the few cells of the coarsest levels (``block`` up to 128 at
-    512 x 512) do not each walk 4 block^2 samples on one thread. Its own module: Warp builds a module for each
-    block size a tiled kernel is launched with. Launch with ``wp.launch_tiled`` over [w, k, coarse cells]."""
+    three block reductions of vec4 (fixed order; one component an arm) add them up, so the few cells of the
+    coarsest levels (``block`` up to 128 at 512 x 512) do not each walk 4 block^2 samples on one thread. A cell
+    that walks no arm (pinned, or wholly on one side like its neighbours: ``arm_needs_walk``) is the same for every
+    thread of its block, which then leaves before the reductions: its arms are those of lines that all count and
+    none changes side. Its own module: Warp builds a module for each block size a tiled kernel is launched with.
+    Launch with ``wp.launch_tiled`` over [w, k, coarse cells]."""
     w, k, c, lane = wp.tid()
     cnx = phi_c.shape[3]
     iy = c // cnx
     ix = c - iy * cnx
     p = phi_c[w, k, iy, ix]
     deep = no_walk_depth(bound, block)
+    walks = wp.vec4i(0)
+    if p != 0.0:
+        for a in range(4):
+            walks[a] = arm_needs_walk(phi_c, w, k, iy, ix, a, deep)
+    out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
+    if walks[0] + walks[1] + walks[2] + walks[3] == 0:  # the block's cell: every thread takes this branch or none
+        if lane == 0:
+            if p != 0.0:
+                for a in range(4):
+                    out[a] = coarse_arm_code(phi_c, w, k, iy, ix, a, float(block), float(block), 0.0)
+            arms_out[w, k, iy, ix] = out
+        return
     total = wp.vec4(0.0)
     counted = wp.vec4(0.0)
     found = wp.vec4(0.0)
-    if p != 0.0:
-        for t in range(lane, 4 * block, wp.block_dim()):
-            a = t // block
-            d = float(1.0)
-            n = int(1)
-            h = int(0)
-            if arm_needs_walk(phi_c, w, k, iy, ix, a, deep) == 1:
-                axis, step, start, across = arm_walk_frame(iy, ix, block, a)
-                d, n, h = walk_line(phi0, w, k, axis, step, start, across + t - a * block, block, p > 0.0)
-            total[a] = total[a] + d
-            counted[a] = counted[a] + float(n)
-            found[a] = found[a] + float(h)
-    out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
-    for a in range(4):
-        tt = wp.tile_sum(wp.tile(total[a]))[0]
-        cc = wp.tile_sum(wp.tile(counted[a]))[0]
-        ff = wp.tile_sum(wp.tile(found[a]))[0]
-        if p != 0.0:
-            out[a] = coarse_arm_code(phi_c, w, k, iy, ix, a, tt, cc, ff)
+    for t in range(lane, 4 * block, wp.block_dim()):
+        a = t // block
+        d = float(1.0)
+        n = int(1)
+        h = int(0)
+        if walks[a] == 1:
+            axis, step, start, across = arm_walk_frame(iy, ix, block, a)
+            d, n, h = walk_line(phi0, w, k, axis, step, start, across + t - a * block, block, p > 0.0)
+        total[a] = total[a] + d
+        counted[a] = counted[a] + float(n)
+        found[a] = found[a] + float(h)
+    tt = wp.tile_sum(wp.tile(total, preserve_type=True))[0]
+    cc = wp.tile_sum(wp.tile(counted, preserve_type=True))[0]
+    ff = wp.tile_sum(wp.tile(found, preserve_type=True))[0]
     if lane == 0:
+        for a in range(4):
+            out[a] = coarse_arm_code(phi_c, w, k, iy, ix, a, tt[a], cc[a], ff[a])
         arms_out[w, k, iy, ix] = out
 
 

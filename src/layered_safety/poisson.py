@@ -228,7 +228,11 @@ _ARMS_TILED_BLOCK = 16
 """On CUDA, coarse levels whose cells are at least this many finest cells a side get their arms from
 ``coarse_arms_tiled`` (a thread block a coarse cell sharing its 4 x block fine lines) instead of ``coarse_arms`` (a
 thread a cell, which would walk 4 block^2 samples one after another on the few threads of the coarsest levels),
-with 128 threads a block (one block size: Warp builds the kernel's module once per size)."""
+with ``_arms_tiled_threads(block)`` threads a block."""
+_ARMS_TILED_THREADS = 128
+"""The most threads a block of ``coarse_arms_tiled``: a thread a fine line (4 x block of them) up to this, several
+lines a thread beyond (Warp builds the kernel's module once for each block size it is launched with)."""
+
 _PACKED_ROWS = {"cuda": True, "cpu": True}
 """By device kind: levels relaxed by per-cell launches (CUDA) or by the CPU's slice kernels sweep and restrict on
 rows packed once a frame (``_Level.packed``). On the CPU their sweeps are row loops in C++ (``sweep_slices_packed``;
@@ -300,6 +304,12 @@ class _Level:
     arms: wp.array = None  # coarse levels: the stored arms of their rows (kernels.poisson.coarse_arms)
     arms_flat: wp.array = None  # CUDA: the same memory as floats [w, k, iy, 4 ix + arm] (coarse_arms_split)
     packed: tuple | None = None  # per-cell levels (_PACKED_ROWS): (rows, W) packed once a frame (kpois.sweep_packed)
+
+
+def _arms_tiled_threads(block: int) -> int:
+    """Threads a block of ``coarse_arms_tiled`` for coarse cells of ``block`` finest cells a side: one a fine line,
+    whole warps, at most ``_ARMS_TILED_THREADS``."""
+    return min(_ARMS_TILED_THREADS, max(32, 4 * block))
 
 
 def tile_shared_bytes(sweeps: int, tile: int) -> int:
@@ -988,7 +998,8 @@ class PoissonSafetyFunction:
             inputs = [block, bound, phi, coarse.phi]
             if dev.is_cuda and block >= _ARMS_TILED_BLOCK:
                 wp.launch_tiled(kpois.coarse_arms_tiled, dim=(n, K, coarse.ny * coarse.nx),
-                                block_dim=128, device=dev, inputs=inputs, outputs=[coarse.arms])
+                                block_dim=_arms_tiled_threads(block), device=dev, inputs=inputs,
+                                outputs=[coarse.arms])
             elif dev.is_cuda and block >= _ARMS_SPLIT_BLOCK:
                 wp.launch(kpois.coarse_arms_split, dim=(n, K, coarse.ny, 4 * coarse.nx), device=dev, inputs=inputs,
                           outputs=[coarse.arms_flat])
