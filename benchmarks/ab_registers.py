@@ -39,7 +39,7 @@ def cases(psf):
                                                outputs=[top.regular])),
         "assemble_rhs": (kp.assemble_rhs, dict(
             dim=top.u.shape, inputs=[top.nx, psf.map_config.resolution, s_min, top.phi, psf._forcing,
-                                     psf._dirichlet, top.regular], outputs=[top.rhs, top.r])),
+                                     psf._dirichlet, top.regular], outputs=[top.rhs])),
         "shift_initial_guess": (kp.shift_initial_guess, dict(
             dim=top.u.shape, inputs=[top.nx, psf._u_prev, top.phi, psf._forcing, psf._forcing_prev, psf._frame],
             outputs=[top.u])),

@@ -595,19 +595,25 @@ def mark_regular(
     """1 where the cell's row is the plain 5-point one: its four neighbours inside the window and on its side
     (coarse levels, ``use_arms`` = 1: its four stored arms plain links) and phi != 0."""
     w, k, iy, lane = wp.tid()
-    for ix in range(lane, regular_out.shape[3], lanes):
-        ny = phi.shape[2]
-        nx = phi.shape[3]
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    for ix in range(lane, nx, lanes):
         r = wp.uint8(0)
         p = phi[w, k, iy, ix]
         if use_arms == 1:
             a = arms[w, k, iy, ix]
             if p != 0.0 and a[0] > 1.5 and a[1] > 1.5 and a[2] > 1.5 and a[3] > 1.5:
                 r = wp.uint8(1)
-        elif ix > 0 and iy > 0 and ix < nx - 1 and iy < ny - 1 and p != 0.0:
+        else:
+            # The four neighbours loaded before the first branch (clamped: an edge cell is never plain).
+            jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
+            ql = phi[w, k, iy, jl]
+            qr = phi[w, k, iy, jr]
+            qd = phi[w, k, jd, ix]
+            qu = phi[w, k, ju, ix]
             pos = p > 0.0
-            if ((phi[w, k, iy, ix - 1] > 0.0) == pos and (phi[w, k, iy, ix + 1] > 0.0) == pos
-                    and (phi[w, k, iy - 1, ix] > 0.0) == pos and (phi[w, k, iy + 1, ix] > 0.0) == pos):
+            if (ix > 0 and iy > 0 and ix < nx - 1 and iy < ny - 1 and p != 0.0 and (ql > 0.0) == pos
+                    and (qr > 0.0) == pos and (qd > 0.0) == pos and (qu > 0.0) == pos):
                 r = wp.uint8(1)
         regular_out[w, k, iy, ix] = r
 
@@ -1714,6 +1720,21 @@ def compute_forcing(
     forcing_out[w, k, 1] = wp.float64(f_obs)
 
 
+@wp.func
+def fine_pinned(p: float, ql: float, qr: float, qd: float, qu: float, il: int, ir: int, id: int, iu: int,
+                dirichlet: int, s_min: wp.float64):
+    """1 where the finest level's row of a cell (``cut_cell_row``: clearance p, its neighbours' q, inside-window
+    flags i) is pinned, h = 0: an arm shorter than ``s_min``, or phi = 0; from phi alone (no values, no weights)."""
+    zero = wp.float64(0.0)
+    sl, al, vl = arm(p, il, ql, zero, dirichlet)
+    sr, ar, vr = arm(p, ir, qr, zero, dirichlet)
+    sd, ad, vd = arm(p, id, qd, zero, dirichlet)
+    su, au, vu = arm(p, iu, qu, zero, dirichlet)
+    if wp.min(wp.min(sl, sr), wp.min(sd, su)) < s_min or p == 0.0:
+        return 1
+    return 0
+
+
 @wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
 def assemble_rhs(
     # In:
@@ -1726,23 +1747,37 @@ def assemble_rhs(
     regular: wp.array4d(dtype=wp.uint8),
     # Out:
     rhs_out: wp.array4d(dtype=wp.float64),
-    scratch_out: wp.array4d(dtype=wp.float64),
 ):
-    """b_i = res^2 f(sign phi_i), 0 on pinned cells. ``scratch_out`` is any zeroed h-shaped array (the
-    stencil reads it but only its pinned flag is used). ``regular``: the level's plain-cell mask (``mark_regular``;
-    all 0 where it is not kept): a plain cell is never pinned, so only the others build their row. Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
-    thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
+    """b_i = res^2 f(sign phi_i), 0 on pinned cells (``fine_pinned``). ``regular``: the level's plain-cell mask
+    (``mark_regular``; all 0 where it is not kept): a plain cell is never pinned, so only the others read their
+    neighbours, all four at once. Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ...
+    (``lanes``: nx on CUDA, a thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a
+    cell's)."""
     w, k, iy, lane = wp.tid()
-    for ix in range(lane, rhs_out.shape[3], lanes):
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    f_free = forcing[w, k, 0]
+    f_occupied = forcing[w, k, 1]
+    d = dirichlet[w, k]
+    scale = wp.float64(resolution) * wp.float64(resolution)
+    for ix in range(lane, nx, lanes):
+        p = phi[w, k, iy, ix]
+        plain = regular[w, k, iy, ix]
         pinned = int(0)
-        if regular[w, k, iy, ix] != wp.uint8(1):
-            W, S, pinned = stencil_fine(phi, scratch_out, w, k, iy, ix, dirichlet[w, k], s_min)
-        f = forcing[w, k, 1]
-        if phi[w, k, iy, ix] > 0.0:
-            f = forcing[w, k, 0]
+        if plain != wp.uint8(1):
+            jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
+            ql = phi[w, k, iy, jl]
+            qr = phi[w, k, iy, jr]
+            qd = phi[w, k, jd, ix]
+            qu = phi[w, k, ju, ix]
+            pinned = fine_pinned(p, ql, qr, qd, qu, int(ix > 0), int(ix < nx - 1), int(iy > 0), int(iy < ny - 1),
+                                 d, s_min)
+        f = f_occupied
+        if p > 0.0:
+            f = f_free
         if pinned == 1:
             f = wp.float64(0.0)
-        rhs_out[w, k, iy, ix] = wp.float64(resolution) * wp.float64(resolution) * f
+        rhs_out[w, k, iy, ix] = scale * f
 
 
 @wp.func

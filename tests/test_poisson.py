@@ -1793,10 +1793,17 @@ def test_assemble_rhs_on_the_plain_cell_mask_equals_the_full_rows(device):
         rhs = wp.full(top.rhs.shape, 7.0, dtype=wp.float64, device=device)
         wp.launch(kp.assemble_rhs, dim=(n, K, top.ny, top.nx), device=device,
                   inputs=[top.nx, RES, wp.float64(0.3), top.phi, psf._forcing, psf._dirichlet, mask],
-                  outputs=[rhs, wp.zeros_like(top.u)])  # s_min 0.3: many pinned cells
+                  outputs=[rhs])  # s_min 0.3: many pinned cells
         out.append(rhs.numpy())
     np.testing.assert_array_equal(out[0], out[1])
     assert top.regular.numpy().any() and np.any(out[0] == 0.0) and np.all(out[0] != 7.0)
+    # ... and the reference system's right-hand side, pinned rows (0) included
+    phi, forcing, dirichlet = top.phi.numpy(), psf._forcing.numpy(), psf._dirichlet.numpy()
+    for w in range(n):
+        for k in (0, K // 2):
+            _, b = reference_system(phi[w, k], forcing[w, k, 0], forcing[w, k, 1], bool(dirichlet[w, k]), s_min=0.3)
+            np.testing.assert_array_equal(out[0][w, k].ravel() == 0.0, b == 0.0)
+            np.testing.assert_allclose(out[0][w, k].ravel(), b, rtol=1e-6, atol=0)  # res: a float32 argument
 
 
 def _check_once(device, rel_prev, rel, cycles_done, interval, checks, skip=0, sweeps=None, max_sweeps=20000,

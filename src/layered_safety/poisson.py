@@ -297,7 +297,6 @@ class _Level:
     phi: wp.array
     u: wp.array
     rhs: wp.array
-    r: wp.array | None  # finest level only: zeroed scratch of assemble_rhs
     omega: float
     regular: wp.array = None
     u2: wp.array = None  # the tile smoother's second buffer (the finest level, when it is used)
@@ -421,9 +420,7 @@ class PoissonSafetyFunction:
             omega = cfg.omega if (cfg.omega is not None and not self._levels) else 2.0 / (1.0 + math.sin(math.pi / max(lx, ly)))
             self._levels.append(_Level(lx, ly, lres, wp.zeros(shape, dtype=float, device=dev),
                                        wp.zeros(shape, dtype=wp.float64, device=dev),
-                                       wp.zeros(shape, dtype=wp.float64, device=dev),
-                                       None if self._levels else wp.zeros(shape, dtype=wp.float64, device=dev),
-                                       omega))
+                                       wp.zeros(shape, dtype=wp.float64, device=dev), omega))
             if lx % 2 or ly % 2 or lx // 2 < cfg.min_coarse_cells or ly // 2 < cfg.min_coarse_cells:
                 break
             lx, ly, lres = lx // 2, ly // 2, 2.0 * lres
@@ -606,7 +603,7 @@ class PoissonSafetyFunction:
             sh = copy.copy(self)
             sh.config = self.config.replace(num_theta=int(k1 - k0))
             sh._levels = [_Level(lev.nx, lev.ny, lev.resolution, lev.phi[:, k0:k1], lev.u[:, k0:k1],
-                                 lev.rhs[:, k0:k1], None if lev.r is None else lev.r[:, k0:k1], lev.omega,
+                                 lev.rhs[:, k0:k1], lev.omega,
                                  lev.regular[:, k0:k1], None if lev.u2 is None else lev.u2[:, k0:k1],
                                  None if lev.arms is None else lev.arms[:, k0:k1],
                                  packed=None if lev.packed is None else tuple(a[:, k0:k1] for a in lev.packed))
@@ -1036,10 +1033,9 @@ class PoissonSafetyFunction:
         top = self._levels[0]
         lanes = self._lanes(top.nx)
         grid = (n, cfg.num_theta, top.ny, lanes)
-        top.r.zero_()
         wp.launch(kpois.assemble_rhs, dim=grid, device=dev,
                   inputs=[lanes, self.map_config.resolution, wp.float64(cfg.min_fraction), top.phi, self._forcing,
-                          self._dirichlet, top.regular], outputs=[top.rhs, top.r])
+                          self._dirichlet, top.regular], outputs=[top.rhs])
         if self._cpu_rows:  # C++ rows
             wp.launch(kpois.shift_initial_guess_rows, dim=grid[:3], device=dev,
                       inputs=[self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame], outputs=[top.u])
@@ -1390,7 +1386,7 @@ class PoissonSafetyFunction:
             "ap": wp.zeros((m * n, K, top.ny, top.nx), dtype=wp.float64, device=dev),
             "dots": dots, "dots_flat": dots.reshape(n * (m + 2)),
             # u2 (the tile smoother's scratch within one V-cycle) is shared with the finest level.
-            "level": _Level(top.nx, top.ny, top.resolution, top.phi, z, r, None, top.omega, top.regular, top.u2,
+            "level": _Level(top.nx, top.ny, top.resolution, top.phi, z, r, top.omega, top.regular, top.u2,
                             packed=top.packed),
         }
         self._gcr_cycles0 = 0
