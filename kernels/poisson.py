@@ -2013,19 +2013,31 @@ def shift_initial_guess(
     0 for cells that entered the window or without a warm start. Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
     thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
     w, k, iy, lane = wp.tid()
+    # Every value is loaded before the first branch (the shifted cell at clamped indices).
+    warm = frame[w, FRAME_WARM] == wp.float64(1.0)
+    sx_off = int(frame[w, FRAME_SHIFT_X])
+    sy = iy + int(frame[w, FRAME_SHIFT_Y])
+    ny_prev = u_prev.shape[2]
+    nx_prev = u_prev.shape[3]
+    cy = wp.clamp(sy, 0, ny_prev - 1)
+    f_new0 = forcing[w, k, 0]
+    f_new1 = forcing[w, k, 1]
+    f_old0 = forcing_prev[w, k, 0]
+    f_old1 = forcing_prev[w, k, 1]
     for ix in range(lane, u_out.shape[3], lanes):
+        sx = ix + sx_off
+        prev = u_prev[w, k, cy, wp.clamp(sx, 0, nx_prev - 1)]
+        p = phi[w, k, iy, ix]
         v = wp.float64(0.0)
-        if frame[w, FRAME_WARM] == wp.float64(1.0):
-            sx = ix + int(frame[w, FRAME_SHIFT_X])
-            sy = iy + int(frame[w, FRAME_SHIFT_Y])
-            if sx >= 0 and sy >= 0 and sx < u_prev.shape[3] and sy < u_prev.shape[2]:
-                v = u_prev[w, k, sy, sx]
-                region = 1
-                if phi[w, k, iy, ix] > 0.0:
-                    region = 0
-                old = forcing_prev[w, k, region]
-                if old != wp.float64(0.0):
-                    v = v * forcing[w, k, region] / old
+        if warm and sx >= 0 and sy >= 0 and sx < nx_prev and sy < ny_prev:
+            v = prev
+            old = f_old1
+            new = f_new1
+            if p > 0.0:
+                old = f_old0
+                new = f_new0
+            if old != wp.float64(0.0):
+                v = v * new / old
         u_out[w, k, iy, ix] = v
 
 
@@ -2045,15 +2057,24 @@ def time_derivative(
     Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
     thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
     w, k, iy, lane = wp.tid()
+    # Every value is loaded before the first branch (the shifted cell at clamped indices).
+    has_prev = frame[w, FRAME_HAS_PREV] == wp.float64(1.0)
+    sx_off = int(frame[w, FRAME_SHIFT_X])
+    sy = iy + int(frame[w, FRAME_SHIFT_Y])
+    dt = frame[w, FRAME_DT]
+    alpha = frame[w, FRAME_ALPHA]
+    ny_prev = u_prev.shape[2]
+    nx_prev = u_prev.shape[3]
+    cy = wp.clamp(sy, 0, ny_prev - 1)
     for ix in range(lane, dhdt_out.shape[3], lanes):
+        sx = ix + sx_off
+        cx = wp.clamp(sx, 0, nx_prev - 1)
+        now = u[w, k, iy, ix]
+        prev = u_prev[w, k, cy, cx]
+        old = dhdt_prev[w, k, cy, cx]
         d = wp.float64(0.0)
-        if frame[w, FRAME_HAS_PREV] == wp.float64(1.0):
-            sx = ix + int(frame[w, FRAME_SHIFT_X])
-            sy = iy + int(frame[w, FRAME_SHIFT_Y])
-            if sx >= 0 and sy >= 0 and sx < u_prev.shape[3] and sy < u_prev.shape[2]:
-                raw = (u[w, k, iy, ix] - u_prev[w, k, sy, sx]) / frame[w, FRAME_DT]
-                old = dhdt_prev[w, k, sy, sx]
-                d = old + frame[w, FRAME_ALPHA] * (raw - old)
+        if has_prev and sx >= 0 and sy >= 0 and sx < nx_prev and sy < ny_prev:
+            d = old + alpha * ((now - prev) / dt - old)
         dhdt_out[w, k, iy, ix] = d
 
 
