@@ -823,8 +823,10 @@ def residual_norms_cells(
         r, b = cell_norm_terms(s_min, phi, u, rhs, dirichlet, w, i)
         r2 += r * r
         b2 += b * b
-    wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(r2)), offset=0)
-    wp.tile_store(parts_out[w, blk], wp.tile_sum(wp.tile(b2)), offset=1)
+    sums = wp.tile_sum(wp.tile(wp.vec2d(r2, b2), preserve_type=True))[0]  # one block reduction of both sums
+    if lane == 0:
+        parts_out[w, blk, 0] = sums[0]
+        parts_out[w, blk, 1] = sums[1]
 
 
 @wp.kernel
@@ -1653,13 +1655,13 @@ def measure_regions_cells(
         free_faces += f * fc
         obs_faces += (1.0 - f) * fc
     r2 = resolution * resolution
-    base = ((w * phi.shape[1] + k) * blocks + blk) * 6
-    wp.tile_store(parts_out, wp.tile_sum(wp.tile(free * r2)), offset=base)
-    wp.tile_store(parts_out, wp.tile_sum(wp.tile(obs * r2)), offset=base + 1)
-    wp.tile_store(parts_out, wp.tile_sum(wp.tile(per * resolution)), offset=base + 2)
-    wp.tile_store(parts_out, wp.tile_sum(wp.tile(free_faces * resolution)), offset=base + 3)
-    wp.tile_store(parts_out, wp.tile_sum(wp.tile(obs_faces * resolution)), offset=base + 4)
-    wp.tile_store(parts_out, wp.tile_sum(wp.tile(cross)), offset=base + 5)
+    # One block reduction of the six sums (a vector's components add in the scalar reduction's order).
+    sums = wp.tile_sum(wp.tile(wp.spatial_vector(free * r2, obs * r2, per * resolution, free_faces * resolution,
+                                                 obs_faces * resolution, cross), preserve_type=True))[0]
+    if lane == 0:
+        base = ((w * phi.shape[1] + k) * blocks + blk) * 6
+        for j in range(6):
+            parts_out[base + j] = sums[j]
 
 
 @wp.kernel
@@ -1676,11 +1678,14 @@ def reduce_region_stats(
     the order is the same every run. Launch with ``wp.launch_tiled`` over [w, k]."""
     w, k, lane = wp.tid()
     wk = w * num_theta + k
-    for j in range(6):
-        s = float(0.0)
-        for b in range(lane, blocks, wp.block_dim()):
-            s += parts[(wk * blocks + b) * 6 + j]
-        wp.tile_store(stats_out, wp.tile_sum(wp.tile(s)), offset=wk * 6 + j)
+    s = wp.spatial_vector()
+    for b in range(lane, blocks, wp.block_dim()):
+        for j in range(6):
+            s[j] = s[j] + parts[(wk * blocks + b) * 6 + j]
+    sums = wp.tile_sum(wp.tile(s, preserve_type=True))[0]  # one block reduction of the six sums
+    if lane == 0:
+        for j in range(6):
+            stats_out[wk * 6 + j] = sums[j]
 
 
 @wp.kernel
