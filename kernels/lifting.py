@@ -159,13 +159,31 @@ def sweep_boundary_cell(clamp_value: float, table: wp.array3d(dtype=float), span
         if plain_min == 1:
             min_into_row(clamp_value, table, k, ty, a0, a1, phi_out, w, cy, cell[0] - d0[0])
             continue
-        for tx in range(a0, a1 + 1):
-            cx = cell[0] - (tx + d0[0])
-            v = table[k, ty, tx]
+        cx0 = cell[0] - d0[0]
+        for tx in range(a0, a1 + 1, 4):
+            # Four candidates a step, their loads issued together (a thread's walk along a row is a chain of
+            # dependent steps otherwise); the indices past a1 repeat a1 and are not used.
+            t1 = wp.min(tx + 1, a1)
+            t2 = wp.min(tx + 2, a1)
+            t3 = wp.min(tx + 3, a1)
+            v0 = table[k, ty, tx]
+            v1 = table[k, ty, t1]
+            v2 = table[k, ty, t2]
+            v3 = table[k, ty, t3]
             # A plain read first: phi only decreases, so a stale read can only let an atomic through that was not
             # needed, never skip one; most candidates are not the minimum, and a float atomic_min is a CAS loop.
-            if v < clamp_value and v < phi_out[w, k, cy, cx]:
-                wp.atomic_min(phi_out, w, k, cy, cx, v)
+            p0 = phi_out[w, k, cy, cx0 - tx]
+            p1 = phi_out[w, k, cy, cx0 - t1]
+            p2 = phi_out[w, k, cy, cx0 - t2]
+            p3 = phi_out[w, k, cy, cx0 - t3]
+            if v0 < clamp_value and v0 < p0:
+                wp.atomic_min(phi_out, w, k, cy, cx0 - tx, v0)
+            if tx + 1 <= a1 and v1 < clamp_value and v1 < p1:
+                wp.atomic_min(phi_out, w, k, cy, cx0 - t1, v1)
+            if tx + 2 <= a1 and v2 < clamp_value and v2 < p2:
+                wp.atomic_min(phi_out, w, k, cy, cx0 - t2, v2)
+            if tx + 3 <= a1 and v3 < clamp_value and v3 < p3:
+                wp.atomic_min(phi_out, w, k, cy, cx0 - t3, v3)
 
 
 @wp.kernel
