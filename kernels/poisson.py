@@ -1265,37 +1265,57 @@ def walk_sample(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, lane: 
 
 
 @wp.func
+def walk_step(v: float, t: float, prev: float, t_prev: float, hit: int, d: float, pos: bool):
+    """One sample of ``walk_line``: the linear zero crossing between (t_prev, prev) and (t, v) if it is the first
+    change of side; returns (prev, t_prev, hit, d) for the next sample."""
+    if hit == 0 and (v > 0.0) != pos:
+        d = t_prev + (t - t_prev) * prev / (prev - v)
+        hit = 1
+    return v, t, hit, d
+
+
+@wp.func
 def walk_line(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: int, start: int, lane: int,
               block: int, pos: bool):
     """One fine line (``lane`` across the axis) of an arm of a coarse cell of ``block`` x ``block`` finest cells:
     the piecewise-linear finest phi walked from the cell's centre (between fine cells ``start`` + block/2 - 1 and
     ``start`` + block/2 on the axis) one coarse cell in direction ``step`` (+1/-1), to the neighbour's centre.
     Returns (distance to the first change of side in coarse cells, 1 without one; 1 if the line counts, i.e.
-    its value at the centre is on the cell's side ``pos`` (phi > 0), else 0; 1 if it changed side)."""
+    its value at the centre is on the cell's side ``pos`` (phi > 0), else 0; 1 if it changed side). The samples
+    are loaded four at a time (a walk is otherwise a chain of dependent loads) and taken in order."""
     m = start + block // 2 - 1
     first = m + 1
     if step < 0:
         first = m
-    prev = 0.5 * (walk_sample(phi0, w, k, axis, lane, m) + walk_sample(phi0, w, k, axis, lane, m + 1))
+    last = first + step * (block - 1)
+    c0 = walk_sample(phi0, w, k, axis, lane, m)
+    c1 = walk_sample(phi0, w, k, axis, lane, m + 1)
+    e0 = walk_sample(phi0, w, k, axis, lane, last)
+    e1 = walk_sample(phi0, w, k, axis, lane, last + step)
+    prev = 0.5 * (c0 + c1)
     if (prev > 0.0) != pos:
         return float(0.0), 0, 0
     t_prev = float(0.0)
     d = float(block)
     hit = int(0)
-    for i in range(block + 1):
-        v = float(0.0)
-        t = float(block)
-        if i < block:
-            v = walk_sample(phi0, w, k, axis, lane, first + step * i)
-            t = float(i) + 0.5
-        else:
-            last = first + step * (block - 1)
-            v = 0.5 * (walk_sample(phi0, w, k, axis, lane, last) + walk_sample(phi0, w, k, axis, lane, last + step))
-        if hit == 0 and (v > 0.0) != pos:
-            d = t_prev + (t - t_prev) * prev / (prev - v)
-            hit = 1
-        prev = v
-        t_prev = t
+    i = int(0)
+    while i < block:
+        j1 = wp.min(i + 1, block - 1)
+        j2 = wp.min(i + 2, block - 1)
+        j3 = wp.min(i + 3, block - 1)
+        s0 = walk_sample(phi0, w, k, axis, lane, first + step * i)
+        s1 = walk_sample(phi0, w, k, axis, lane, first + step * j1)
+        s2 = walk_sample(phi0, w, k, axis, lane, first + step * j2)
+        s3 = walk_sample(phi0, w, k, axis, lane, first + step * j3)
+        prev, t_prev, hit, d = walk_step(s0, float(i) + 0.5, prev, t_prev, hit, d, pos)
+        if i + 1 < block:
+            prev, t_prev, hit, d = walk_step(s1, float(i + 1) + 0.5, prev, t_prev, hit, d, pos)
+        if i + 2 < block:
+            prev, t_prev, hit, d = walk_step(s2, float(i + 2) + 0.5, prev, t_prev, hit, d, pos)
+        if i + 3 < block:
+            prev, t_prev, hit, d = walk_step(s3, float(i + 3) + 0.5, prev, t_prev, hit, d, pos)
+        i += 4
+    prev, t_prev, hit, d = walk_step(0.5 * (e0 + e1), float(block), prev, t_prev, hit, d, pos)
     return wp.min(d / float(block), 1.0), 1, hit
 
 
