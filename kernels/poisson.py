@@ -1282,7 +1282,8 @@ def walk_line(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: in
     ``start`` + block/2 on the axis) one coarse cell in direction ``step`` (+1/-1), to the neighbour's centre.
     Returns (distance to the first change of side in coarse cells, 1 without one; 1 if the line counts, i.e.
     its value at the centre is on the cell's side ``pos`` (phi > 0), else 0; 1 if it changed side). The samples
-    are loaded four at a time (a walk is otherwise a chain of dependent loads) and taken in order."""
+    are loaded four at a time (a walk is otherwise a chain of dependent loads) and taken in order, up to the
+    first change of side."""
     m = start + block // 2 - 1
     first = m + 1
     if step < 0:
@@ -1299,7 +1300,7 @@ def walk_line(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: in
     d = float(block)
     hit = int(0)
     i = int(0)
-    while i < block:
+    while i < block and hit == 0:  # after the first change of side no sample changes the result
         j1 = wp.min(i + 1, block - 1)
         j2 = wp.min(i + 2, block - 1)
         j3 = wp.min(i + 3, block - 1)
