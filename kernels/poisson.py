@@ -1425,7 +1425,8 @@ def coarse_arms(
     w, k, iy, ix = wp.tid()
     deep = no_walk_depth(bound, block)
     out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
-    for a in range(4):
+    arms = int(4)  # a loop, not four inlined walks (a constant range is unrolled: 150 registers a thread)
+    for a in range(arms):
         out[a] = walked_arm(block, deep, phi0, phi_c, w, k, iy, ix, a)
     arms_out[w, k, iy, ix] = out
 
