@@ -1299,6 +1299,11 @@ def walk_line(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: in
     t_prev = float(0.0)
     d = float(block)
     hit = int(0)
+    if block == 2:  # the finest level's children (most coarse cells): two samples, then the end, no loop
+        prev, t_prev, hit, d = walk_step(walk_sample(phi0, w, k, axis, lane, first), 0.5, prev, t_prev, hit, d, pos)
+        prev, t_prev, hit, d = walk_step(e0, 1.5, prev, t_prev, hit, d, pos)
+        prev, t_prev, hit, d = walk_step(0.5 * (e0 + e1), 2.0, prev, t_prev, hit, d, pos)
+        return wp.min(d / 2.0, 1.0), 1, hit
     i = int(0)
     while i < block and hit == 0:  # after the first change of side no sample changes the result
         j1 = wp.min(i + 1, block - 1)
