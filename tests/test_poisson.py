@@ -752,6 +752,41 @@ def test_cell_kernels_match_the_row_kernels(device):
         assert np.allclose(u_a, u_b, rtol=0, atol=1e-12 * np.abs(u_b).max())
 
 
+def test_element_wise_kernels_with_several_cells_a_thread(device, monkeypatch):
+    """The element-wise kernels (the lifting's initial clearance, the plain-cell masks, the right-hand side, the
+    warm start, dh/dt, the derivative record) striding several cells a thread (``_CUDA_CELLS_PER_THREAD``; on the
+    CPU, whose default is a thread a row, through CUDA's per-cell kernels with the same lanes) give the bits of a
+    thread a cell: two worlds, a cold frame and a warm one whose windows moved by whole cells."""
+    import warp as wp
+
+    import layered_safety.poisson as P
+
+    is_cuda = wp.get_device(device).is_cuda
+    if not is_cuda:
+        monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
+    runs = []
+    for cells in (1, 3):
+        monkeypatch.setattr(P, "_CUDA_CELLS_PER_THREAD", cells)
+        if not is_cuda:
+            monkeypatch.setattr(P.PoissonSafetyFunction, "_lanes", lambda self, nx, c=cells: -(-nx // c))
+        mc = ls.MapConfig(size_cells=(50, 40), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3), device=device,
+                                       nworld=2)
+        assert psf._lanes(50) == -(-50 // cells)
+        rng = np.random.default_rng(4)
+        maps = np.stack([random_map(rng, 50, blobs=3 + 3 * w)[:40, :50] for w in range(2)]).astype(np.float32)
+        frames = []
+        for t, origin in enumerate(([[0, 0], [0, 0]], [[2, 1], [-1, 3]])):
+            for f in psf.update_batch(maps, origin, 0.1 * t):
+                frames.append([a.numpy().copy() for a in (f.values, f.dhdt_grid, f._packed, f.clearance)])
+            maps = np.roll(maps, 1, axis=2)
+        runs.append(frames)
+    assert np.any(runs[0][-1][1] != 0.0)  # dh/dt of the warm frame
+    for fa, fb in zip(*runs):
+        for a, b in zip(fa, fb):
+            np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0}])
 def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
     """Whole solves (two worlds, a cold and a warm frame, the full-multigrid start, GCR's copy of the finest level)

@@ -243,6 +243,11 @@ row loops: see benchmarks/RESULTS.md (sixth session)."""
 _CPU_ROW_KERNELS = True
 """False: the CPU runs CUDA's per-cell kernels on the packed levels (``sweep_packed``, ``restrict_residual_packed``,
 ``pack_block_level``), so the tests can run the CUDA wiring on the CPU."""
+_CUDA_CELLS_PER_THREAD = 1
+"""On CUDA, cells of a row each thread of the element-wise kernels takes (strided, so a warp's loads stay
+coalesced; ``_lanes``). 1: a thread a cell. Larger values spread a thread's index arithmetic over more cells: at
+512 x 512 x 64 the element-wise launches run at 4-12 times their bandwidth floor (H100, 2026-12-14: writing phi
+alone, ``init_clearance``, 131 us against ~22), not yet measured with more cells a thread."""
 _ARMS_SPLIT_BLOCK = 4
 """On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
 arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
@@ -1121,9 +1126,10 @@ class PoissonSafetyFunction:
             self._vcycle(li, norms=li == 0 and self._fused_norms)
 
     def _lanes(self, nx: int) -> int:
-        """Threads per row of the element-wise kernels: a thread a cell on CUDA, a thread a row on the CPU (Warp's
-        cost per CPU thread is several times a cell's: 3.0 vs 0.66 ms for a 120 x 120 x 18 pass, measured)."""
-        return nx if self.device.is_cuda else 1
+        """Threads per row of the element-wise kernels: a thread a cell on CUDA (``_CUDA_CELLS_PER_THREAD``), a
+        thread a row on the CPU (Warp's cost per CPU thread is several times a cell's: 3.0 vs 0.66 ms for a
+        120 x 120 x 18 pass, measured)."""
+        return -(-nx // _CUDA_CELLS_PER_THREAD) if self.device.is_cuda else 1
 
     def _arms(self, lev: _Level) -> tuple:
         """(arms, use_arms) of a level for the kernels (``kernels.poisson.stencil``)."""
