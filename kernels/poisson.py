@@ -71,15 +71,21 @@ def cut_cell_row(p: float, ql: float, qr: float, qd: float, qu: float, il: int, 
 
 
 @wp.func
+def arms_pinned(p: float, sl: wp.float64, sr: wp.float64, sd: wp.float64, su: wp.float64, s_min: wp.float64):
+    """1 where a row with clearance p and arm lengths s (-x, +x, -y, +y) is pinned, h = 0: an arm shorter than
+    ``s_min``, or phi = 0 (``sw_row``, ``row_weights``, ``fine_pinned``)."""
+    if wp.min(wp.min(sl, sr), wp.min(sd, su)) < s_min or p == 0.0:
+        return 1
+    return 0
+
+
+@wp.func
 def sw_row(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp.float64, ar: wp.float64, vr: wp.float64,
            sd: wp.float64, ad: wp.float64, vd: wp.float64, su: wp.float64, au: wp.float64, vu: wp.float64,
            s_min: wp.float64):
     """(W, S, pinned) of a cell from its four arms (length, active, value at the end; -x, +x, -y, +y)."""
     two = wp.float64(2.0)
-    smin = wp.min(wp.min(sl, sr), wp.min(sd, su))
-    pinned = 0
-    if smin < s_min or p == 0.0:
-        pinned = 1
+    pinned = arms_pinned(p, sl, sr, sd, su, s_min)
     wl = al * two / (sl * (sl + sr))
     wr = ar * two / (sr * (sl + sr))
     wd = ad * two / (sd * (sd + su))
@@ -1762,9 +1768,7 @@ def fine_pinned(p: float, ql: float, qr: float, qd: float, qu: float, il: int, i
     sr, ar, vr = arm(p, ir, qr, zero, dirichlet)
     sd, ad, vd = arm(p, id, qd, zero, dirichlet)
     su, au, vu = arm(p, iu, qu, zero, dirichlet)
-    if wp.min(wp.min(sl, sr), wp.min(sd, su)) < s_min or p == 0.0:
-        return 1
-    return 0
+    return arms_pinned(p, sl, sr, sd, su, s_min)
 
 
 @wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
@@ -2224,8 +2228,7 @@ def row_weights(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp
     wd = ad * two / (sd * (sd + su))
     wu = au * two / (su * (sd + su))
     W = wl + wr + wd + wu
-    smin = wp.min(wp.min(sl, sr), wp.min(sd, su))
-    if smin < s_min or p == 0.0 or W == zero:
+    if arms_pinned(p, sl, sr, sd, su, s_min) == 1 or W == zero:
         return wp.vec4d(zero, zero, zero, zero), zero
     return wp.vec4d(wl * vl, wr * vr, wd * vd, wu * vu), W
 
