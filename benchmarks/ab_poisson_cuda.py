@@ -26,8 +26,10 @@ Variants of the committed code, switched at run time through module knobs (no fi
   rb8, rb16, rbfull  the reductions over every cell (residual norms, region statistics) with at most 8 / 16 blocks
              an SM / one cell a thread (default 4 blocks an SM, poisson._REDUCE_BLOCKS_PER_SM; 8 before
              2026-12-13 22:30 UTC); rb4: 4
-  bshared, bglobal  the block V-cycle's u and b in shared memory / in global scratch (poisson._BLOCK_SHARED)
-  lanes2, lanes4  the element-wise kernels with 2 / 4 cells a thread (poisson._CUDA_CELLS_PER_THREAD; default 1)
+  bshared, bglobal  the block V-cycle's u and b in shared memory / in global scratch (poisson._BLOCK_SHARED;
+             default shared since 2026-12-14 02:30 UTC)
+  lanes1, lanes2, lanes4, lanes8  the element-wise kernels with 1 / 2 / 4 / 8 cells a thread
+             (poisson._CUDA_CELLS_PER_THREAD; default 4 since 2026-12-14 02:30 UTC, 1 before)
   grid       every V-cycle of the convergence loop one persistent launch (poisson._GRID_VCYCLE; grid barriers)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
@@ -78,8 +80,10 @@ VARIANTS = {"default": {},
             "nosplit": {"_ARMS_SPLIT_BLOCK": 1 << 30},
             "arms8": {"_ARMS_TILED_BLOCK": 8},
             "arms4": {"_ARMS_TILED_BLOCK": 4},
+            "lanes1": {"_CUDA_CELLS_PER_THREAD": 1},
             "lanes2": {"_CUDA_CELLS_PER_THREAD": 2},
             "lanes4": {"_CUDA_CELLS_PER_THREAD": 4},
+            "lanes8": {"_CUDA_CELLS_PER_THREAD": 8},
             "c2": {"_CYCLES_PER_CHECK": 2},
             "c3": {"_CYCLES_PER_CHECK": 3},
             "tol3": {"config": {"tolerance": 1e-3}},

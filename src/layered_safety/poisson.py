@@ -190,9 +190,11 @@ barriers, every block resident) instead of ~20 launches; 0: never. The same pass
 (tested on the CPU, where it runs as one thread); its residual norms add the cells in another order (per block of its
 launch), so their last bits differ, and a solve whose residual lands within that rounding of the tolerance may stop a
 V-cycle apart."""
-_BLOCK_SHARED = False
+_BLOCK_SHARED = True
 """The block V-cycle's u and b of every level in the block's shared memory (CUDA, where they fit
-``kernels.poisson.BLOCK_SHARED_BYTES``) instead of global scratch (the packed rows stay there)."""
+``kernels.poisson.BLOCK_SHARED_BYTES``) instead of global scratch (the packed rows stay there). H100, frame graph
+against global scratch in one run: 0.976 vs 0.996 ms at 120 x 120 x 18 (2026-12-14 02:20 UTC; 0.973 vs 0.992 in the
+tenth session), 3.306 vs 3.320 ms at 256 x 256 x 32, 17.37 vs 17.39 ms at 512 x 512 x 64; the same bits (tested)."""
 _GRID_BLOCKS_PER_SM = 1
 """Blocks of ``_SLICE_BLOCK_DIM`` threads an SM of the grid V-cycle's launch: 1, the most an SM holds at the kernel's
 64 registers a thread (more: blocks that wait for others to finish, so its barriers time out; a test does that)."""
@@ -243,11 +245,12 @@ row loops: see benchmarks/RESULTS.md (sixth session)."""
 _CPU_ROW_KERNELS = True
 """False: the CPU runs CUDA's per-cell kernels on the packed levels (``sweep_packed``, ``restrict_residual_packed``,
 ``pack_block_level``), so the tests can run the CUDA wiring on the CPU."""
-_CUDA_CELLS_PER_THREAD = 1
+_CUDA_CELLS_PER_THREAD = 4
 """On CUDA, cells of a row each thread of the element-wise kernels takes (strided, so a warp's loads stay
-coalesced; ``_lanes``). 1: a thread a cell. Larger values spread a thread's index arithmetic over more cells: at
-512 x 512 x 64 the element-wise launches run at 4-12 times their bandwidth floor (H100, 2026-12-14: writing phi
-alone, ``init_clearance``, 131 us against ~22), not yet measured with more cells a thread."""
+coalesced; ``_lanes``). 1: a thread a cell. More spread a thread's index arithmetic over more cells. H100,
+2026-12-14 02:20 UTC, frame graph with 1 / 2 / 4 cells a thread in one run: 0.996 / 0.991 / 0.993 ms at
+120 x 120 x 18, 3.320 / 3.266 / 3.253 ms at 256 x 256 x 32, 17.39 / 16.93 / 16.70 ms at 512 x 512 x 64 (-4 %);
+the same bits (a test compares them)."""
 _ARMS_SPLIT_BLOCK = 4
 """On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
 arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
