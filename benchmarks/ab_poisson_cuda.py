@@ -30,6 +30,11 @@ Variants of the committed code, switched at run time through module knobs (no fi
              default shared since 2026-12-14 02:30 UTC)
   lanes1, lanes2, lanes4, lanes8  the element-wise kernels with 1 / 2 / 4 / 8 cells a thread
              (poisson._CUDA_CELLS_PER_THREAD; default 4 since 2026-12-14 02:30 UTC, 1 before)
+  ptile8, ptile16, ptile32  the per-cell levels' smoothing steps by packed tiles of 8 / 16 / 32 cells a side, the
+             restriction and prolongation fused in (poisson._PACKED_TILES; default 32 from 128^2 cells a slice since
+             2026-12-14 02:50 UTC), ptile0: none (the per-cell launches); ptile16t128, ptile32t512: with 128 / 512
+             threads a block (default 256); ptile32m16k, ptile32m64k: only on levels of at least 128^2 / 256^2 cells
+             a slice (poisson._PACKED_TILE_MIN_CELLS)
   grid       every V-cycle of the convergence loop one persistent launch (poisson._GRID_VCYCLE; grid barriers)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
@@ -93,6 +98,14 @@ VARIANTS = {"default": {},
             "rb8": {"_REDUCE_BLOCKS_PER_SM": 8},
             "rb16": {"_REDUCE_BLOCKS_PER_SM": 16},
             "rbfull": {"_REDUCE_BLOCKS_PER_SM": 1 << 30},
+            "ptile8": {"_PACKED_TILES": {"cuda": 8, "cpu": 0}},
+            "ptile16": {"_PACKED_TILES": {"cuda": 16, "cpu": 0}},
+            "ptile32": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}},
+            "ptile0": {"_PACKED_TILES": {"cuda": 0, "cpu": 0}},
+            "ptile16t128": {"_PACKED_TILES": {"cuda": 16, "cpu": 0}, "_PACKED_TILE_BLOCK_DIM": 128},
+            "ptile32t512": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_BLOCK_DIM": 512},
+            "ptile32m16k": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_MIN_CELLS": 16384},
+            "ptile32m64k": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_MIN_CELLS": 65536},
             "grid": {"_GRID_VCYCLE": {"cuda": 1 << 40, "cpu": 0}},
             "bshared": {"_BLOCK_SHARED": True}, "bglobal": {"_BLOCK_SHARED": False},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},

@@ -3161,6 +3161,160 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
     _TILE_KERNELS[key] = smooth_tiles
     return smooth_tiles
 
+# ---------------------------------------------------------------------------------------------------------------
+# Packed tiles: a per-cell level's smoothing step on its packed rows in one launch, with the restriction (pre-
+# smoothing) or the prolongation (post-smoothing) fused in. The tile smoother's halo argument on the plain-cell mask
+# and packed rows of ``sweep_packed``: each block copies a (tile + 2 halo)^2 region of u (+ the prolonged
+# correction) and b into shared memory, relaxes it there (each half sweep leaves one more ring at the region's edge
+# stale) and writes back its tile, whose values (and the residuals of its cells, with the extra ring) are exactly
+# those of the per-cell launches. Reads ``u_in``, writes ``u_out``: blocks never see each other's results.
+
+_PACKED_TILE_KERNELS = {}
+
+
+def packed_tile_cells(sweeps: int, tile: int) -> int:
+    """Cells of a ``packed_tile_kernel(sweeps, tile)`` block's region (its shared memory: 24 B a cell)."""
+    return (int(tile) + 2 * (2 * int(sweeps) + 1)) ** 2
+
+
+def packed_tile_kernel(sweeps: int, tile: int):
+    """The kernel of one smoothing step of a per-cell level on packed rows (``sweep_packed``'s arithmetic): ``sweeps``
+    red-black sweeps of ``u_in`` (+ ``scale`` x the prolonged coarse correction ``e`` where ``prolong`` is 1, as
+    ``prolong_add``), the tile cells written to ``u_out``; with ``restrict`` 1 also the residual restricted to the
+    coarse level (as ``restrict_residual_packed``: ``rhs_coarse_out``, ``u_coarse_out`` = 0). So a V-cycle's level
+    is two launches instead of 2 sweeps x 2 colours + restriction + prolongation (V(1,1): six). The same values as
+    those launches, bit for bit. An inactive world's tiles copy ``u_in`` (its restriction is still written, as
+    ``restrict_residual_packed`` does). ``tile`` even (coarse cells align with the tiles). Launch with
+    ``wp.launch_tiled`` over [w, k, ceil(ny / tile) ceil(nx / tile)] (tiles row-major); ``scratch``: 3
+    ``packed_tile_cells`` doubles, the region on the CPU (Warp runs a block as one thread there; CUDA uses shared
+    memory and never reads it). Cached per (sweeps, tile)."""
+    key = (int(sweeps), int(tile))
+    if key in _PACKED_TILE_KERNELS:
+        return _PACKED_TILE_KERNELS[key]
+    SWEEPS, TILE = key
+    if TILE % 2:
+        raise ValueError(f"packed_tile_kernel: the tile side must be even, got {TILE}")
+    HALO = 2 * SWEEPS + 1
+    SIDE = TILE + 2 * HALO
+    CELLS = SIDE * SIDE
+    HALF_SIDE = SIDE // 2
+    HALF = TILE // 2
+
+    snippet = (f"#if defined(__CUDA_ARCH__)\n    __shared__ double region[3 * {CELLS}];\n"
+               f"    return (uint64_t)(region + which * {CELLS});\n#else\n"
+               f"    return (uint64_t)(fallback.data + which * {CELLS});\n#endif\n")
+
+    @wp.func_native(snippet)
+    def region_ptr(fallback: wp.array(dtype=wp.float64), which: int) -> wp.uint64:
+        """The block's region of u (``which`` 0), b (1) or the mask bytes (2, as doubles): shared memory on CUDA,
+        ``fallback`` on the CPU."""
+        ...
+
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=CAPPED_REGISTERS)
+    def packed_tiles(
+        # In:
+        omega: wp.float64,
+        prolong: int,
+        scale: wp.float64,
+        restrict: int,
+        regular: wp.array4d(dtype=wp.uint8),
+        rows: wp.array3d(dtype=wp.vec4d),
+        diag: wp.array3d(dtype=wp.float64),
+        rhs: wp.array4d(dtype=wp.float64),
+        dirichlet: wp.array2d(dtype=int),
+        active: wp.array(dtype=int),
+        e: wp.array4d(dtype=wp.float64),
+        u_in: wp.array4d(dtype=wp.float64),
+        scratch: wp.array(dtype=wp.float64),
+        # Out:
+        u_out: wp.array4d(dtype=wp.float64),
+        rhs_coarse_out: wp.array4d(dtype=wp.float64),
+        u_coarse_out: wp.array4d(dtype=wp.float64),
+    ):
+        w, k, t, lane = wp.tid()
+        bd = wp.block_dim()
+        ny = u_in.shape[2]
+        nx = u_in.shape[3]
+        ntx = (nx + TILE - 1) // TILE
+        ty = t // ntx
+        gx0 = (t - ty * ntx) * TILE - HALO
+        gy0 = ty * TILE - HALO
+        act = active[w]
+        d = dirichlet[w, k]
+        zero = wp.float64(0.0)
+        U = wp.array(ptr=region_ptr(scratch, 0), shape=(CELLS,), dtype=wp.float64)
+        B = wp.array(ptr=region_ptr(scratch, 1), shape=(CELLS,), dtype=wp.float64)
+        M = wp.array(ptr=region_ptr(scratch, 2), shape=(CELLS,), dtype=wp.float64)
+        flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
+        for c in range(lane, CELLS, bd):  # the region; slots outside the grid are never read
+            hy = c // SIDE
+            gx = gx0 + c - hy * SIDE
+            gy = gy0 + hy
+            v = zero
+            b = zero
+            mask = zero
+            if gx >= 0 and gy >= 0 and gx < nx and gy < ny:
+                v = u_in[w, k, gy, gx]
+                b = rhs[w, k, gy, gx]
+                mask = wp.float64(regular[w, k, gy, gx])
+                if prolong == 1 and act == 1:
+                    v = corrected(v, scale, e, d, w, k, gy, gx)
+            U[c] = v
+            B[c] = b
+            M[c] = mask
+        block_barrier(flag)
+        for half in range(2 * SWEEPS * act):
+            color = half % 2
+            # the colour's cells of each row (the region's outer ring has neighbours outside it: left stale)
+            for m in range(lane, SIDE * HALF_SIDE, bd):
+                hy = m // HALF_SIDE
+                hx = 2 * (m - hy * HALF_SIDE) + ((gx0 + gy0 + hy + color) & 1)
+                gx = gx0 + hx
+                gy = gy0 + hy
+                if hx > 0 and hy > 0 and hx < SIDE - 1 and hy < SIDE - 1 and gx >= 0 and gy >= 0 and gx < nx \
+                        and gy < ny:
+                    c = hy * SIDE + hx
+                    jl, jr, jd, ju = clamped_neighbours(gy, gx, ny, nx)
+                    old = U[c]
+                    ul = U[c + jl - gx]
+                    ur = U[c + jr - gx]
+                    ud = U[c + (jd - gy) * SIDE]
+                    uu = U[c + (ju - gy) * SIDE]
+                    U[c] = packed_relaxed(wp.uint8(int(M[c])), rows, diag, w, k, gy * nx + gx, B[c], old, ul, ur,
+                                          ud, uu, omega)
+            block_barrier(flag)
+        for c in range(lane, TILE * TILE, bd):
+            iy = c // TILE
+            ix = c - iy * TILE
+            gx = gx0 + HALO + ix
+            gy = gy0 + HALO + iy
+            if gx < nx and gy < ny:
+                u_out[w, k, gy, gx] = U[(iy + HALO) * SIDE + ix + HALO]
+        if restrict == 1:
+            ncy = rhs_coarse_out.shape[2]
+            ncx = rhs_coarse_out.shape[3]
+            for c in range(lane, HALF * HALF, bd):
+                cy = c // HALF
+                cx = c - cy * HALF
+                fy = gy0 + HALO + 2 * cy
+                fx = gx0 + HALO + 2 * cx
+                if fx // 2 < ncx and fy // 2 < ncy:
+                    r = zero  # the children in restrict_residual_packed's order, from 0
+                    for q in range(4):
+                        qy = fy + q // 2
+                        qx = fx + q % 2
+                        jl, jr, jd, ju = clamped_neighbours(qy, qx, ny, nx)
+                        h = (qy - gy0) * SIDE + qx - gx0
+                        r += packed_value_residual(wp.uint8(int(M[h])), rows, diag, w, k, qy * nx + qx,
+                                                   B[h], U[h], U[h + jl - qx], U[h + jr - qx],
+                                                   U[h + (jd - qy) * SIDE], U[h + (ju - qy) * SIDE])
+                    rhs_coarse_out[w, k, fy // 2, fx // 2] = r
+                    u_coarse_out[w, k, fy // 2, fx // 2] = zero
+
+    _PACKED_TILE_KERNELS[key] = packed_tiles
+    return packed_tiles
+
+
 # ---------------------------------------------------------------------------------------------- GCR acceleration
 # Restarted GCR(m) with the V-cycle as right preconditioner (``PoissonConfig.acceleration = "gcr"``). Per world w
 # and iteration with slot j (0 <= j < m; the restart clears the stored directions by starting again at j = 0):

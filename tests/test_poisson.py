@@ -787,6 +787,21 @@ def test_element_wise_kernels_with_several_cells_a_thread(device, monkeypatch):
             np.testing.assert_array_equal(a, b)
 
 
+def two_frames_72x56(psf):
+    """A cold and a warm frame of two worlds' random 72 x 56 maps (one world's map changed in between) solved by
+    ``psf``: per frame and world (h, V-cycles, sweeps, converged)."""
+    rng = np.random.default_rng(9)
+    maps = np.stack([random_map(rng, 72, blobs=3 + 4 * w)[:56, :72] for w in range(2)]).astype(np.float32)
+    frames = []
+    for t in range(2):
+        if t:
+            maps[0, 5:9, 5:12] = 1.0
+        fields = psf.update_batch(maps, np.zeros((2, 2)), 0.1 * t)
+        frames.append([(f.values.numpy().copy(), f.diagnostics.cycles, f.diagnostics.sweeps, f.converged)
+                       for f in fields])
+    return frames
+
+
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0}])
 def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
     """Whole solves (two worlds, a cold and a warm frame, the full-multigrid start, GCR's copy of the finest level)
@@ -807,15 +822,7 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
                                        device=device, nworld=2)
         assert psf._block_level >= 2
         assert sum(lev.packed is not None for lev in psf._levels) == (psf._block_level if packed else 0)
-        rng = np.random.default_rng(9)
-        maps = np.stack([random_map(rng, 72, blobs=3 + 4 * w)[:56, :72] for w in range(2)]).astype(np.float32)
-        frames = []
-        for t in range(2):
-            if t:
-                maps[0, 5:9, 5:12] = 1.0
-            fields = psf.update_batch(maps, np.zeros((2, 2)), 0.1 * t)
-            frames.append([(f.values.numpy().copy(), f.diagnostics.cycles, f.diagnostics.sweeps, f.converged)
-                           for f in fields])
+        frames = two_frames_72x56(psf)
         runs.append((frames, psf._phi.numpy()))
     for run in runs[1:]:
         for fa, fb in zip(runs[0][0], run[0]):
@@ -835,6 +842,114 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
     A, b = reference_system(phi[1, 0], *reference_flux_forcing(phi[1, 0], dirichlet)[:2], dirichlet)
     ref = spla.spsolve(A.tocsc(), b).reshape(phi[1, 0].shape)
     assert np.linalg.norm(h[0] - ref) / np.linalg.norm(ref) <= 1e-4
+
+
+@pytest.mark.parametrize("tile", [6, 8])
+@pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0},
+                                 {"pre_smooth": 2, "post_smooth": 2}])
+def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile):
+    """Whole solves (two worlds, a cold frame with the full-multigrid start and a warm one, GCR's copy of the finest
+    level) with the per-cell levels smoothed by packed tiles
+    (``_PACKED_TILES``: each smoothing step one launch, the restriction or the prolongation fused in) give the bits
+    of CUDA's per-cell launches: h, every world's V-cycles, and the coarse levels' last right-hand sides. Tiles
+    that do not divide the levels (6 on 72 x 56), a level smaller than a tile (8 on 18 x 14)."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)  # the CPU runs CUDA's per-cell kernels
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})  # three per-cell levels above the block one
+    monkeypatch.setattr(P, "_PACKED_TILE_MIN_CELLS", 0)
+    runs = []
+    for side in (0, tile):
+        monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": side, "cpu": side})
+        mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
+                                       device=device, nworld=2)
+        assert psf._block_level == 3 and psf._packed_tile == side
+        assert psf._tiled_levels == ({0, 1, 2} if side else set())
+        frames = two_frames_72x56(psf)
+        runs.append((frames, [lev.rhs.numpy().copy() for lev in psf._levels[1:4]]))
+    (fa, ra), (fb, rb) = runs
+    for wa, wb in zip(fa, fb):
+        for a, b in zip(wa, wb):
+            assert a[1:] == b[1:] and a[3]
+            if cfg.get("acceleration") == "gcr" and psf.device.is_cuda:  # GCR's dot products add by atomics there
+                np.testing.assert_allclose(a[0], b[0], rtol=1e-13, atol=1e-15)
+            else:
+                np.testing.assert_array_equal(a[0], b[0])
+    if not (cfg.get("acceleration") == "gcr" and psf.device.is_cuda):
+        for a, b in zip(ra, rb):
+            np.testing.assert_array_equal(a, b)
+
+
+def test_packed_tiles_serve_the_large_per_cell_levels_on_cuda(device):
+    """By default packed tiles smooth CUDA's per-cell levels of at least ``_PACKED_TILE_MIN_CELLS`` cells a slice
+    (256 x 256: the 256^2 and 128^2 levels, the block V-cycle from 32 x 32), each with its second buffer; the CPU keeps
+    its row kernels (no tiles, no second buffers)."""
+    import layered_safety.poisson as P
+
+    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(256, 256), resolution=RES), ls.Footprint.circle(0.0),
+                                   ls.PoissonConfig(num_theta=1), device=device)
+    if psf.device.is_cuda:
+        assert [(lev.nx, lev.ny) for lev in psf._levels][psf._block_level] == (32, 32)
+        assert psf._tiled_levels == {li for li, lev in enumerate(psf._levels[:psf._block_level])
+                                     if lev.nx * lev.ny >= P._PACKED_TILE_MIN_CELLS} == {0, 1}
+    else:
+        assert psf._tiled_levels == set()
+    assert all((lev.u2 is not None) == (li in psf._tiled_levels) for li, lev in enumerate(psf._levels))
+
+
+@pytest.mark.parametrize("sweeps", [0, 1, 2])
+def test_packed_tiles_are_the_per_cell_launches(device, monkeypatch, sweeps):
+    """One packed-tile launch (``_packed_tiles``) against the launches it replaces, on every per-cell level of a
+    frame's packed rows, from a rough random u and a random coarse correction, one world active and one not:
+    pre-smoothing + restriction against ``_relax`` then ``_restrict``, prolongation + post-smoothing against
+    ``_prolong`` then ``_relax``; the inactive world's u comes back unchanged."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
+    monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": 8, "cpu": 8})
+    monkeypatch.setattr(P, "_PACKED_TILE_MIN_CELLS", 0)
+    mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
+    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, border="neumann"),
+                                   device=device, nworld=2)
+    rng = np.random.default_rng(3)
+    maps = np.stack([random_map(rng, 72, blobs=6)[:56, :72] for _ in range(2)]).astype(np.float32)
+    psf.update_batch(maps, np.zeros((2, 2)), 0.0)
+    psf._active.assign(np.array([1, 0], dtype=np.int32))
+    assert psf._tiled_levels == {0, 1, 2}
+    for li in range(psf._block_level):
+        lev, coarse = psf._levels[li], psf._levels[li + 1]
+        u0 = rng.standard_normal(lev.u.shape)
+        e0 = rng.standard_normal(coarse.u.shape)
+        # pre-smoothing and restriction
+        lev.u.assign(u0)
+        coarse.u.assign(e0)
+        psf._relax(lev, sweeps, psf._smooth_omega)
+        psf._restrict(lev, coarse)
+        want = (lev.u.numpy().copy(), coarse.rhs.numpy().copy(), coarse.u.numpy().copy())
+        lev.u.assign(u0)
+        coarse.u.assign(e0)
+        coarse.rhs.zero_()
+        lev.u2.zero_()
+        psf._packed_tiles(lev, sweeps, lev.u, lev.u2, coarse, restrict=True)
+        got = (lev.u2.numpy(), coarse.rhs.numpy(), coarse.u.numpy())
+        for a, b in zip(want, got):
+            np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(got[0][1], u0[1])
+        if sweeps:
+            assert np.any(got[0][0] != u0[0])
+        # prolongation and post-smoothing
+        lev.u.assign(u0)
+        coarse.u.assign(e0)
+        psf._prolong(li)
+        psf._relax(lev, sweeps, psf._smooth_omega)
+        want = lev.u.numpy().copy()
+        lev.u.zero_()
+        lev.u2.assign(u0)
+        psf._packed_tiles(lev, sweeps, lev.u2, lev.u, coarse, restrict=False)
+        np.testing.assert_array_equal(lev.u.numpy(), want)
+        np.testing.assert_array_equal(want[1], u0[1])
 
 
 @pytest.mark.parametrize("li", [0, 1])

@@ -107,6 +107,11 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   gives exactly the global red-black sweeps; its pre-smoothing launch also restricts the residual, its
   post-smoothing one adds the prolonged correction first and accumulates the residual norms: 2 launches
   instead of 10 + 2 for the finest level (coarse levels have stored arms, which its tiles do not load);
+* on CUDA the per-cell levels of at least ``_PACKED_TILE_MIN_CELLS`` cells a slice (128^2) are smoothed by *packed
+  tiles* instead (``packed_tile_kernel``, ``_PACKED_TILES``): each block copies a 32 x 32 tile of u and b with a
+  halo of 2 sweeps + 1 cells into shared memory (plus the prolonged correction), relaxes it there on the level's
+  mask and packed rows, writes its tile back and restricts its residual: a level's V-cycle is two launches (u -> u2
+  -> u) instead of six, with the per-cell launches' bits;
 * on the CPU, where Warp runs threads one after another, every level by one thread per slice (all sweeps of a
   smoothing step in one launch) or per row, on the same plain-cell masks and packed rows (packed only off the
   mask, ``pack_level_rows``), the sweeps, restriction, prolongation and the plain cells' residual norms as row
@@ -259,6 +264,23 @@ _CPU_TILE_LOCK = threading.Lock()
 """Tile kernels (block V-cycle, tile smoother) never run on two CPU threads at once (``cpu_threads``): two at once
 crashed the process here (a segmentation fault inside the block V-cycle; Warp's CPU tile storage is apparently not
 per thread)."""
+_PACKED_TILES = {"cuda": 32, "cpu": 0}
+"""By device kind: the side (cells, even) of the tiles of ``kernels.poisson.packed_tile_kernel``, which smooths a
+per-cell level on its packed rows with the restriction (pre-smoothing) or the prolongation (post-smoothing) fused
+in, one launch each (two a level a V-cycle instead of six at V(1,1)), on the levels of at least
+``_PACKED_TILE_MIN_CELLS`` cells a slice; 0: the per-cell launches everywhere. The same bits (tested). H100,
+2026-12-14 ~02:45 UTC, frame graph, per-cell launches / tiles of 32 on every per-cell level / tiles of 32 from
+128 x 128 cells a slice, one run: 0.989 / 1.006 / 0.983 ms at 120 x 120 x 18 (its levels are below 128^2: no
+tiles), 3.278 / 3.148 / 3.132 ms at 256 x 256 x 32, 16.70 / 15.22 ms / (from 256^2) 15.23 ms at 512 x 512 x 64
+(-9 %). Tiles of 16 lost everywhere (1.165 / 5.20 / 31.5 ms with the kernel's first form), 512 threads a block
+too; loading two cells a thread before storing either spilled under the register cap and lost (3.69 ms at
+256^2). CPU (tests): only with ``_CPU_ROW_KERNELS`` False (the CUDA kernels' wiring on the CPU)."""
+_PACKED_TILE_BLOCK_DIM = 256
+"""Threads per block of ``packed_tile_kernel``."""
+_PACKED_TILE_MIN_CELLS = 128 * 128
+"""Packed tiles (``_PACKED_TILES``) only on the per-cell levels of at least this many cells a slice: below it
+(120 x 120 and 60 x 60 at 120 x 120 x 18) a tile launch has too few blocks to hide its passes' latency and the
+per-cell launches are as fast or faster (see ``_PACKED_TILES``)."""
 _TILE = 16
 """Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps + 2)^2 region)."""
 _TILE_BLOCK_DIM = 256
@@ -496,6 +518,21 @@ class PoissonSafetyFunction:
                 if li > 0 or not self._tile_smoother:
                     lev.packed = (wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.vec4d, device=dev),
                                   wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.float64, device=dev))
+        # Per-cell levels on packed rows smoothed by packed tiles (see _PACKED_TILES) ping-pong between u and u2.
+        self._packed_tile = _PACKED_TILES["cuda" if dev.is_cuda else "cpu"] if not self._cpu_rows else 0
+        self._packed_tile_scratch = None
+        self._tiled_levels = set()
+        if self._packed_tile:
+            self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1]) if lev.packed is not None
+                                  and lev.nx * lev.ny >= _PACKED_TILE_MIN_CELLS}
+            for li in self._tiled_levels:
+                lev = self._levels[li]
+                if lev.u2 is None:
+                    lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
+            for sweeps in {cfg.pre_smooth, cfg.post_smooth}:  # the kernels exist from here on
+                kpois.packed_tile_kernel(sweeps, self._packed_tile)
+            cells = max(kpois.packed_tile_cells(sw, self._packed_tile) for sw in (cfg.pre_smooth, cfg.post_smooth))
+            self._packed_tile_scratch = wp.zeros(1 if dev.is_cuda else 3 * cells, dtype=wp.float64, device=dev)
         shape = (n, K, ny, nx)
         self._u_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._dhdt = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -1326,6 +1363,11 @@ class PoissonSafetyFunction:
             self._vcycle(li + 1)
             self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u, norms=norms)
             return
+        if li in self._tiled_levels:  # u -> u2 (smoothed, restricted) -> u (+ correction, smoothed)
+            self._packed_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, coarse, restrict=True)
+            self._vcycle(li + 1)
+            self._packed_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse, restrict=False)
+            return
         self._relax(lev, cfg.pre_smooth, self._smooth_omega)
         self._restrict(lev, coarse)
         self._vcycle(li + 1)
@@ -1334,6 +1376,23 @@ class PoissonSafetyFunction:
             return
         self._prolong(li)
         self._relax(lev, cfg.post_smooth, self._smooth_omega)
+
+    def _packed_tiles(self, lev: _Level, sweeps: int, u_in, u_out, coarse: _Level, restrict: bool) -> None:
+        """``u_out`` = ``sweeps`` red-black sweeps of ``u_in`` on ``lev``'s packed rows, in one launch
+        (``kernels.poisson.packed_tile_kernel``): with ``restrict`` the residual restricted to ``coarse`` too (as
+        ``_relax`` then ``_restrict``), else ``coarse``'s correction prolonged first (as ``_prolong`` then
+        ``_relax``). The same values as those launches."""
+        n, K, side = self.nworld, self.config.num_theta, self._packed_tile
+        tiles = -(-lev.ny // side) * -(-lev.nx // side)
+        with self._tile_launch_guard():
+            wp.launch_tiled(kpois.packed_tile_kernel(sweeps, side), dim=(n, K, tiles),
+                            block_dim=_PACKED_TILE_BLOCK_DIM, device=self.device,
+                            inputs=[wp.float64(self._smooth_omega), int(not restrict),
+                                    wp.float64(self._correction_scale), int(restrict), lev.regular, *lev.packed,
+                                    lev.rhs, self._dirichlet, self._active, coarse.u, u_in,
+                                    self._packed_tile_scratch],
+                            outputs=[u_out, coarse.rhs if restrict else self._unused4,
+                                     coarse.u if restrict else self._unused4])
 
     def _smooth_tiles(self, lev: _Level, sweeps: int, u_in, u_out, correction, coarse: _Level | None = None,
                       norms: bool = False) -> None:
