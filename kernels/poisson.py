@@ -552,6 +552,64 @@ def sweep_slices_packed(
 
 
 @wp.kernel
+def smooth_restrict_slices_packed(
+    # In:
+    sweeps: int,
+    omega: wp.float64,
+    regular: wp.array4d(dtype=wp.uint8),
+    rows: wp.array3d(dtype=wp.vec4d),
+    diag: wp.array3d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    active: wp.array(dtype=int),
+    # Out:
+    u_out: wp.array4d(dtype=wp.float64),
+    rhs_coarse_out: wp.array4d(dtype=wp.float64),
+    u_coarse_out: wp.array4d(dtype=wp.float64),
+):
+    """``sweep_slices_packed`` then ``restrict_residual_packed_rows`` of the same slice by the same thread, while
+    the slice is in its core's cache (the CPU's pre-smoothing step; slices are independent, so the values are those
+    of the two launches). Launch over [w, k]."""
+    w, k = wp.tid()
+    if active[w] == 1:
+        for _s in range(sweeps):
+            for color in range(2):
+                for iy in range(u_out.shape[2]):
+                    relax_row_packed(u_out, rhs, regular, rows, diag, w, k, iy, (iy + color) % 2, omega)
+    for iy in range(rhs_coarse_out.shape[2]):
+        restrict_row_packed(regular, rows, diag, u_out, rhs, rhs_coarse_out, u_coarse_out, w, k, iy)
+
+
+@wp.kernel
+def prolong_smooth_slices_packed(
+    # In:
+    scale: wp.float64,
+    e: wp.array4d(dtype=wp.float64),
+    dirichlet: wp.array2d(dtype=int),
+    sweeps: int,
+    omega: wp.float64,
+    regular: wp.array4d(dtype=wp.uint8),
+    rows: wp.array3d(dtype=wp.vec4d),
+    diag: wp.array3d(dtype=wp.float64),
+    rhs: wp.array4d(dtype=wp.float64),
+    active: wp.array(dtype=int),
+    # Out:
+    u_out: wp.array4d(dtype=wp.float64),
+):
+    """``prolong_add_rows`` then ``sweep_slices_packed`` of the same slice by the same thread (the CPU's
+    post-smoothing step; the values of the two launches). Launch over [w, k]."""
+    w, k = wp.tid()
+    if active[w] == 0:
+        return
+    gs = ghost_sign(dirichlet[w, k])
+    for iy in range(u_out.shape[2]):
+        prolong_row(scale, e, gs, u_out, w, k, iy)
+    for _s in range(sweeps):
+        for color in range(2):
+            for iy in range(u_out.shape[2]):
+                relax_row_packed(u_out, rhs, regular, rows, diag, w, k, iy, (iy + color) % 2, omega)
+
+
+@wp.kernel
 def sweep_slices(
     # In:
     sweeps: int,

@@ -844,6 +844,30 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
     assert np.linalg.norm(h[0] - ref) / np.linalg.norm(ref) <= 1e-4
 
 
+@pytest.mark.cpu_only("the CPU's row kernels")
+@pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0}])
+def test_cpu_fused_steps_are_the_three_launches(device, monkeypatch, cfg):
+    """The CPU's smoothing step and restriction (prolongation and smoothing step) of a packed level as one launch a
+    thread a slice (``_CPU_FUSED_STEPS``) give the bits of the separate sweep, restriction and prolongation
+    launches: whole solves of two worlds, cold and warm, three packed levels, and with ``cpu_threads`` shards."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})  # three packed levels above the block one
+    runs = []
+    for fused, threads in ((False, 1), (True, 1), (True, 2)):
+        monkeypatch.setattr(P, "_CPU_FUSED_STEPS", fused)
+        mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
+                                       device=device, nworld=2, cpu_threads=threads)
+        assert psf._cpu_rows and sum(lev.packed is not None for lev in psf._levels) == 3
+        runs.append(two_frames_72x56(psf))
+    for run in runs[1:]:
+        for fa, fb in zip(runs[0], run):
+            for a, b in zip(fa, fb):
+                assert a[1:] == b[1:] and a[3]
+                np.testing.assert_array_equal(a[0], b[0])
+
+
 @pytest.mark.parametrize("tile", [6, 8])
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0},
                                  {"pre_smooth": 2, "post_smooth": 2}])

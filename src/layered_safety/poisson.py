@@ -250,6 +250,11 @@ row loops: see benchmarks/RESULTS.md (sixth session)."""
 _CPU_ROW_KERNELS = True
 """False: the CPU runs CUDA's per-cell kernels on the packed levels (``sweep_packed``, ``restrict_residual_packed``,
 ``pack_block_level``), so the tests can run the CUDA wiring on the CPU."""
+_CPU_FUSED_STEPS = True
+"""On the CPU's packed levels (``_CPU_ROW_KERNELS``), each smoothing step and its restriction (or the prolongation
+and the step after it) one launch of a thread a slice (``smooth_restrict_slices_packed``,
+``prolong_smooth_slices_packed``), so a slice is restricted (or relaxed) while it is still in its core's cache;
+False: three launches (sweeps, restriction, prolongation), the same values."""
 _CUDA_CELLS_PER_THREAD = 4
 """On CUDA, cells of a row each thread of the element-wise kernels takes (strided, so a warp's loads stay
 coalesced; ``_lanes``). 1: a thread a cell. More spread a thread's index arithmetic over more cells. H100,
@@ -1362,6 +1367,16 @@ class PoissonSafetyFunction:
             self._smooth_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, None, coarse=coarse)
             self._vcycle(li + 1)
             self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u, norms=norms)
+            return
+        if self._cpu_rows and lev.packed is not None and _CPU_FUSED_STEPS:  # each step a slice at a time
+            n, K, dev, om = self.nworld, cfg.num_theta, self.device, wp.float64(self._smooth_omega)
+            wp.launch(kpois.smooth_restrict_slices_packed, dim=(n, K), device=dev,
+                      inputs=[cfg.pre_smooth, om, lev.regular, *lev.packed, lev.rhs, self._active],
+                      outputs=[lev.u, coarse.rhs, coarse.u])
+            self._vcycle(li + 1)
+            wp.launch(kpois.prolong_smooth_slices_packed, dim=(n, K), device=dev,
+                      inputs=[wp.float64(self._correction_scale), coarse.u, self._dirichlet, cfg.post_smooth, om,
+                              lev.regular, *lev.packed, lev.rhs, self._active], outputs=[lev.u])
             return
         if li in self._tiled_levels:  # u -> u2 (smoothed, restricted) -> u (+ correction, smoothed)
             self._packed_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, coarse, restrict=True)
