@@ -36,7 +36,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
              threads a block (default 256); ptile32m16k, ptile32m64k: only on levels of at least 128^2 / 256^2 cells
              a slice (poisson._PACKED_TILE_MIN_CELLS)
   cpusplit   (the CPU) a packed level's smoothing steps, restriction and prolongation as three launches instead of
-             two a thread a slice (poisson._CPU_FUSED_STEPS)
+             two a thread a slice (poisson._CPU_FUSED_STEPS); cpuwarpnorms: the CPU's norms over the cells off the
+             plain-cell mask by Warp code instead of C++ (poisson._CPU_NATIVE_OFF_MASK); cpuold: both
   grid       every V-cycle of the convergence loop one persistent launch (poisson._GRID_VCYCLE; grid barriers)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
@@ -105,6 +106,8 @@ VARIANTS = {"default": {},
             "ptile32": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}},
             "ptile0": {"_PACKED_TILES": {"cuda": 0, "cpu": 0}},
             "cpusplit": {"_CPU_FUSED_STEPS": False},
+            "cpuwarpnorms": {"_CPU_NATIVE_OFF_MASK": False},
+            "cpuold": {"_CPU_FUSED_STEPS": False, "_CPU_NATIVE_OFF_MASK": False},
             "ptile16t128": {"_PACKED_TILES": {"cuda": 16, "cpu": 0}, "_PACKED_TILE_BLOCK_DIM": 128},
             "ptile32t512": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_BLOCK_DIM": 512},
             "ptile32m16k": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_MIN_CELLS": 16384},

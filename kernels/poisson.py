@@ -755,6 +755,77 @@ def plain_residual_squares(u: wp.array4d(dtype=wp.float64), b: wp.array4d(dtype=
 
 
 @wp.func_native(SLICE_ROWS + """
+    // fine_residual of the cells listed in off_cells[w, k, :count] (stencil_fine, cut_cell_row, arm, sw_row and
+    // row_residual, their operations in the same order), their squares added to r2 in list order.
+    const int nx = u.shape[3];
+    const int ny = u.shape[2];
+    const long sy = u.strides[2] / long(sizeof(double));
+    const long py = phi.strides[2] / long(sizeof(float));
+    const int* C = (const int*)slice_of(off_cells);
+    auto arm = [&](float p, int inside, float q, double vq, double& len, double& act, double& val) {
+        if (inside == 1) {
+            if ((p > 0.0f) == (q > 0.0f)) {
+                len = 1.0; act = 1.0; val = vq;
+            } else {
+                len = double(p) / (double(p) - double(q)); act = 1.0; val = 0.0;
+            }
+        } else if (dirichlet == 1) {
+            len = 0.5; act = 1.0; val = 0.0;
+        } else {
+            len = 1.0; act = 0.0; val = 0.0;
+        }
+    };
+    auto mn = [](double a, double b) { return a < b ? a : b; };
+    for (int j = 0; j < count; ++j) {
+        const int c = C[j];
+        const int iy = c / nx;
+        const int ix = c - iy * nx;
+        const float* P = (const float*)row_of(phi, iy) + ix;
+        const double* U = (const double*)row_of(u, iy) + ix;
+        const double b = ((const double*)row_of(rhs, iy))[ix];
+        const float p = P[0];
+        const int il = ix > 0 ? 1 : 0, ir = ix < nx - 1 ? 1 : 0, id = iy > 0 ? 1 : 0, iu = iy < ny - 1 ? 1 : 0;
+        float ql = p, qr = p, qd = p, qu = p;
+        double ul = 0.0, ur = 0.0, ud = 0.0, uu = 0.0;
+        if (il) { ql = P[-1]; ul = U[-1]; }
+        if (ir) { qr = P[1]; ur = U[1]; }
+        if (id) { qd = P[-py]; ud = U[-sy]; }
+        if (iu) { qu = P[py]; uu = U[sy]; }
+        double W, S;
+        int pinned = 0;
+        const bool pos = p > 0.0f;
+        if (il && ir && id && iu && p != 0.0f && (ql > 0.0f) == pos && (qr > 0.0f) == pos && (qd > 0.0f) == pos
+                && (qu > 0.0f) == pos) {
+            W = 4.0;
+            S = ul + ur + ud + uu;
+        } else {
+            double sl, al, vl, sr, ar, vr, sd, ad, vd, su, au, vu;
+            arm(p, il, ql, ul, sl, al, vl);
+            arm(p, ir, qr, ur, sr, ar, vr);
+            arm(p, id, qd, ud, sd, ad, vd);
+            arm(p, iu, qu, uu, su, au, vu);
+            pinned = (mn(mn(sl, sr), mn(sd, su)) < s_min || p == 0.0f) ? 1 : 0;
+            const double wl = al * 2.0 / (sl * (sl + sr));
+            const double wr = ar * 2.0 / (sr * (sl + sr));
+            const double wd = ad * 2.0 / (sd * (sd + su));
+            const double wu = au * 2.0 / (su * (sd + su));
+            W = wl + wr + wd + wu;
+            S = wl * vl + wr * vr + wd * vd + wu * vu;
+        }
+        const double r = pinned == 1 ? -U[0] : b - (S - W * U[0]);
+        r2 += r * r;
+    }
+    return r2;
+""")
+def off_mask_residual_squares(r2: wp.float64, s_min: wp.float64, phi: wp.array4d(dtype=float),
+                              u: wp.array4d(dtype=wp.float64), rhs: wp.array4d(dtype=wp.float64), dirichlet: int,
+                              off_cells: wp.array3d(dtype=int), count: int, w: int, k: int) -> wp.float64:
+    """``r2`` + the sum of ``fine_residual``^2 over the ``count`` cells ``off_cells[w, k]`` lists, in that order
+    (``residual_norms_slices``' loop in C++)."""
+    ...
+
+
+@wp.func_native(SLICE_ROWS + """
     double s = 0.0;
     for (int iy = 0; iy < b.shape[2]; ++iy) {
         const double* B = (const double*)row_of(b, iy);
@@ -801,6 +872,7 @@ def residual_norms_slices(
     off_cells: wp.array3d(dtype=int),
     off_count: wp.array2d(dtype=int),
     skip: wp.array(dtype=int),
+    native: int,
     # Out:
     r2_out: wp.array(dtype=wp.float64),
     b2_out: wp.array(dtype=wp.float64),
@@ -808,7 +880,7 @@ def residual_norms_slices(
     """Accumulate ||b - A u||^2 and ||b||^2 per world (zero them first) with one thread per slice (the CPU form;
     ``residual_norms_cells``: CUDA's): the plain cells' residuals in C++
     (``plain_residual_squares``), every other cell's from phi (``fine_residual``, the cells ``list_off_mask``
-    listed), never from the packed rows. Does nothing while ``skip[0]`` > 0 (a V-cycle whose check
+    listed; ``native`` 1: the same arithmetic in C++, ``off_mask_residual_squares``), never from the packed rows. Does nothing while ``skip[0]`` > 0 (a V-cycle whose check
     ``check_convergence`` skips). Launch over [w, k]."""
     w, k = wp.tid()
     if skip[0] > 0:
@@ -816,11 +888,14 @@ def residual_norms_slices(
     nx = u.shape[3]
     d = dirichlet[w, k]
     r2 = plain_residual_squares(u, rhs, regular, w, k)
-    for j in range(off_count[w, k]):
-        c = off_cells[w, k, j]
-        iy = c // nx
-        r = fine_residual(s_min, phi, u, rhs, d, w, k, iy, c - iy * nx)
-        r2 += r * r
+    if native == 1:
+        r2 = off_mask_residual_squares(r2, s_min, phi, u, rhs, d, off_cells, off_count[w, k], w, k)
+    else:
+        for j in range(off_count[w, k]):
+            c = off_cells[w, k, j]
+            iy = c // nx
+            r = fine_residual(s_min, phi, u, rhs, d, w, k, iy, c - iy * nx)
+            r2 += r * r
     wp.atomic_add(r2_out, w, r2)
     wp.atomic_add(b2_out, w, slice_squares(rhs, w, k))
 

@@ -1418,7 +1418,8 @@ def test_reductions_launch_one_cell_a_thread_up_to_a_budget_of_blocks_an_sm():
 def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(device, few_blocks):
     """residual_norms_cells / measure_regions_cells (threads over cells, block reductions) = the CPU's slice and
     row kernels (residual_norms_slices on the cells list_off_mask lists, measure_regions), with one cell a thread
-    and with a few blocks whose threads stride over many cells (a large grid on CUDA)."""
+    and with a few blocks whose threads stride over many cells (a large grid on CUDA); the row kernel's off-mask
+    cells in C++ (``off_mask_residual_squares``) give the bits of its Warp loop."""
     import warp as wp
     from layered_safety.kernels import poisson as kp
 
@@ -1439,11 +1440,17 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
             wp.launch(kp.list_off_mask, dim=(n, K), device=device, inputs=[top.regular], outputs=[cells, count])
             off = top.regular.numpy() != 1
             assert off.any() and (~off).any() and np.array_equal(count.numpy(), off.sum(axis=(2, 3)))
-            for k0, k1 in ((0, 1), (1, K)):  # two slice views, as two cpu_threads shards launch them
-                wp.launch(kp.residual_norms_slices, dim=(n, k1 - k0), device=device,
-                          inputs=[s_min, *(a[:, k0:k1] for a in (top.phi, top.u, top.rhs, psf._dirichlet,
-                                                                  top.regular, cells, count)), psf._no_skip],
-                          outputs=[r2, b2])
+            for native in (0, 1):  # the off-mask cells by Warp code / in C++
+                r2n, b2n = (wp.zeros(n, dtype=wp.float64, device=device) for _ in range(2))
+                for k0, k1 in ((0, 1), (1, K)):  # two slice views, as two cpu_threads shards launch them
+                    wp.launch(kp.residual_norms_slices, dim=(n, k1 - k0), device=device,
+                              inputs=[s_min, *(a[:, k0:k1] for a in (top.phi, top.u, top.rhs, psf._dirichlet,
+                                                                      top.regular, cells, count)), psf._no_skip,
+                                      native], outputs=[r2n, b2n] if native else [r2, b2])
+            if wp.get_device(device).is_cpu:  # the same bits (CUDA may contract to FMAs in either form)
+                np.testing.assert_array_equal(r2n.numpy(), r2.numpy())
+            else:
+                np.testing.assert_allclose(r2n.numpy(), r2.numpy(), rtol=1e-12)
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])
         else:
             full = -(-K * top.ny * top.nx // bd)

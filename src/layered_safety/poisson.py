@@ -255,6 +255,11 @@ _CPU_FUSED_STEPS = True
 and the step after it) one launch of a thread a slice (``smooth_restrict_slices_packed``,
 ``prolong_smooth_slices_packed``), so a slice is restricted (or relaxed) while it is still in its core's cache;
 False: three launches (sweeps, restriction, prolongation), the same values."""
+_CPU_NATIVE_OFF_MASK = True
+"""The CPU's residual norms take the cells off the plain-cell mask (their rows from phi) in C++
+(``off_mask_residual_squares``, the Warp functions' operations in the same order: the same bits, tested) instead of
+Warp code, which tests and wraps every index (120 x 120 x 18, bench map, 25 k of 259 k cells off the mask: 1.27 ms
+a norms launch, 0.61 of it the plain cells)."""
 _CUDA_CELLS_PER_THREAD = 4
 """On CUDA, cells of a row each thread of the element-wise kernels takes (strided, so a warp's loads stay
 coalesced; ``_lanes``). 1: a thread a cell. More spread a thread's index arithmetic over more cells. H100,
@@ -1280,7 +1285,7 @@ class PoissonSafetyFunction:
         else:
             wp.launch(kpois.residual_norms_slices, dim=(n, K), device=dev,
                       inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular, self._off_cells,
-                              self._off_count, skip], outputs=[self._r2, self._b2])
+                              self._off_count, skip, int(_CPU_NATIVE_OFF_MASK)], outputs=[self._r2, self._b2])
 
     def _fused_prolong(self, level: _Level) -> bool:
         """Whether ``level``'s prolongation runs inside its first post-smoothing sweep (``sweep_packed_corrected``:
