@@ -1978,11 +1978,11 @@ def convergence_check(
     Multigrid falls back to SOR after ``slow_limit`` cycles in a row that shrink the worst residual by less than
     ``slow_ratio`` (or grow it).
 
-    Skipped checks (multigrid, ``max_skip`` > 0): from the second check of the loop on, each active world's
-    residual reduction per V-cycle since the previous check, q (else no skipping: below ``min_rate`` or not
-    shrinking), says how many more V-cycles n = ceil(log(rel / tolerance) / log q) it needs at that rate; the
-    next min over worlds of n - 1 V-cycles (at most ``max_skip`` and twice the interval just measured, so that a
-    solve that stalls after a fast start reaches its SOR fallback within three V-cycles; never one at the cycle or
+    Skipped checks (multigrid, ``max_skip`` > 0): at every check of the loop, the first included (its previous
+    residual is the initial one, ``start_solve``'s), each active world's residual reduction per V-cycle since the
+    previous check, q (else no skipping: below ``min_rate`` or not shrinking), says how many more V-cycles n = ceil(log(rel / tolerance) / log q) it needs at that rate; the
+    next min over worlds of n - 1 V-cycles (at most ``max_skip`` and twice the interval just measured, once at the
+    first check, so that a solve that stalls after a fast start reaches its SOR fallback within three V-cycles; never one at the cycle or
     sweep cap) skip their residual norms (which return at once while ``skip_out[0]`` > 0) and this check, which
     only counts them. A V-cycle's reduction shrinks as a solve goes on
     (the error's smoothest part remains), so the estimate errs towards checking early; the loop still stops only
@@ -2047,8 +2047,11 @@ def convergence_check(
     if go == 0:  # the loop ends: no world is relaxed further (a chunk's later cycles, see _CYCLES_PER_CHECK)
         for w in range(nw):
             active_out[w] = 0
-    elif state_out[1] == 1 and max_skip > 0 and state_out[7] > 0:
-        s = wp.min(need - 1, wp.min(max_skip, 2 * cycles))
+    elif state_out[1] == 1 and max_skip > 0:
+        cap = 2 * cycles  # twice the interval measured; once at the loop's first check (a stall found as soon)
+        if state_out[7] == 0:
+            cap = cycles
+        s = wp.min(need - 1, wp.min(max_skip, cap))
         s = wp.min(s, max_cycles - state_out[3] - 1)
         s = wp.min(s, (max_sweeps - state_out[2] - 1) // wp.max(mg_sweeps, 1))
         skip_out[0] = wp.max(s, 0)

@@ -520,7 +520,9 @@ def test_multigrid_falls_back_to_sor_and_says_so():
     psf._slow_ratio = 0.0  # every V-cycle counts as slow: the fallback path
     field = psf.solve(occ, (0.0, 0.0))
     d = field.diagnostics
-    assert d.fallback and d.converged and d.cycles <= 3  # (the full-multigrid start counts as one)
+    # within three V-cycles of the loop (the full-multigrid start counts as one more): every cycle counts as slow
+    # here while the residual falls fast, so the first check skips one cycle's check
+    assert d.fallback and d.converged and d.cycles <= 4
     ref = make(32, 2, solver="sor").solve(occ, (0.0, 0.0))
     h, hr = field.values.numpy().copy(), ref.values.numpy().copy()
     assert np.linalg.norm(h - hr) / np.linalg.norm(hr) < 1e-4
@@ -2025,8 +2027,9 @@ def _check_once(device, rel_prev, rel, cycles_done, interval, checks, skip=0, sw
 @pytest.mark.parametrize("fused", [False, True])
 def test_check_convergence_skips_what_the_rate_predicts_within_its_caps(device, fused):
     """The skip count of ``check_convergence``: n - 1 for the n V-cycles the last interval's rate says the tolerance
-    still needs, at most twice that interval, ``max_skip``, short of the sweep and cycle caps; none at the loop's
-    first check, below the minimum rate, or while the residual grows; a skipped cycle is only counted; a stall over a
+    still needs, at most twice that interval (once at the loop's first check, whose interval is from the initial
+    residual), ``max_skip``, short of the sweep and cycle caps; none below the minimum rate or while the residual
+    grows; a skipped cycle is only counted; a stall over a
     skipped interval counts each of its cycles as slow (the SOR fallback). The same with the norms' reduction in the
     check's launch (``fused``, CUDA's form)."""
     _check = functools.partial(_check_once, fused=fused)
@@ -2039,7 +2042,8 @@ def test_check_convergence_skips_what_the_rate_predicts_within_its_caps(device, 
     assert _check(device, 27 * 3 ** 3.5 * 1e-6, 3 ** 3.5 * 1e-6, cycles_done=4, interval=3, checks=2,
                   max_skip=1)[3] == 1
     assert _check(device, 2e-1, 2e-4, cycles_done=4, interval=3, checks=2)[3] == 2  # rate 10: 3 more
-    assert _check(device, 2e-2, 2e-3, cycles_done=2, interval=1, checks=0)[3] == 0  # the loop's first check
+    # the loop's first check: its interval from the initial residual (start_solve's), capped at that one interval
+    assert _check(device, 2e-2, 2e-3, cycles_done=1, interval=1, checks=0)[3] == 1
     assert _check(device, 2e-2, 1.2e-2, cycles_done=2, interval=1, checks=1)[3] == 0  # rate 1.67 < 2
     assert _check(device, 2e-3, 3e-3, cycles_done=2, interval=1, checks=1)[3] == 0  # growing
     # caps: sweeps 4 x 4 = 16 of 20 after this check -> no skipped cycle may reach 20; cycle 3 of at most 4

@@ -572,11 +572,11 @@ class PoissonConfig:
     """Most multigrid V-cycles of one solve (``max_sweeps`` also applies)."""
     max_skipped_checks: int = 8
     """Multigrid: most V-cycles in a row whose convergence check (the residual norms, a pass over the finest grid)
-    is skipped. From the second check of a solve on, the residual's reduction per V-cycle since the previous check
-    predicts how many more V-cycles the tolerance needs; the checks before the last of them are skipped (the
-    reduction per cycle shrinks as a solve goes on, so the prediction errs towards checking early), at most twice
-    the interval just measured (a solve that stalls after a fast start still reaches its SOR fallback within three
-    V-cycles). A solve still stops only at a check, on the residual of the h it returns. 0: check after every
+    is skipped. At each check of a solve (the first one's reduction is from the initial residual), the residual's
+    reduction per V-cycle since the previous check predicts how many more V-cycles the tolerance needs; the checks
+    before the last of them are skipped (the reduction per cycle shrinks as a solve goes on, so the prediction errs
+    towards checking early), at most twice the interval just measured and one cycle after the first check (a solve
+    that stalls after a fast start still reaches its SOR fallback within three V-cycles). A solve still stops only at a check, on the residual of the h it returns. 0: check after every
     V-cycle."""
     min_coarse_cells: int = 4
     """Coarsening stops before a level would have fewer cells than this along x or y, or an odd count."""

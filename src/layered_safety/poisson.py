@@ -58,10 +58,11 @@ Solvers
 -------
 The relative residual ||b - A h||_2 / ||b||_2 of the scaled system, per world over all slices, is
 checked after every V-cycle (or every ``check_every`` SOR sweeps); a world stops when it is at most
-``tolerance``; a solve stops at ``max_sweeps`` (fine-level sweeps) or ``max_cycles``. From a solve's second check
-on, the V-cycles that the last interval's residual reduction per cycle says cannot reach the tolerance yet skip
-their check (``PoissonConfig.max_skipped_checks``; the norms are a pass over the finest grid, ~1/6 of a V-cycle on
-the CPU: 6-7 checks a frame become 4 on the bench sequence, the same V-cycles and h). ``"sor"``: red-black
+``tolerance``; a solve stops at ``max_sweeps`` (fine-level sweeps) or ``max_cycles``. At each check (the first
+one's interval from the initial residual), the V-cycles that the last interval's residual reduction per cycle says
+cannot reach the tolerance yet skip their check (``PoissonConfig.max_skipped_checks``; the norms are a pass over
+the finest grid, ~1/6 of a V-cycle on the CPU: 6-7 checks a frame become 3-4 on the bench sequence, the same
+V-cycles and h; 80 checks in 20 frames from the second check on, 63 from the first, 122 V-cycles either way). ``"sor"``: red-black
 SOR with omega = 2 / (1 + sin(pi / max(nx, ny))) unless given. ``"multigrid"``: V-cycles with red-black
 Gauss-Seidel smoothing; coarse levels re-discretise the Shortley-Weller operator, 5-point rows whose arms
 are measured on the finest phi (``kernels.poisson.coarse_arms``): a coarse cell of B x B finest cells is on
