@@ -35,9 +35,11 @@ Variants of the committed code, switched at run time through module knobs (no fi
              2026-12-14 02:50 UTC), ptile0: none (the per-cell launches); ptile16t128, ptile32t512: with 128 / 512
              threads a block (default 256); ptile32m16k, ptile32m64k: only on levels of at least 128^2 / 256^2 cells
              a slice (poisson._PACKED_TILE_MIN_CELLS)
-  cpusplit   (the CPU) a packed level's smoothing steps, restriction and prolongation as three launches instead of
-             two a thread a slice (poisson._CPU_FUSED_STEPS); cpuwarpnorms: the CPU's norms over the cells off the
-             plain-cell mask by Warp code instead of C++ (poisson._CPU_NATIVE_OFF_MASK); cpuold: both
+  cpusteps   (the CPU) a V-cycle as two launches a level (a step and its restriction, the prolongation and a step,
+             a thread a slice each) instead of one launch a thread a slice through every level
+             (poisson._CPU_SLICE_VCYCLE); cpusplit: three launches a level (sweeps, restriction, prolongation;
+             poisson._CPU_FUSED_STEPS off too); cpuwarpnorms: the CPU's norms over the cells off the plain-cell mask
+             by Warp code instead of C++ (poisson._CPU_NATIVE_OFF_MASK); cpuold: all three off
   grid       every V-cycle of the convergence loop one persistent launch (poisson._GRID_VCYCLE; grid barriers)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
@@ -105,9 +107,10 @@ VARIANTS = {"default": {},
             "ptile16": {"_PACKED_TILES": {"cuda": 16, "cpu": 0}},
             "ptile32": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}},
             "ptile0": {"_PACKED_TILES": {"cuda": 0, "cpu": 0}},
-            "cpusplit": {"_CPU_FUSED_STEPS": False},
+            "cpusteps": {"_CPU_SLICE_VCYCLE": False},
+            "cpusplit": {"_CPU_SLICE_VCYCLE": False, "_CPU_FUSED_STEPS": False},
             "cpuwarpnorms": {"_CPU_NATIVE_OFF_MASK": False},
-            "cpuold": {"_CPU_FUSED_STEPS": False, "_CPU_NATIVE_OFF_MASK": False},
+            "cpuold": {"_CPU_SLICE_VCYCLE": False, "_CPU_FUSED_STEPS": False, "_CPU_NATIVE_OFF_MASK": False},
             "ptile16t128": {"_PACKED_TILES": {"cuda": 16, "cpu": 0}, "_PACKED_TILE_BLOCK_DIM": 128},
             "ptile32t512": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_BLOCK_DIM": 512},
             "ptile32m16k": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_MIN_CELLS": 16384},

@@ -609,6 +609,69 @@ def prolong_smooth_slices_packed(
                 relax_row_packed(u_out, rhs, regular, rows, diag, w, k, iy, (iy + color) % 2, omega)
 
 
+@wp.struct
+class RowLevel:
+    """One packed level of the CPU's V-cycle a slice at a time (``vcycle_slices_packed``): its u, b, plain-cell
+    mask and packed rows."""
+
+    u: wp.array4d(dtype=wp.float64)
+    rhs: wp.array4d(dtype=wp.float64)
+    regular: wp.array4d(dtype=wp.uint8)
+    rows: wp.array3d(dtype=wp.vec4d)
+    diag: wp.array3d(dtype=wp.float64)
+
+
+@wp.func
+def relax_slice_rows(lv: RowLevel, sweeps: int, omega: wp.float64, w: int, k: int):
+    """``sweeps`` red-black sweeps of slice (w, k) of level ``lv`` on its packed rows (``sweep_slices_packed``)."""
+    for _s in range(sweeps):
+        for color in range(2):
+            for iy in range(lv.u.shape[2]):
+                relax_row_packed(lv.u, lv.rhs, lv.regular, lv.rows, lv.diag, w, k, iy, (iy + color) % 2, omega)
+
+
+@wp.kernel
+def vcycle_slices_packed(
+    # In:
+    top: int,
+    pre_smooth: int,
+    post_smooth: int,
+    coarse_sweeps: int,
+    omega: wp.float64,
+    coarse_omega: wp.float64,
+    scale: wp.float64,
+    levels: wp.array(dtype=RowLevel),
+    dirichlet: wp.array2d(dtype=int),
+    active: wp.array(dtype=int),
+):
+    """A whole V-cycle from level ``top`` of ``levels`` (the CPU's packed levels, finest first) a slice a thread:
+    the launches of ``smooth_restrict_slices_packed`` down, ``sweep_slices_packed`` on the coarsest level and
+    ``prolong_smooth_slices_packed`` up, each slice through every level before the next (slices are independent,
+    so the values are those launches'), so a slice's levels stay in its core's cache through the cycle. Launch over
+    [w, k]."""
+    w, k = wp.tid()
+    act = active[w]
+    last = levels.shape[0] - 1
+    for li in range(top, last):
+        f = levels[li]
+        c = levels[li + 1]
+        if act == 1:
+            relax_slice_rows(f, pre_smooth, omega, w, k)
+        for iy in range(c.u.shape[2]):
+            restrict_row_packed(f.regular, f.rows, f.diag, f.u, f.rhs, c.rhs, c.u, w, k, iy)
+    if act == 0:
+        return
+    relax_slice_rows(levels[last], coarse_sweeps, coarse_omega, w, k)
+    gs = ghost_sign(dirichlet[w, k])
+    for j in range(last - top):
+        li = last - 1 - j
+        f = levels[li]
+        c = levels[li + 1]
+        for iy in range(f.u.shape[2]):
+            prolong_row(scale, c.u, gs, f.u, w, k, iy)
+        relax_slice_rows(f, post_smooth, omega, w, k)
+
+
 @wp.kernel
 def sweep_slices(
     # In:

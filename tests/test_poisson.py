@@ -850,19 +850,25 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0}])
 def test_cpu_fused_steps_are_the_three_launches(device, monkeypatch, cfg):
     """The CPU's smoothing step and restriction (prolongation and smoothing step) of a packed level as one launch a
-    thread a slice (``_CPU_FUSED_STEPS``) give the bits of the separate sweep, restriction and prolongation
-    launches: whole solves of two worlds, cold and warm, three packed levels, and with ``cpu_threads`` shards."""
+    thread a slice (``_CPU_FUSED_STEPS``), and a whole V-cycle as one launch a thread a slice
+    (``_CPU_SLICE_VCYCLE``), give the bits of the separate sweep, restriction and prolongation launches: whole
+    solves of two worlds, cold and warm, three packed levels above the block level (which the CPU's V-cycle a slice
+    at a time leaves to the per-level launches) and none, and with ``cpu_threads`` shards."""
     import layered_safety.poisson as P
 
-    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})  # three packed levels above the block one
     runs = []
-    for fused, threads in ((False, 1), (True, 1), (True, 2)):
+    for fused, whole, threads, block in ((False, False, 1, 64), (True, False, 1, 64), (True, True, 1, 64),
+                                         (False, False, 1, 0), (True, True, 1, 0), (True, True, 2, 0)):
+        monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": block, "cpu": block})
         monkeypatch.setattr(P, "_CPU_FUSED_STEPS", fused)
+        monkeypatch.setattr(P, "_CPU_SLICE_VCYCLE", whole)
         mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
                                        device=device, nworld=2, cpu_threads=threads)
-        assert psf._cpu_rows and sum(lev.packed is not None for lev in psf._levels) == 3
+        assert psf._cpu_rows and sum(lev.packed is not None for lev in psf._levels) == (3 if block else 4)
         runs.append(two_frames_72x56(psf))
+        if threads == 1:  # (with shards each shard builds its own)
+            assert (psf._row_levels is not None) == (whole and not block)
     for run in runs[1:]:
         for fa, fb in zip(runs[0], run):
             for a, b in zip(fa, fb):

@@ -251,6 +251,10 @@ row loops: see benchmarks/RESULTS.md (sixth session)."""
 _CPU_ROW_KERNELS = True
 """False: the CPU runs CUDA's per-cell kernels on the packed levels (``sweep_packed``, ``restrict_residual_packed``,
 ``pack_block_level``), so the tests can run the CUDA wiring on the CPU."""
+_CPU_SLICE_VCYCLE = True
+"""On the CPU (``_CPU_ROW_KERNELS``), each V-cycle one launch of a thread a slice through every level
+(``vcycle_slices_packed``): a slice's levels stay in its core's cache through the cycle; False: a launch a step
+(``_CPU_FUSED_STEPS``). The same values."""
 _CPU_FUSED_STEPS = True
 """On the CPU's packed levels (``_CPU_ROW_KERNELS``), each smoothing step and its restriction (or the prolongation
 and the step after it) one launch of a thread a slice (``smooth_restrict_slices_packed``,
@@ -533,6 +537,9 @@ class PoissonSafetyFunction:
         self._packed_tile = _PACKED_TILES["cuda" if dev.is_cuda else "cpu"] if not self._cpu_rows else 0
         self._packed_tile_scratch = None
         self._tiled_levels = set()
+        self._row_levels = None  # the CPU's levels as kernels.poisson.RowLevel structs (_slice_vcycle)
+        self._no_packed = (wp.zeros((1, 1, 1), dtype=wp.vec4d, device=dev), wp.zeros((1, 1, 1), dtype=wp.float64,
+                                                                                      device=dev))
         if self._packed_tile:
             self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1]) if lev.packed is not None
                                   and lev.nx * lev.ny >= _PACKED_TILE_MIN_CELLS}
@@ -1374,6 +1381,9 @@ class PoissonSafetyFunction:
             self._vcycle(li + 1)
             self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u, norms=norms)
             return
+        if self._cpu_rows and _CPU_SLICE_VCYCLE and all(lv.packed is not None for lv in self._levels[li:]):
+            self._slice_vcycle(li)  # the whole V-cycle a slice at a time
+            return
         if self._cpu_rows and lev.packed is not None and _CPU_FUSED_STEPS:  # each step a slice at a time
             n, K, dev, om = self.nworld, cfg.num_theta, self.device, wp.float64(self._smooth_omega)
             wp.launch(kpois.smooth_restrict_slices_packed, dim=(n, K), device=dev,
@@ -1397,6 +1407,24 @@ class PoissonSafetyFunction:
             return
         self._prolong(li)
         self._relax(lev, cfg.post_smooth, self._smooth_omega)
+
+    def _slice_vcycle(self, li: int) -> None:
+        """One V-cycle from level ``li`` down in one launch of a thread a slice (``kernels.poisson.vcycle_slices_packed``;
+        the CPU's packed levels): the values of the per-level launches."""
+        cfg, last = self.config, self._levels[-1]
+        key = tuple(id(lev.u) for lev in self._levels)  # GCR swaps in its own finest level for its V-cycle
+        if self._row_levels is None or self._row_levels[0] != key:
+            structs = []
+            for lev in self._levels:  # (a level above li without packed rows is never read: dummies)
+                lv = kpois.RowLevel()
+                lv.u, lv.rhs, lv.regular = lev.u, lev.rhs, lev.regular
+                lv.rows, lv.diag = lev.packed or self._no_packed
+                structs.append(lv)
+            self._row_levels = (key, wp.array(structs, dtype=kpois.RowLevel, device=self.device))
+        wp.launch(kpois.vcycle_slices_packed, dim=(self.nworld, cfg.num_theta), device=self.device,
+                  inputs=[li, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps, wp.float64(self._smooth_omega),
+                          wp.float64(last.omega), wp.float64(self._correction_scale), self._row_levels[1],
+                          self._dirichlet, self._active])
 
     def _packed_tiles(self, lev: _Level, sweeps: int, u_in, u_out, coarse: _Level, restrict: bool) -> None:
         """``u_out`` = ``sweeps`` red-black sweeps of ``u_in`` on ``lev``'s packed rows, in one launch
