@@ -527,6 +527,18 @@ def relax_row_packed(u: wp.array4d(dtype=wp.float64), b: wp.array4d(dtype=wp.flo
     ...
 
 
+@wp.func
+def relax_slice_packed(u: wp.array4d(dtype=wp.float64), rhs: wp.array4d(dtype=wp.float64),
+                       regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dtype=wp.vec4d),
+                       diag: wp.array3d(dtype=wp.float64), sweeps: int, omega: wp.float64, w: int, k: int):
+    """``sweeps`` red-black sweeps of slice (w, k) on the level's packed rows, row by row in C++
+    (``relax_row_packed``): the CPU's sweeps (``sweep_slices_packed`` and the fused steps)."""
+    for _s in range(sweeps):
+        for color in range(2):
+            for iy in range(u.shape[2]):
+                relax_row_packed(u, rhs, regular, rows, diag, w, k, iy, (iy + color) % 2, omega)
+
+
 @wp.kernel
 def sweep_slices_packed(
     # In:
@@ -545,10 +557,7 @@ def sweep_slices_packed(
     w, k = wp.tid()
     if active[w] == 0:
         return
-    for _s in range(sweeps):
-        for color in range(2):
-            for iy in range(u_out.shape[2]):
-                relax_row_packed(u_out, rhs, regular, rows, diag, w, k, iy, (iy + color) % 2, omega)
+    relax_slice_packed(u_out, rhs, regular, rows, diag, sweeps, omega, w, k)
 
 
 @wp.kernel
@@ -571,10 +580,7 @@ def smooth_restrict_slices_packed(
     of the two launches). Launch over [w, k]."""
     w, k = wp.tid()
     if active[w] == 1:
-        for _s in range(sweeps):
-            for color in range(2):
-                for iy in range(u_out.shape[2]):
-                    relax_row_packed(u_out, rhs, regular, rows, diag, w, k, iy, (iy + color) % 2, omega)
+        relax_slice_packed(u_out, rhs, regular, rows, diag, sweeps, omega, w, k)
     for iy in range(rhs_coarse_out.shape[2]):
         restrict_row_packed(regular, rows, diag, u_out, rhs, rhs_coarse_out, u_coarse_out, w, k, iy)
 
@@ -603,10 +609,7 @@ def prolong_smooth_slices_packed(
     gs = ghost_sign(dirichlet[w, k])
     for iy in range(u_out.shape[2]):
         prolong_row(scale, e, gs, u_out, w, k, iy)
-    for _s in range(sweeps):
-        for color in range(2):
-            for iy in range(u_out.shape[2]):
-                relax_row_packed(u_out, rhs, regular, rows, diag, w, k, iy, (iy + color) % 2, omega)
+    relax_slice_packed(u_out, rhs, regular, rows, diag, sweeps, omega, w, k)
 
 
 @wp.struct
@@ -619,15 +622,6 @@ class RowLevel:
     regular: wp.array4d(dtype=wp.uint8)
     rows: wp.array3d(dtype=wp.vec4d)
     diag: wp.array3d(dtype=wp.float64)
-
-
-@wp.func
-def relax_slice_rows(lv: RowLevel, sweeps: int, omega: wp.float64, w: int, k: int):
-    """``sweeps`` red-black sweeps of slice (w, k) of level ``lv`` on its packed rows (``sweep_slices_packed``)."""
-    for _s in range(sweeps):
-        for color in range(2):
-            for iy in range(lv.u.shape[2]):
-                relax_row_packed(lv.u, lv.rhs, lv.regular, lv.rows, lv.diag, w, k, iy, (iy + color) % 2, omega)
 
 
 @wp.kernel
@@ -656,12 +650,13 @@ def vcycle_slices_packed(
         f = levels[li]
         c = levels[li + 1]
         if act == 1:
-            relax_slice_rows(f, pre_smooth, omega, w, k)
+            relax_slice_packed(f.u, f.rhs, f.regular, f.rows, f.diag, pre_smooth, omega, w, k)
         for iy in range(c.u.shape[2]):
             restrict_row_packed(f.regular, f.rows, f.diag, f.u, f.rhs, c.rhs, c.u, w, k, iy)
     if act == 0:
         return
-    relax_slice_rows(levels[last], coarse_sweeps, coarse_omega, w, k)
+    c = levels[last]
+    relax_slice_packed(c.u, c.rhs, c.regular, c.rows, c.diag, coarse_sweeps, coarse_omega, w, k)
     gs = ghost_sign(dirichlet[w, k])
     for j in range(last - top):
         li = last - 1 - j
@@ -669,7 +664,7 @@ def vcycle_slices_packed(
         c = levels[li + 1]
         for iy in range(f.u.shape[2]):
             prolong_row(scale, c.u, gs, f.u, w, k, iy)
-        relax_slice_rows(f, post_smooth, omega, w, k)
+        relax_slice_packed(f.u, f.rhs, f.regular, f.rows, f.diag, post_smooth, omega, w, k)
 
 
 @wp.kernel
