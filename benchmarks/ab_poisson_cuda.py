@@ -11,7 +11,7 @@ Variants of the committed code, switched at run time through module knobs (no fi
              instead of 64)
   coarse8    at most 8 coarsest-level sweeps (the default before 2026-12-13 12:50 UTC; now 4)
   gcr        PoissonConfig(acceleration="gcr"): each cycle one GCR(4) iteration preconditioned by the V-cycle
-  s11, s12   1 + 1 / 1 + 2 smoothing sweeps
+  s11, s12, s21  1 + 1 / 1 + 2 / 2 + 1 smoothing sweeps
   s22, s3    2 + 2 / 3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default: the device's, 1 + 1 on
              CUDA since 2026-12-13 22:40 UTC, 2 + 2 before)
   unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
@@ -82,6 +82,7 @@ VARIANTS = {"default": {},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},
+            "s21": {"config": {"pre_smooth": 2, "post_smooth": 1}},
             "s22": {"config": {"pre_smooth": 2, "post_smooth": 2}},
             "s3": {"config": {"pre_smooth": 3, "post_smooth": 3}},
             "unpacked": {"_PACKED_ROWS": {"cuda": False, "cpu": False}},
