@@ -833,7 +833,7 @@ def plain_residual_squares(u: wp.array4d(dtype=wp.float64), b: wp.array4d(dtype=
             len = 1.0; act = 0.0; val = 0.0;
         }
     };
-    auto mn = [](double a, double b) { return a < b ? a : b; };
+    auto mn = [](double a, double b) { return (a <= b) ? a : ((b == b) ? b : a); };  // wp.min on the CPU
     for (int j = 0; j < count; ++j) {
         const int c = C[j];
         const int iy = c / nx;
@@ -2708,14 +2708,22 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int, shared:
 
 
 BLOCK_SHARED_BYTES = 48 * 1024
-"""The block V-cycle keeps its levels' u and b in shared memory (``slice_vcycle_kernel(shared=True)``) only where
-they fit this (static shared memory; the packed rows stay in global scratch, read-only in a launch)."""
+"""CUDA's limit on a block's static shared memory: the block V-cycle keeps its levels' u and b there
+(``slice_vcycle_kernel(shared=True)``) and the packed tiles their regions (``packed_tile_kernel``) only where they
+fit it beside Warp's own (``warp_shared_bytes``)."""
 
 
-def block_shared_fits(nx0: int, ny0: int, levels: int) -> bool:
+def warp_shared_bytes(block_dim: int) -> int:
+    """Static shared memory Warp's kernels reserve beside a tile kernel's own: 4 B a thread (its tile base), and 1 KB
+    of margin."""
+    return 4 * int(block_dim) + 1024
+
+
+def block_shared_fits(nx0: int, ny0: int, levels: int, block_dim: int) -> bool:
     """Whether the u and b of a block V-cycle's levels (``nx0`` x ``ny0`` and ``levels`` - 1 halvings) fit
-    ``BLOCK_SHARED_BYTES``."""
-    return 16 * sum((nx0 >> lev) * (ny0 >> lev) for lev in range(levels)) <= BLOCK_SHARED_BYTES
+    ``BLOCK_SHARED_BYTES`` beside Warp's own for ``block_dim`` threads."""
+    cells = sum((nx0 >> lev) * (ny0 >> lev) for lev in range(levels))
+    return 16 * cells + warp_shared_bytes(block_dim) <= BLOCK_SHARED_BYTES
 
 
 def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool = False):
@@ -2723,7 +2731,7 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
     (world, slice), which the grid V-cycle (``grid_vcycle_kernel``) calls too, and the kernel. ``shared`` (where
     ``block_shared_fits``): u and b of the levels in the block's shared memory on CUDA instead of the global scratch
     ``u_s`` / ``b_s`` (which the CPU keeps using)."""
-    shared = bool(shared) and block_shared_fits(nx0, ny0, levels)
+    shared = bool(shared) and block_shared_fits(nx0, ny0, levels, block_dim)
     key = (int(nx0), int(ny0), int(levels), int(block_dim), shared)
     if key in _SLICE_VCYCLE_KERNELS:
         return _SLICE_VCYCLE_KERNELS[key]
@@ -3369,6 +3377,12 @@ _PACKED_TILE_KERNELS = {}
 def packed_tile_cells(sweeps: int, tile: int) -> int:
     """Cells of a ``packed_tile_kernel(sweeps, tile)`` block's region (its shared memory: 24 B a cell)."""
     return (int(tile) + 2 * (2 * int(sweeps) + 1)) ** 2
+
+
+def packed_tile_fits(sweeps: int, tile: int, block_dim: int) -> bool:
+    """Whether a ``packed_tile_kernel(sweeps, tile)`` block's region (24 B a cell) fits ``BLOCK_SHARED_BYTES``
+    beside Warp's own for ``block_dim`` threads (tiles of 32: up to 2 sweeps)."""
+    return 24 * packed_tile_cells(sweeps, tile) + warp_shared_bytes(block_dim) <= BLOCK_SHARED_BYTES
 
 
 def packed_tile_kernel(sweeps: int, tile: int):

@@ -876,7 +876,7 @@ def test_cpu_fused_steps_are_the_three_launches(device, monkeypatch, cfg):
                 np.testing.assert_array_equal(a[0], b[0])
 
 
-@pytest.mark.parametrize("tile", [6, 8])
+@pytest.mark.parametrize("tile", [6, 32])
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0},
                                  {"pre_smooth": 2, "post_smooth": 2}])
 def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile):
@@ -884,7 +884,7 @@ def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile
     level) with the per-cell levels smoothed by packed tiles
     (``_PACKED_TILES``: each smoothing step one launch, the restriction or the prolongation fused in) give the bits
     of CUDA's per-cell launches: h, every world's V-cycles, and the coarse levels' last right-hand sides. Tiles
-    that do not divide the levels (6 on 72 x 56), a level smaller than a tile (8 on 18 x 14)."""
+    that do not divide the levels (6 on 72 x 56), levels smaller than a tile (32 on 36 x 28 and 18 x 14)."""
     import layered_safety.poisson as P
 
     monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)  # the CPU runs CUDA's per-cell kernels
@@ -911,6 +911,23 @@ def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile
     if not (cfg.get("acceleration") == "gcr" and psf.device.is_cuda):
         for a, b in zip(ra, rb):
             np.testing.assert_array_equal(a, b)
+
+
+def test_packed_tiles_need_their_region_to_fit_shared_memory(device, monkeypatch):
+    """A tile's region (24 B a cell, halo 2 sweeps + 1) must fit CUDA's 48 KB of static shared memory beside Warp's
+    own: tiles of 32 take up to 2 sweeps a smoothing step; with 3 the levels keep their per-cell launches (and no
+    second buffers)."""
+    import layered_safety.poisson as P
+    from layered_safety.kernels import poisson as kp
+
+    assert kp.packed_tile_fits(2, 32, 256) and not kp.packed_tile_fits(3, 32, 256) and kp.packed_tile_fits(3, 16, 256)
+    monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
+    monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": 32, "cpu": 32})
+    for pre, post, tiled in ((2, 2, True), (3, 1, False), (1, 3, False)):
+        psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(256, 256), resolution=RES), ls.Footprint.circle(0.0),
+                                       ls.PoissonConfig(num_theta=1, pre_smooth=pre, post_smooth=post), device=device)
+        assert (psf._packed_tile == 32) == bool(psf._tiled_levels) == tiled
+        assert all(lev.u2 is None for lev in psf._levels) != tiled
 
 
 def test_packed_tiles_serve_the_large_per_cell_levels_on_cuda(device):
@@ -1459,6 +1476,17 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
                 np.testing.assert_array_equal(r2n.numpy(), r2.numpy())
             else:
                 np.testing.assert_allclose(r2n.numpy(), r2.numpy(), rtol=1e-12)
+            # ... and with every slice's border flipped (Dirichlet <-> Neumann): the same between the two forms
+            flipped = wp.array(1 - psf._dirichlet.numpy(), dtype=int, device=device)
+            got = []
+            for native in (0, 1):
+                r2f, b2f = (wp.zeros(n, dtype=wp.float64, device=device) for _ in range(2))
+                wp.launch(kp.residual_norms_slices, dim=(n, K), device=device,
+                          inputs=[s_min, top.phi, top.u, top.rhs, flipped, top.regular, cells, count, psf._no_skip,
+                                  native], outputs=[r2f, b2f])
+                got.append(r2f.numpy())
+            assert not np.array_equal(got[0], r2.numpy())  # the border arms differ
+            np.testing.assert_allclose(got[1], got[0], rtol=0 if wp.get_device(device).is_cpu else 1e-12)
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])
         else:
             full = -(-K * top.ny * top.nx // bd)

@@ -344,7 +344,7 @@ class _Level:
     rhs: wp.array
     omega: float
     regular: wp.array = None
-    u2: wp.array = None  # the tile smoother's second buffer (the finest level, when it is used)
+    u2: wp.array = None  # second buffer: the tile smoother's (finest level) or the packed tiles' (_tiled_levels)
     arms: wp.array = None  # coarse levels: the stored arms of their rows (kernels.poisson.coarse_arms)
     arms_flat: wp.array = None  # CUDA: the same memory as floats [w, k, iy, 4 ix + arm] (coarse_arms_split)
     packed: tuple | None = None  # per-cell levels (_PACKED_ROWS): (rows, W) packed once a frame (kpois.sweep_packed)
@@ -535,6 +535,9 @@ class PoissonSafetyFunction:
                                   wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.float64, device=dev))
         # Per-cell levels on packed rows smoothed by packed tiles (see _PACKED_TILES) ping-pong between u and u2.
         self._packed_tile = _PACKED_TILES["cuda" if dev.is_cuda else "cpu"] if not self._cpu_rows else 0
+        if self._packed_tile and not all(kpois.packed_tile_fits(sw, self._packed_tile, _PACKED_TILE_BLOCK_DIM)
+                                         for sw in (cfg.pre_smooth, cfg.post_smooth)):
+            self._packed_tile = 0  # too many sweeps for a tile's region in shared memory: the per-cell launches
         self._packed_tile_scratch = None
         self._tiled_levels = set()
         self._row_levels = None  # the CPU's levels as kernels.poisson.RowLevel structs (_slice_vcycle)
@@ -543,6 +546,7 @@ class PoissonSafetyFunction:
         if self._packed_tile:
             self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1]) if lev.packed is not None
                                   and lev.nx * lev.ny >= _PACKED_TILE_MIN_CELLS}
+        if self._tiled_levels:
             for li in self._tiled_levels:
                 lev = self._levels[li]
                 if lev.u2 is None:
