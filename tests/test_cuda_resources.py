@@ -53,11 +53,17 @@ def cubin_resources(path):
     return out
 
 
+@wp.kernel(module="unique")
+def _probe(x: wp.array(dtype=float)):
+    x[wp.tid()] = 1.0
+
+
 def forward_resources(kernel, tmp_path, shared=True):
-    try:
-        paths = wp.compile_aot_module(kernel.module, arch=90, module_dir=str(tmp_path), use_ptx=False)
+    try:  # a trivial kernel first: a build that fails for it means no NVRTC here, one that fails for ``kernel`` a bug
+        wp.compile_aot_module(_probe.module, arch=90, module_dir=str(tmp_path / "probe"), use_ptx=False)
     except Exception as exc:  # no NVRTC in this Warp build
         pytest.skip(f"cannot compile for sm_90 here: {type(exc).__name__}: {exc}")
+    paths = wp.compile_aot_module(kernel.module, arch=90, module_dir=str(tmp_path), use_ptx=False)
     res, smem = {}, {}
     for p in map(str, paths):
         if p.endswith(".cubin"):
@@ -111,3 +117,27 @@ def test_kernels_with_a_rare_heavy_path_keep_to_their_register_cap(tmp_path):
                  "coarse_arms_tiled"):
         regs = [v["registers"] for k, v in res.items() if re.fullmatch(rf"_*{name}_[0-9a-f]+_cuda_kernel_forward", k)]
         assert len(regs) == 1 and 0 < regs[0] <= kp.CAPPED_REGISTERS, (name, regs)
+
+
+@pytest.mark.parametrize("sweeps", [1, 2])
+def test_packed_tiles_fit_their_block(tmp_path, sweeps):
+    """The packed tiles (the default on CUDA's large levels, tiles of ``_PACKED_TILES``): up to 2 sweeps a step fit
+    48 KB of static shared memory (``packed_tile_fits``), under the 64-register cap, with ``_PACKED_TILE_BLOCK_DIM``
+    threads; the build itself fails beyond (the solver then keeps the per-cell launches)."""
+    tile = P._PACKED_TILES["cuda"]
+    assert kp.packed_tile_fits(sweeps, tile, P._PACKED_TILE_BLOCK_DIM)
+    r = forward_resources(kp.packed_tile_kernel(sweeps, tile), tmp_path)
+    assert r["registers"] <= kp.CAPPED_REGISTERS and r["shared"] <= STATIC_SHARED, r
+    assert r["shared"] >= 24 * kp.packed_tile_cells(sweeps, tile)
+
+
+def test_block_vcycle_in_shared_memory_fits_its_block(tmp_path):
+    """The default block V-cycle (u and b of its levels in shared memory, ``_BLOCK_SHARED``) at the bench's block
+    levels (30 x 30 and 32 x 32 down) and the largest that ``block_shared_fits`` admits at 1024 threads: within
+    48 KB of static shared memory beside Warp's own."""
+    assert P._BLOCK_SHARED
+    for nx, levels in ((30, 3), (32, 4), (44, 4)):
+        assert kp.block_shared_fits(nx, nx, levels, P._SLICE_BLOCK_DIM)
+        r = forward_resources(kp.slice_vcycle_kernel(nx, nx, levels, P._SLICE_BLOCK_DIM, True), tmp_path)
+        assert 16 * sum((nx >> lev) ** 2 for lev in range(levels)) <= r["shared"] <= STATIC_SHARED, r
+    assert not kp.block_shared_fits(48, 48, 4, P._SLICE_BLOCK_DIM)
