@@ -532,11 +532,18 @@ def relax_slice_packed(u: wp.array4d(dtype=wp.float64), rhs: wp.array4d(dtype=wp
                        regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dtype=wp.vec4d),
                        diag: wp.array3d(dtype=wp.float64), sweeps: int, omega: wp.float64, w: int, k: int):
     """``sweeps`` red-black sweeps of slice (w, k) on the level's packed rows, row by row in C++
-    (``relax_row_packed``): the CPU's sweeps (``sweep_slices_packed`` and the fused steps)."""
+    (``relax_row_packed``): the CPU's sweeps (``sweep_slices_packed`` and the fused steps). Each sweep is one pass
+    down the rows: row iy's first colour, then row iy - 1's second, whose neighbours of the first colour (rows iy - 2
+    to iy) are done by then, while row iy's first colour read the second colour's old values (rows iy - 1 to iy + 1,
+    not yet relaxed): the values of a whole first-colour pass then a whole second-colour pass, with each row's cache
+    lines read once a sweep instead of twice."""
+    ny = u.shape[2]
     for _s in range(sweeps):
-        for color in range(2):
-            for iy in range(u.shape[2]):
-                relax_row_packed(u, rhs, regular, rows, diag, w, k, iy, (iy + color) % 2, omega)
+        for iy in range(ny + 1):
+            if iy < ny:
+                relax_row_packed(u, rhs, regular, rows, diag, w, k, iy, iy % 2, omega)
+            if iy > 0:
+                relax_row_packed(u, rhs, regular, rows, diag, w, k, iy - 1, iy % 2, omega)
 
 
 @wp.kernel
