@@ -620,9 +620,10 @@ def prolong_smooth_slices_packed(
 
 
 @wp.struct
-class RowLevel:
-    """One packed level of the CPU's V-cycle a slice at a time (``vcycle_slices_packed``): its u, b, plain-cell
-    mask and packed rows."""
+class CellLevel:
+    """One level's arrays as the kernels that walk several levels read them: u, the right-hand side, the plain-cell
+    mask and the packed rows (``pack_block_level`` / ``pack_level_rows``). The grid V-cycle (of its block level only
+    u and rhs are read) and the CPU's V-cycle a slice at a time (``vcycle_slices_packed``)."""
 
     u: wp.array4d(dtype=wp.float64)
     rhs: wp.array4d(dtype=wp.float64)
@@ -641,7 +642,7 @@ def vcycle_slices_packed(
     omega: wp.float64,
     coarse_omega: wp.float64,
     scale: wp.float64,
-    levels: wp.array(dtype=RowLevel),
+    levels: wp.array(dtype=CellLevel),
     dirichlet: wp.array2d(dtype=int),
     active: wp.array(dtype=int),
 ):
@@ -2909,18 +2910,6 @@ diagnostics say ``fallback``) and the launch goes on unsynchronised; its residua
 residual (no convergence on that u), and the SOR loop solves from whatever u the launch left (red-black SOR converges
 from any start), to the tolerance on its own norms. (A timeout inside a full-multigrid start is not recorded:
 ``start_solve`` resets the state, and the loop's first grid V-cycle times out in turn.)"""
-
-
-@wp.struct
-class CellLevel:
-    """One level's arrays as the grid V-cycle reads them: u, the right-hand side, the plain-cell mask and the packed
-    rows (``pack_block_level``; of the block level only u and rhs are read)."""
-
-    u: wp.array4d(dtype=wp.float64)
-    rhs: wp.array4d(dtype=wp.float64)
-    regular: wp.array4d(dtype=wp.uint8)
-    rows: wp.array3d(dtype=wp.vec4d)
-    diag: wp.array3d(dtype=wp.float64)
 
 
 @wp.func_native("""

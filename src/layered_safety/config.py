@@ -576,8 +576,8 @@ class PoissonConfig:
     reduction per V-cycle since the previous check predicts how many more V-cycles the tolerance needs; the checks
     before the last of them are skipped (the reduction per cycle shrinks as a solve goes on, so the prediction errs
     towards checking early), at most twice the interval just measured and one cycle after the first check (a solve
-    that stalls after a fast start still reaches its SOR fallback within three V-cycles). A solve still stops only at a check, on the residual of the h it returns. 0: check after every
-    V-cycle."""
+    that stalls after a fast start still reaches its SOR fallback within three V-cycles). A solve still stops only at
+    a check, on the residual of the h it returns. 0: check after every V-cycle."""
     min_coarse_cells: int = 4
     """Coarsening stops before a level would have fewer cells than this along x or y, or an odd count."""
     min_fraction: float = 1e-3

@@ -62,9 +62,9 @@ checked after every V-cycle (or every ``check_every`` SOR sweeps); a world stops
 one's interval from the initial residual), the V-cycles that the last interval's residual reduction per cycle says
 cannot reach the tolerance yet skip their check (``PoissonConfig.max_skipped_checks``; the norms are a pass over
 the finest grid, ~1/6 of a V-cycle on the CPU: 6-7 checks a frame become 3-4 on the bench sequence, the same
-V-cycles and h; 80 checks in 20 frames from the second check on, 63 from the first, 122 V-cycles either way). ``"sor"``: red-black
-SOR with omega = 2 / (1 + sin(pi / max(nx, ny))) unless given. ``"multigrid"``: V-cycles with red-black
-Gauss-Seidel smoothing; coarse levels re-discretise the Shortley-Weller operator, 5-point rows whose arms
+V-cycles and h; 80 checks in 20 frames from the second check on, 63 from the first, 122 V-cycles either way).
+``"sor"``: red-black SOR with omega = 2 / (1 + sin(pi / max(nx, ny))) unless given. ``"multigrid"``: V-cycles with
+red-black Gauss-Seidel smoothing; coarse levels re-discretise the Shortley-Weller operator, 5-point rows whose arms
 are measured on the finest phi (``kernels.poisson.coarse_arms``): a coarse cell of B x B finest cells is on
 the side of their mean phi (pinned where one of them is), and each of its arms is cut at the mean distance
 at which its B fine lines, walked on the piecewise-linear finest phi from its centre to the neighbour's,
@@ -328,6 +328,15 @@ _GCR_RESTART = 4
 128 x 128 maps: m = 2, 4, 8, 16 need 8-9, 7-8, 7-8, 7 iterations)."""
 
 
+def _cell_level(lev, no_packed: tuple):
+    """``lev``'s arrays as a ``kernels.poisson.CellLevel`` (the kernels that walk several levels); ``no_packed``
+    (rows, diag) stands in for packed rows it does not have."""
+    st = kpois.CellLevel()
+    st.u, st.rhs, st.regular = lev.u, lev.rhs, lev.regular
+    st.rows, st.diag = lev.packed if lev.packed is not None else no_packed
+    return st
+
+
 def _reduce_blocks(device, cells: int, groups: int) -> int:
     """Blocks per group (world, or world and slice) of a reduction over ``cells`` cells a group on ``device``: one
     cell a thread where that fits in ``_REDUCE_BLOCKS_PER_SM`` blocks an SM in all, else that many blocks (at least
@@ -543,7 +552,7 @@ class PoissonSafetyFunction:
             self._packed_tile = 0  # too many sweeps for a tile's region in shared memory: the per-cell launches
         self._packed_tile_scratch = None
         self._tiled_levels = set()
-        self._row_levels = None  # the CPU's levels as kernels.poisson.RowLevel structs (_slice_vcycle)
+        self._row_levels = None  # the CPU's levels as kernels.poisson.CellLevel structs (_slice_vcycle)
         self._no_packed = (wp.zeros((1, 1, 1), dtype=wp.vec4d, device=dev), wp.zeros((1, 1, 1), dtype=wp.float64,
                                                                                       device=dev))
         if self._packed_tile:
@@ -626,12 +635,8 @@ class PoissonSafetyFunction:
                 and self._gcr is None and not self._tile_smoother and bl is not None and 0 < bl <= kpois.GRID_LEVELS
                 and all(lev.packed is not None for lev in self._levels[:bl])):
             return None
-        structs = []
-        for lev in self._levels[:bl + 1]:  # the block level's rows are in the block scratch (not read from here)
-            st = kpois.CellLevel()
-            st.u, st.rhs, st.regular = lev.u, lev.rhs, lev.regular
-            st.rows, st.diag = lev.packed if lev.packed is not None else self._block_scratch[:2]
-            structs.append(st)
+        # the block level's rows are in the block scratch (not read from here)
+        structs = [_cell_level(lev, self._block_scratch[:2]) for lev in self._levels[:bl + 1]]
         structs += [structs[-1]] * (kpois.GRID_LEVELS + 1 - len(structs))  # L[bl] .. L4: the block level
         blocks = dev.sm_count * _GRID_BLOCKS_PER_SM if dev.is_cuda else 1  # every block resident (grid_barrier)
         b = self._levels[bl]
@@ -1421,13 +1426,9 @@ class PoissonSafetyFunction:
         cfg, last = self.config, self._levels[-1]
         key = tuple(id(lev.u) for lev in self._levels)  # GCR swaps in its own finest level for its V-cycle
         if self._row_levels is None or self._row_levels[0] != key:
-            structs = []
-            for lev in self._levels:  # (a level above li without packed rows is never read: dummies)
-                lv = kpois.RowLevel()
-                lv.u, lv.rhs, lv.regular = lev.u, lev.rhs, lev.regular
-                lv.rows, lv.diag = lev.packed or self._no_packed
-                structs.append(lv)
-            self._row_levels = (key, wp.array(structs, dtype=kpois.RowLevel, device=self.device))
+            # (a level above li without packed rows is never read: dummies)
+            structs = [_cell_level(lev, self._no_packed) for lev in self._levels]
+            self._row_levels = (key, wp.array(structs, dtype=kpois.CellLevel, device=self.device))
         wp.launch(kpois.vcycle_slices_packed, dim=(self.nworld, cfg.num_theta), device=self.device,
                   inputs=[li, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps, wp.float64(self._smooth_omega),
                           wp.float64(last.omega), wp.float64(self._correction_scale), self._row_levels[1],
