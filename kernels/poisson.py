@@ -586,10 +586,22 @@ def smooth_restrict_slices_packed(
     the slice is in its core's cache (the CPU's pre-smoothing step; slices are independent, so the values are those
     of the two launches). Launch over [w, k]."""
     w, k = wp.tid()
-    if active[w] == 1:
-        relax_slice_packed(u_out, rhs, regular, rows, diag, sweeps, omega, w, k)
-    for iy in range(rhs_coarse_out.shape[2]):
-        restrict_row_packed(regular, rows, diag, u_out, rhs, rhs_coarse_out, u_coarse_out, w, k, iy)
+    smooth_restrict_slice(active[w], sweeps, omega, regular, rows, diag, rhs, u_out, rhs_coarse_out, u_coarse_out,
+                          w, k)
+
+
+@wp.func
+def smooth_restrict_slice(act: int, sweeps: int, omega: wp.float64, regular: wp.array4d(dtype=wp.uint8),
+                          rows: wp.array3d(dtype=wp.vec4d), diag: wp.array3d(dtype=wp.float64),
+                          rhs: wp.array4d(dtype=wp.float64), u: wp.array4d(dtype=wp.float64),
+                          rhs_coarse: wp.array4d(dtype=wp.float64), u_coarse: wp.array4d(dtype=wp.float64), w: int,
+                          k: int):
+    """The CPU's pre-smoothing step of slice (w, k) (its world active: ``act`` 1) and the restriction of its residual
+    (``smooth_restrict_slices_packed``, ``vcycle_slices_packed``)."""
+    if act == 1:
+        relax_slice_packed(u, rhs, regular, rows, diag, sweeps, omega, w, k)
+    for iy in range(rhs_coarse.shape[2]):
+        restrict_row_packed(regular, rows, diag, u, rhs, rhs_coarse, u_coarse, w, k, iy)
 
 
 @wp.kernel
@@ -613,10 +625,19 @@ def prolong_smooth_slices_packed(
     w, k = wp.tid()
     if active[w] == 0:
         return
-    gs = ghost_sign(dirichlet[w, k])
-    for iy in range(u_out.shape[2]):
-        prolong_row(scale, e, gs, u_out, w, k, iy)
-    relax_slice_packed(u_out, rhs, regular, rows, diag, sweeps, omega, w, k)
+    prolong_smooth_slice(scale, e, ghost_sign(dirichlet[w, k]), sweeps, omega, regular, rows, diag, rhs, u_out, w, k)
+
+
+@wp.func
+def prolong_smooth_slice(scale: wp.float64, e: wp.array4d(dtype=wp.float64), gs: wp.float64, sweeps: int,
+                         omega: wp.float64, regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dtype=wp.vec4d),
+                         diag: wp.array3d(dtype=wp.float64), rhs: wp.array4d(dtype=wp.float64),
+                         u: wp.array4d(dtype=wp.float64), w: int, k: int):
+    """The CPU's prolongation of the coarse correction ``e`` into slice (w, k) (border mirror sign ``gs``) and its
+    post-smoothing step (``prolong_smooth_slices_packed``, ``vcycle_slices_packed``)."""
+    for iy in range(u.shape[2]):
+        prolong_row(scale, e, gs, u, w, k, iy)
+    relax_slice_packed(u, rhs, regular, rows, diag, sweeps, omega, w, k)
 
 
 @wp.struct
@@ -657,10 +678,7 @@ def vcycle_slices_packed(
     for li in range(top, last):
         f = levels[li]
         c = levels[li + 1]
-        if act == 1:
-            relax_slice_packed(f.u, f.rhs, f.regular, f.rows, f.diag, pre_smooth, omega, w, k)
-        for iy in range(c.u.shape[2]):
-            restrict_row_packed(f.regular, f.rows, f.diag, f.u, f.rhs, c.rhs, c.u, w, k, iy)
+        smooth_restrict_slice(act, pre_smooth, omega, f.regular, f.rows, f.diag, f.rhs, f.u, c.rhs, c.u, w, k)
     if act == 0:
         return
     c = levels[last]
@@ -670,9 +688,7 @@ def vcycle_slices_packed(
         li = last - 1 - j
         f = levels[li]
         c = levels[li + 1]
-        for iy in range(f.u.shape[2]):
-            prolong_row(scale, c.u, gs, f.u, w, k, iy)
-        relax_slice_packed(f.u, f.rhs, f.regular, f.rows, f.diag, post_smooth, omega, w, k)
+        prolong_smooth_slice(scale, c.u, gs, post_smooth, omega, f.regular, f.rows, f.diag, f.rhs, f.u, w, k)
 
 
 @wp.kernel
@@ -946,8 +962,8 @@ def residual_norms_slices(
     """Accumulate ||b - A u||^2 and ||b||^2 per world (zero them first) with one thread per slice (the CPU form;
     ``residual_norms_cells``: CUDA's): the plain cells' residuals in C++
     (``plain_residual_squares``), every other cell's from phi (``fine_residual``, the cells ``list_off_mask``
-    listed; ``native`` 1: the same arithmetic in C++, ``off_mask_residual_squares``), never from the packed rows. Does nothing while ``skip[0]`` > 0 (a V-cycle whose check
-    ``check_convergence`` skips). Launch over [w, k]."""
+    listed; ``native`` 1: the same arithmetic in C++, ``off_mask_residual_squares``), never from the packed rows.
+    Does nothing while ``skip[0]`` > 0 (a V-cycle whose check ``check_convergence`` skips). Launch over [w, k]."""
     w, k = wp.tid()
     if skip[0] > 0:
         return
@@ -2046,10 +2062,11 @@ def convergence_check(
 
     Skipped checks (multigrid, ``max_skip`` > 0): at every check of the loop, the first included (its previous
     residual is the initial one, ``start_solve``'s), each active world's residual reduction per V-cycle since the
-    previous check, q (else no skipping: below ``min_rate`` or not shrinking), says how many more V-cycles n = ceil(log(rel / tolerance) / log q) it needs at that rate; the
-    next min over worlds of n - 1 V-cycles (at most ``max_skip`` and twice the interval just measured, once at the
-    first check, so that a solve that stalls after a fast start reaches its SOR fallback within three V-cycles; never one at the cycle or
-    sweep cap) skip their residual norms (which return at once while ``skip_out[0]`` > 0) and this check, which
+    previous check, q (else no skipping: below ``min_rate`` or not shrinking), says how many more V-cycles
+    n = ceil(log(rel / tolerance) / log q) it needs at that rate; the next min over worlds of n - 1 V-cycles (at most
+    ``max_skip`` and twice the interval just measured, once at the first check, so that a solve that stalls after a
+    fast start reaches its SOR fallback within three V-cycles; never one at the cycle or sweep cap) skip their
+    residual norms (which return at once while ``skip_out[0]`` > 0) and this check, which
     only counts them. A V-cycle's reduction shrinks as a solve goes on
     (the error's smoothest part remains), so the estimate errs towards checking early; the loop still stops only
     at a check, on the residual of the iterate it returns.
