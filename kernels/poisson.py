@@ -3387,6 +3387,28 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
 _PACKED_TILE_KERNELS = {}
 
 
+@wp.func
+def tile_norm_residual(s_min: wp.float64, phi: wp.array4d(dtype=float), mask: wp.float64,
+                       U: wp.array(dtype=wp.float64), b: wp.float64, h: int, side: int, dirichlet: int, w: int, k: int,
+                       gy: int, gx: int):
+    """The residual that certifies convergence (``residual_norms_slices``' arithmetic) of finest cell (gy, gx), at
+    slot ``h`` of a tile region ``U`` (``side`` slots a row) whose neighbours of it are current: a plain cell's
+    5-point row on the mask, every other cell's cut-cell row from phi (read here, never from the packed rows)."""
+    ny = phi.shape[2]
+    nx = phi.shape[3]
+    jl, jr, jd, ju = clamped_neighbours(gy, gx, ny, nx)
+    uc = U[h]
+    ul = U[h + jl - gx]
+    ur = U[h + jr - gx]
+    ud = U[h + (jd - gy) * side]
+    uu = U[h + (ju - gy) * side]
+    if mask == wp.float64(1.0):
+        return b - (ul + ur + ud + uu - wp.float64(4.0) * uc)
+    return fine_residual_of(s_min, phi[w, k, gy, gx], phi[w, k, gy, jl], phi[w, k, gy, jr], phi[w, k, jd, gx],
+                            phi[w, k, ju, gx], uc, ul, ur, ud, uu, b, int(gx > 0), int(gx < nx - 1), int(gy > 0),
+                            int(gy < ny - 1), dirichlet)
+
+
 def packed_tile_cells(sweeps: int, tile: int) -> int:
     """Cells of a ``packed_tile_kernel(sweeps, tile)`` block's region (its shared memory: 24 B a cell)."""
     return (int(tile) + 2 * (2 * int(sweeps) + 1)) ** 2
@@ -3404,7 +3426,10 @@ def packed_tile_kernel(sweeps: int, tile: int):
     ``prolong_add``), the tile cells written to ``u_out``; with ``restrict`` 1 also the residual restricted to the
     coarse level (as ``restrict_residual_packed``: ``rhs_coarse_out``, ``u_coarse_out`` = 0). So a V-cycle's level
     is two launches instead of 2 sweeps x 2 colours + restriction + prolongation (V(1,1): six). The same values as
-    those launches, bit for bit. An inactive world's tiles copy ``u_in`` (its restriction is still written, as
+    those launches, bit for bit. With ``norms`` 1 (the finest level's post-smoothing) also each tile's sums of
+    ||b - A u||^2 and ||b||^2 over its cells after the sweeps (``tile_norm_residual``: the rows that certify
+    convergence, as ``residual_norms_cells``) into ``norm_parts_out[w, k * tiles + t]``, so a V-cycle needs no
+    launch of its own for its check (``reduce_check_convergence`` adds the partials in a fixed order). An inactive world's tiles copy ``u_in`` (its restriction is still written, as
     ``restrict_residual_packed`` does). ``tile`` even (coarse cells align with the tiles). Launch with
     ``wp.launch_tiled`` over [w, k, ceil(ny / tile) ceil(nx / tile)] (tiles row-major); ``scratch``: 3
     ``packed_tile_cells`` doubles, the region on the CPU (Warp runs a block as one thread there; CUDA uses shared
@@ -3447,10 +3472,14 @@ def packed_tile_kernel(sweeps: int, tile: int):
         e: wp.array4d(dtype=wp.float64),
         u_in: wp.array4d(dtype=wp.float64),
         scratch: wp.array(dtype=wp.float64),
+        norms: int,
+        s_min: wp.float64,
+        phi: wp.array4d(dtype=float),
         # Out:
         u_out: wp.array4d(dtype=wp.float64),
         rhs_coarse_out: wp.array4d(dtype=wp.float64),
         u_coarse_out: wp.array4d(dtype=wp.float64),
+        norm_parts_out: wp.array3d(dtype=wp.float64),
     ):
         w, k, t, lane = wp.tid()
         bd = wp.block_dim()
@@ -3504,13 +3533,26 @@ def packed_tile_kernel(sweeps: int, tile: int):
                     U[c] = packed_relaxed(wp.uint8(int(M[c])), rows, diag, w, k, gy * nx + gx, B[c], old, ul, ur,
                                           ud, uu, omega)
             block_barrier(flag)
+        r2 = zero
+        b2 = zero
         for c in range(lane, TILE * TILE, bd):
             iy = c // TILE
             ix = c - iy * TILE
             gx = gx0 + HALO + ix
             gy = gy0 + HALO + iy
             if gx < nx and gy < ny:
-                u_out[w, k, gy, gx] = U[(iy + HALO) * SIDE + ix + HALO]
+                h = (iy + HALO) * SIDE + ix + HALO
+                u_out[w, k, gy, gx] = U[h]
+                if norms == 1:
+                    r = tile_norm_residual(s_min, phi, M[h], U, B[h], h, SIDE, d, w, k, gy, gx)
+                    r2 += r * r
+                    b2 += B[h] * B[h]
+        if norms == 1:  # the tile's partial sums (one block reduction of both), added in order by the check
+            sums = wp.tile_sum(wp.tile(wp.vec2d(r2, b2), preserve_type=True))[0]
+            if lane == 0:
+                slot = k * ntx * ((ny + TILE - 1) // TILE) + t
+                norm_parts_out[w, slot, 0] = sums[0]
+                norm_parts_out[w, slot, 1] = sums[1]
         if restrict == 1:
             ncy = rhs_coarse_out.shape[2]
             ncx = rhs_coarse_out.shape[3]

@@ -883,7 +883,8 @@ def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile
     """Whole solves (two worlds, a cold frame with the full-multigrid start and a warm one, GCR's copy of the finest
     level) with the per-cell levels smoothed by packed tiles
     (``_PACKED_TILES``: each smoothing step one launch, the restriction or the prolongation fused in) give the bits
-    of CUDA's per-cell launches: h, every world's V-cycles, and the coarse levels' last right-hand sides. Tiles
+    of CUDA's per-cell launches: h, every world's V-cycles, and the coarse levels' last right-hand sides (the
+    checks' norms come from the tiles' partial sums, added in another order, and end the same V-cycles). Tiles
     that do not divide the levels (6 on 72 x 56), levels smaller than a tile (32 on 36 x 28 and 18 x 14)."""
     import layered_safety.poisson as P
 
@@ -898,6 +899,8 @@ def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile
                                        device=device, nworld=2)
         assert psf._block_level == 3 and psf._packed_tile == side
         assert psf._tiled_levels == ({0, 1, 2} if side else set())
+        # a tiled finest level's last launch of a V-cycle gives the check its norms (no GCR: its own launch)
+        assert psf._packed_norms == bool(side and cfg.get("acceleration") != "gcr")
         frames = two_frames_72x56(psf)
         runs.append((frames, [lev.rhs.numpy().copy() for lev in psf._levels[1:4]]))
     (fa, ra), (fb, rb) = runs
@@ -996,9 +999,19 @@ def test_packed_tiles_are_the_per_cell_launches(device, monkeypatch, sweeps):
         want = lev.u.numpy().copy()
         lev.u.zero_()
         lev.u2.assign(u0)
-        psf._packed_tiles(lev, sweeps, lev.u2, lev.u, coarse, restrict=False)
+        psf._r2.zero_()
+        psf._b2.zero_()
+        psf._packed_tiles(lev, sweeps, lev.u2, lev.u, coarse, restrict=False, norms=li == 0)
         np.testing.assert_array_equal(lev.u.numpy(), want)
         np.testing.assert_array_equal(want[1], u0[1])
+        if li == 0:  # the finest level's launch also gives the residual norms of its result, as _norms does
+            got = (psf._r2.numpy().copy(), psf._b2.numpy().copy())
+            psf._r2.zero_()
+            psf._b2.zero_()
+            psf._norms()
+            np.testing.assert_allclose(got[0], psf._r2.numpy(), rtol=1e-12)
+            np.testing.assert_allclose(got[1], psf._b2.numpy(), rtol=1e-12)
+            assert got[0].min() > 0 and got[1].min() > 0
 
 
 @pytest.mark.parametrize("li", [0, 1])

@@ -295,6 +295,11 @@ too; loading two cells a thread before storing either spilled under the register
 256^2). CPU (tests): only with ``_CPU_ROW_KERNELS`` False (the CUDA kernels' wiring on the CPU)."""
 _PACKED_TILE_BLOCK_DIM = 256
 """Threads per block of ``packed_tile_kernel``."""
+_PACKED_TILE_NORMS = True
+"""Where the finest level is tiled (``_PACKED_TILES``), its post-smoothing launch also writes the residual norms'
+per-tile partial sums (``packed_tile_kernel``'s ``norms``), which the check adds: a V-cycle's check needs no
+``residual_norms_cells`` launch (at 512 x 512 x 64 one was ~0.3 ms against a V-cycle's ~1.3 ms). False: the norms
+are a launch of their own, and checks may be skipped (``PoissonConfig.max_skipped_checks``)."""
 _PACKED_TILE_MIN_CELLS = 128 * 128
 """Packed tiles (``_PACKED_TILES``) only on the per-cell levels of at least this many cells a slice: below it
 (120 x 120 and 60 x 60 at 120 x 120 x 18) a tile launch has too few blocks to hide its passes' latency and the
@@ -567,6 +572,13 @@ class PoissonSafetyFunction:
                 kpois.packed_tile_kernel(sweeps, self._packed_tile)
             cells = max(kpois.packed_tile_cells(sw, self._packed_tile) for sw in (cfg.pre_smooth, cfg.post_smooth))
             self._packed_tile_scratch = wp.zeros(1 if dev.is_cuda else 3 * cells, dtype=wp.float64, device=dev)
+        # A tiled finest level's post-smoothing launch also writes the residual norms' per-tile partials, which the
+        # check adds itself (reduce_check_convergence): no launch of the norms a V-cycle.
+        side = max(self._packed_tile, 1)
+        tiled = _PACKED_TILE_NORMS and 0 in self._tiled_levels
+        self._packed_norm_parts = wp.zeros((n, K * -(-ny // side) * -(-nx // side) if tiled else 1,
+                                            2), dtype=wp.float64, device=dev)
+        self._fused_norms = self._fused_norms or (_PACKED_TILE_NORMS and 0 in self._tiled_levels)
         shape = (n, K, ny, nx)
         self._u_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._dhdt = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -1257,7 +1269,8 @@ class PoissonSafetyFunction:
         # CUDA: the norms' partials are added by the check's own launch (``reduce_check_convergence``), as are the
         # grid V-cycle's (which computes them itself)
         grid = multigrid and self._grid is not None
-        fused_check = (self.device.is_cuda and not self._fused_norms) or grid
+        tiles = multigrid and self._packed_norms
+        fused_check = (self.device.is_cuda and not self._fused_norms) or grid or tiles
         if not self._fused_norms and not grid:
             self._norms(self._skip, reduce=not fused_check)
         inputs = [wp.float64(cfg.tolerance),
@@ -1267,9 +1280,16 @@ class PoissonSafetyFunction:
         outputs = [self._state, self._rel, self._active, self._mode, self._skip]
         if fused_check:
             wp.launch_tiled(kpois.reduce_check_convergence, dim=(1,), block_dim=_BLOCK_DIM, device=self.device,
-                            inputs=[self._grid["parts"] if grid else self._norm_parts, *inputs], outputs=outputs)
+                            inputs=[self._grid["parts"] if grid else self._packed_norm_parts if tiles else
+                                    self._norm_parts, *inputs], outputs=outputs)
         else:
             wp.launch(kpois.check_convergence, dim=1, device=self.device, inputs=inputs, outputs=outputs)
+
+    @property
+    def _packed_norms(self) -> bool:
+        """Whether the V-cycle's norms are the tiled finest level's per-tile partials (``_packed_tiles``), which the
+        check reduces itself."""
+        return self._fused_norms and _PACKED_TILE_NORMS and 0 in self._tiled_levels
 
     @property
     def _max_skip(self) -> int:
@@ -1374,11 +1394,12 @@ class PoissonSafetyFunction:
         if self._grid is not None:
             self._grid_vcycle()
             return
-        self._vcycle(0, norms=self._fused_norms)
+        self._vcycle(0, norms=self._fused_norms, reduce=not self._packed_norms)
 
-    def _vcycle(self, li: int, norms: bool = False) -> None:
-        """One V-cycle from level ``li`` down; with ``norms`` (level 0, under the tile smoother or when level 0 is the
-        block level) its launches also accumulate the residual norms (``_fused_norms``)."""
+    def _vcycle(self, li: int, norms: bool = False, reduce: bool = True) -> None:
+        """One V-cycle from level ``li`` down; with ``norms`` (level 0, under the tile smoother, when level 0 is the
+        block level or is tiled) its launches also accumulate the residual norms (``_fused_norms``); ``reduce``
+        False: a tiled level 0 leaves them as its per-tile partials (``_packed_norm_parts``) for the check."""
         cfg = self.config
         lev = self._levels[li]
         if li == self._block_level:
@@ -1409,7 +1430,8 @@ class PoissonSafetyFunction:
         if li in self._tiled_levels:  # u -> u2 (smoothed, restricted) -> u (+ correction, smoothed)
             self._packed_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, coarse, restrict=True)
             self._vcycle(li + 1)
-            self._packed_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse, restrict=False)
+            self._packed_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse, restrict=False, norms=norms,
+                               reduce=reduce)
             return
         self._relax(lev, cfg.pre_smooth, self._smooth_omega)
         self._restrict(lev, coarse)
@@ -1434,11 +1456,14 @@ class PoissonSafetyFunction:
                           wp.float64(last.omega), wp.float64(self._correction_scale), self._row_levels[1],
                           self._dirichlet, self._active])
 
-    def _packed_tiles(self, lev: _Level, sweeps: int, u_in, u_out, coarse: _Level, restrict: bool) -> None:
+    def _packed_tiles(self, lev: _Level, sweeps: int, u_in, u_out, coarse: _Level, restrict: bool,
+                      norms: bool = False, reduce: bool = True) -> None:
         """``u_out`` = ``sweeps`` red-black sweeps of ``u_in`` on ``lev``'s packed rows, in one launch
         (``kernels.poisson.packed_tile_kernel``): with ``restrict`` the residual restricted to ``coarse`` too (as
         ``_relax`` then ``_restrict``), else ``coarse``'s correction prolonged first (as ``_prolong`` then
-        ``_relax``). The same values as those launches."""
+        ``_relax``). The same values as those launches. With ``norms`` (the finest level) the residual norms of
+        ``u_out`` too, as ``_norms`` would give them: per-tile partials into ``_packed_norm_parts``, added into
+        ``_r2`` / ``_b2`` where ``reduce`` (else the check adds them)."""
         n, K, side = self.nworld, self.config.num_theta, self._packed_tile
         tiles = -(-lev.ny // side) * -(-lev.nx // side)
         with self._tile_launch_guard():
@@ -1447,9 +1472,13 @@ class PoissonSafetyFunction:
                             inputs=[wp.float64(self._smooth_omega), int(not restrict),
                                     wp.float64(self._correction_scale), int(restrict), lev.regular, *lev.packed,
                                     lev.rhs, self._dirichlet, self._active, coarse.u, u_in,
-                                    self._packed_tile_scratch],
+                                    self._packed_tile_scratch, int(norms), wp.float64(self.config.min_fraction),
+                                    lev.phi],
                             outputs=[u_out, coarse.rhs if restrict else self._unused4,
-                                     coarse.u if restrict else self._unused4])
+                                     coarse.u if restrict else self._unused4, self._packed_norm_parts])
+            if norms and reduce:
+                wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=self.device,
+                                inputs=[self._packed_norm_parts, self._no_skip], outputs=[self._r2, self._b2])
 
     def _smooth_tiles(self, lev: _Level, sweeps: int, u_in, u_out, correction, coarse: _Level | None = None,
                       norms: bool = False) -> None:
