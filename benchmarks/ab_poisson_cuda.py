@@ -37,12 +37,15 @@ Variants of the committed code, switched at run time through module knobs (no fi
              a slice (poisson._PACKED_TILE_MIN_CELLS)
   ptnorms0   the tiled finest level's residual norms a launch of their own (poisson._PACKED_TILE_NORMS off);
              ptile120: packed tiles from 100^2 cells a slice (120^2's finest level too, with the norms fused),
-             ptile120n0: ... without the norms fused
+             ptile120n0: ... without the norms fused; ptile120s16: packed tiles from 50^2 cells, 16 a side on the
+             levels whose 32-tiles are fewer than the SMs (poisson._PACKED_TILE_SMALL; 120^2: 60^2 on 16-tiles, 120^2
+             on 32-tiles); ptile120m50: packed tiles of 32 from 50^2 cells
   cpusteps   (the CPU) a V-cycle as two launches a level (a step and its restriction, the prolongation and a step,
              a thread a slice each) instead of one launch a thread a slice through every level
              (poisson._CPU_SLICE_VCYCLE); cpusplit: three launches a level (sweeps, restriction, prolongation;
              poisson._CPU_FUSED_STEPS off too); cpuwarpnorms: the CPU's norms over the cells off the plain-cell mask
-             by Warp code instead of C++ (poisson._CPU_NATIVE_OFF_MASK); cpuold: all three off
+             by Warp code instead of C++ (poisson._CPU_NATIVE_OFF_MASK); cpuold: all three off; cpunorms0: the
+             residual norms a launch of their own after the V-cycle a slice at a time (poisson._CPU_SLICE_NORMS off)
   grid       every V-cycle of the convergence loop one persistent launch (poisson._GRID_VCYCLE; grid barriers)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
@@ -115,6 +118,7 @@ VARIANTS = {"default": {},
             "cpusplit": {"_CPU_SLICE_VCYCLE": False, "_CPU_FUSED_STEPS": False},
             "cpuwarpnorms": {"_CPU_NATIVE_OFF_MASK": False},
             "cpuold": {"_CPU_SLICE_VCYCLE": False, "_CPU_FUSED_STEPS": False, "_CPU_NATIVE_OFF_MASK": False},
+            "cpunorms0": {"_CPU_SLICE_NORMS": False},
             "ptile16t128": {"_PACKED_TILES": {"cuda": 16, "cpu": 0}, "_PACKED_TILE_BLOCK_DIM": 128},
             "ptile32t512": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_BLOCK_DIM": 512},
             "ptile32m16k": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_MIN_CELLS": 16384},
@@ -122,6 +126,8 @@ VARIANTS = {"default": {},
             "ptnorms0": {"_PACKED_TILE_NORMS": False},
             "ptile120": {"_PACKED_TILE_MIN_CELLS": 100 * 100},
             "ptile120n0": {"_PACKED_TILE_MIN_CELLS": 100 * 100, "_PACKED_TILE_NORMS": False},
+            "ptile120s16": {"_PACKED_TILE_MIN_CELLS": 50 * 50, "_PACKED_TILE_SMALL": 16},
+            "ptile120m50": {"_PACKED_TILE_MIN_CELLS": 50 * 50},
             "grid": {"_GRID_VCYCLE": {"cuda": 1 << 40, "cpu": 0}},
             "bshared": {"_BLOCK_SHARED": True}, "bglobal": {"_BLOCK_SHARED": False},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},

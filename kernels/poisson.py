@@ -666,12 +666,24 @@ def vcycle_slices_packed(
     levels: wp.array(dtype=CellLevel),
     dirichlet: wp.array2d(dtype=int),
     active: wp.array(dtype=int),
+    norms: int,
+    s_min: wp.float64,
+    phi: wp.array4d(dtype=float),
+    off_cells: wp.array3d(dtype=int),
+    off_count: wp.array2d(dtype=int),
+    native: int,
+    skip: wp.array(dtype=int),
+    # Out:
+    r2_out: wp.array(dtype=wp.float64),
+    b2_out: wp.array(dtype=wp.float64),
 ):
     """A whole V-cycle from level ``top`` of ``levels`` (the CPU's packed levels, finest first) a slice a thread:
     the launches of ``smooth_restrict_slices_packed`` down, ``sweep_slices_packed`` on the coarsest level and
     ``prolong_smooth_slices_packed`` up, each slice through every level before the next (slices are independent,
-    so the values are those launches'), so a slice's levels stay in its core's cache through the cycle. Launch over
-    [w, k]."""
+    so the values are those launches'), so a slice's levels stay in its core's cache through the cycle. With
+    ``norms`` 1 (``top`` 0) the slice's residual norms too, as ``residual_norms_slices`` adds them (the same
+    slices in the same order: the same bits; none while ``skip[0]`` > 0), while its finest level is still in
+    cache. Launch over [w, k]."""
     w, k = wp.tid()
     act = active[w]
     last = levels.shape[0] - 1
@@ -679,16 +691,20 @@ def vcycle_slices_packed(
         f = levels[li]
         c = levels[li + 1]
         smooth_restrict_slice(act, pre_smooth, omega, f.regular, f.rows, f.diag, f.rhs, f.u, c.rhs, c.u, w, k)
-    if act == 0:
-        return
-    c = levels[last]
-    relax_slice_packed(c.u, c.rhs, c.regular, c.rows, c.diag, coarse_sweeps, coarse_omega, w, k)
-    gs = ghost_sign(dirichlet[w, k])
-    for j in range(last - top):
-        li = last - 1 - j
-        f = levels[li]
-        c = levels[li + 1]
-        prolong_smooth_slice(scale, c.u, gs, post_smooth, omega, f.regular, f.rows, f.diag, f.rhs, f.u, w, k)
+    d = dirichlet[w, k]
+    if act == 1:
+        c = levels[last]
+        relax_slice_packed(c.u, c.rhs, c.regular, c.rows, c.diag, coarse_sweeps, coarse_omega, w, k)
+        gs = ghost_sign(d)
+        for j in range(last - top):
+            li = last - 1 - j
+            f = levels[li]
+            c = levels[li + 1]
+            prolong_smooth_slice(scale, c.u, gs, post_smooth, omega, f.regular, f.rows, f.diag, f.rhs, f.u, w, k)
+    if norms == 1 and skip[0] == 0:
+        f = levels[top]
+        add_slice_norms(s_min, phi, f.u, f.rhs, d, f.regular, off_cells, off_count[w, k], native, w, k, r2_out,
+                        b2_out)
 
 
 @wp.kernel
@@ -967,13 +983,23 @@ def residual_norms_slices(
     w, k = wp.tid()
     if skip[0] > 0:
         return
+    add_slice_norms(s_min, phi, u, rhs, dirichlet[w, k], regular, off_cells, off_count[w, k], native, w, k, r2_out,
+                    b2_out)
+
+
+@wp.func
+def add_slice_norms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
+                    rhs: wp.array4d(dtype=wp.float64), d: int, regular: wp.array4d(dtype=wp.uint8),
+                    off_cells: wp.array3d(dtype=int), count: int, native: int, w: int, k: int,
+                    r2_out: wp.array(dtype=wp.float64), b2_out: wp.array(dtype=wp.float64)):
+    """Slice (w, k)'s ||b - A u||^2 and ||b||^2 added into ``r2_out[w]`` / ``b2_out[w]`` (``residual_norms_slices``,
+    and the end of ``vcycle_slices_packed``'s V-cycle of the slice)."""
     nx = u.shape[3]
-    d = dirichlet[w, k]
     r2 = plain_residual_squares(u, rhs, regular, w, k)
     if native == 1:
-        r2 = off_mask_residual_squares(r2, s_min, phi, u, rhs, d, off_cells, off_count[w, k], w, k)
+        r2 = off_mask_residual_squares(r2, s_min, phi, u, rhs, d, off_cells, count, w, k)
     else:
-        for j in range(off_count[w, k]):
+        for j in range(count):
             c = off_cells[w, k, j]
             iy = c // nx
             r = fine_residual(s_min, phi, u, rhs, d, w, k, iy, c - iy * nx)

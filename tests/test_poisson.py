@@ -847,6 +847,42 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
 
 
 @pytest.mark.cpu_only("the CPU's row kernels")
+@pytest.mark.parametrize("cfg", [{}, {"border": "neumann", "pre_smooth": 1, "post_smooth": 3}, {"solver": "sor"}])
+def test_cpu_slice_norms_are_the_norms_launch(device, monkeypatch, cfg):
+    """The residual norms added by the CPU's V-cycle a slice at a time (``_CPU_SLICE_NORMS``) are those of the
+    launch of their own after it, bit for bit: whole solves of two worlds, cold and warm (the full-multigrid start
+    ends with them too), on one thread and on two ``cpu_threads`` shards (each its own accumulators), give the same
+    h, V-cycles, sweeps, checks and residual (skipped checks included), and the SOR solver (whose sweeps add no
+    norms) is unchanged."""
+    import layered_safety.poisson as P
+
+    runs = []
+    for fused in (False, True):
+        monkeypatch.setattr(P, "_CPU_SLICE_NORMS", fused)
+        for threads in (1, 2):
+            mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
+            psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1),
+                                           ls.PoissonConfig(num_theta=3, **cfg),
+                                           device=device, nworld=2, cpu_threads=threads)
+            assert psf._fused_norms == fused and psf._slice_vcycles
+            rng = np.random.default_rng(9)
+            maps = np.stack([random_map(rng, 72, blobs=3 + 4 * w)[:56, :72] for w in range(2)]).astype(np.float32)
+            frames = []
+            for t in range(3):
+                maps[0, 5 + t:9 + t, 5:12] = 1.0
+                for f in psf.update_batch(maps, np.zeros((2, 2)), 0.1 * t):
+                    d = f.diagnostics
+                    frames.append((f.values.numpy().copy(), d.cycles, d.sweeps, d.checks, d.residual, f.converged))
+            runs.append(frames)
+    for run in runs[1:]:
+        for a, b in zip(runs[0], run):
+            assert a[1:] == b[1:] and a[5]
+            np.testing.assert_array_equal(a[0], b[0])
+    if cfg.get("solver") != "sor":  # the V-cycles ran, and some of their checks were skipped
+        assert max(a[1] for a in runs[0]) > 2 and any(a[3] < a[1] for a in runs[0])
+
+
+@pytest.mark.cpu_only("the CPU's row kernels")
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0}])
 def test_cpu_fused_steps_are_the_three_launches(device, monkeypatch, cfg):
     """The CPU's smoothing step and restriction (prolongation and smoothing step) of a packed level as one launch a
@@ -1712,7 +1748,8 @@ def test_boundary_sweep_lanes_with_worlds_of_different_boundary_counts(device):
 def test_cpu_threads_give_the_same_solves(cfg, monkeypatch):
     """cpu_threads > 1 (each thread on its own slices) = one thread: the same cycles, h, dh/dt, clearance and packed
     derivatives, for two worlds over cold and warm frames, also through the tile smoother (serialised on the CPU)
-    and with uneven shards."""
+    and with uneven shards. The shards add their norms in their V-cycles a slice at a time (2 threads) or by a
+    launch of their own (the tile smoother's 3)."""
     import layered_safety.poisson as P
 
     results = []
@@ -1722,6 +1759,7 @@ def test_cpu_threads_give_the_same_solves(cfg, monkeypatch):
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=5, **cfg),
                                        device="cpu", nworld=2, cpu_threads=threads)
         assert (psf._shards is None) == (threads == 1)
+        assert psf._fused_norms == (tiles == "never")
         # The shards run the packed kernels on views of the parent's rows (not phi's rows, the slower fallback).
         assert all((a.packed is None) == (b.packed is None) for sh in psf._shards or [] for a, b in
                    zip(psf._levels, sh._levels))

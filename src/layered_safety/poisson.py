@@ -258,6 +258,10 @@ _CPU_SLICE_VCYCLE = True
 """On the CPU (``_CPU_ROW_KERNELS``), each V-cycle one launch of a thread a slice through every level
 (``vcycle_slices_packed``): a slice's levels stay in its core's cache through the cycle; False: a launch a step
 (``_CPU_FUSED_STEPS``). The same values."""
+_CPU_SLICE_NORMS = True
+"""With ``_CPU_SLICE_VCYCLE``, each slice's residual norms added at the end of its V-cycle, while its finest level
+is still in its core's cache, instead of a launch of their own (``residual_norms_slices``): the same bits, and the
+same skipped checks (``PoissonConfig.max_skipped_checks``)."""
 _CPU_FUSED_STEPS = True
 """On the CPU's packed levels (``_CPU_ROW_KERNELS``), each smoothing step and its restriction (or the prolongation
 and the step after it) one launch of a thread a slice (``smooth_restrict_slices_packed``,
@@ -295,6 +299,10 @@ too; loading two cells a thread before storing either spilled under the register
 256^2). CPU (tests): only with ``_CPU_ROW_KERNELS`` False (the CUDA kernels' wiring on the CPU)."""
 _PACKED_TILE_BLOCK_DIM = 256
 """Threads per block of ``packed_tile_kernel``."""
+_PACKED_TILE_SMALL = 0
+"""On CUDA, the side of the packed tiles (even; 0: ``_PACKED_TILES``'s) on a tiled level whose tiles of
+``_PACKED_TILES``' side would be fewer than the device's SMs (worlds x slices x tiles): more, smaller blocks where
+the GPU would otherwise sit half idle, at the cost of a larger halo share."""
 _PACKED_TILE_NORMS = True
 """Where the finest level is tiled (``_PACKED_TILES``), its post-smoothing launch also writes the residual norms'
 per-tile partial sums (``packed_tile_kernel``'s ``norms``), which the check adds: a V-cycle's check needs no
@@ -365,6 +373,7 @@ class _Level:
     arms: wp.array = None  # coarse levels: the stored arms of their rows (kernels.poisson.coarse_arms)
     arms_flat: wp.array = None  # CUDA: the same memory as floats [w, k, iy, 4 ix + arm] (coarse_arms_split)
     packed: tuple | None = None  # per-cell levels (_PACKED_ROWS): (rows, W) packed once a frame (kpois.sweep_packed)
+    tile: int = 0  # packed tiles' side on this level (_PACKED_TILES, _PACKED_TILE_SMALL), 0: none
 
 
 def _arms_tiled_threads(block: int) -> int:
@@ -564,21 +573,30 @@ class PoissonSafetyFunction:
             self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1]) if lev.packed is not None
                                   and lev.nx * lev.ny >= _PACKED_TILE_MIN_CELLS}
         if self._tiled_levels:
+            small = _PACKED_TILE_SMALL if dev.is_cuda and all(
+                kpois.packed_tile_fits(sw, _PACKED_TILE_SMALL, _PACKED_TILE_BLOCK_DIM)
+                for sw in (cfg.pre_smooth, cfg.post_smooth)) else 0
             for li in self._tiled_levels:
                 lev = self._levels[li]
                 if lev.u2 is None:
                     lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
+                side = self._packed_tile
+                lev.tile = small if small and n * K * -(-lev.ny // side) * -(-lev.nx // side) < dev.sm_count else side
+            sides = {self._levels[li].tile for li in self._tiled_levels}
             for sweeps in {cfg.pre_smooth, cfg.post_smooth}:  # the kernels exist from here on
-                kpois.packed_tile_kernel(sweeps, self._packed_tile)
-            cells = max(kpois.packed_tile_cells(sw, self._packed_tile) for sw in (cfg.pre_smooth, cfg.post_smooth))
+                for side in sides:
+                    kpois.packed_tile_kernel(sweeps, side)
+            cells = max(kpois.packed_tile_cells(sw, side) for sw in (cfg.pre_smooth, cfg.post_smooth) for side in sides)
             self._packed_tile_scratch = wp.zeros(1 if dev.is_cuda else 3 * cells, dtype=wp.float64, device=dev)
         # A tiled finest level's post-smoothing launch also writes the residual norms' per-tile partials, which the
         # check adds itself (reduce_check_convergence): no launch of the norms a V-cycle.
-        side = max(self._packed_tile, 1)
+        side = max(self._levels[0].tile, 1)
         tiled = _PACKED_TILE_NORMS and 0 in self._tiled_levels
         self._packed_norm_parts = wp.zeros((n, K * -(-ny // side) * -(-nx // side) if tiled else 1,
                                             2), dtype=wp.float64, device=dev)
         self._fused_norms = self._fused_norms or (_PACKED_TILE_NORMS and 0 in self._tiled_levels)
+        # The CPU's V-cycle a slice at a time adds each slice's norms at its end.
+        self._fused_norms = self._fused_norms or self._slice_norms
         shape = (n, K, ny, nx)
         self._u_prev = wp.zeros(shape, dtype=wp.float64, device=dev)
         self._dhdt = wp.zeros(shape, dtype=wp.float64, device=dev)
@@ -683,7 +701,9 @@ class PoissonSafetyFunction:
         threads = min(int(cpu_threads), K)
         if self.device.is_cuda or threads == 1 or self._gcr is not None:
             return None, None
-        self._fused_norms = False  # the norms are summed over the shards by _norms, after the V-cycle
+        # Each shard's norms go to its own accumulators, which _gather_norms adds: in the shards' V-cycles where the
+        # CPU's V-cycle a slice at a time computes them, else by _norms after the V-cycle.
+        self._fused_norms = self._slice_norms
         bounds = np.linspace(0, K, threads + 1).round().astype(int)
         shards = []
         for k0, k1 in zip(bounds[:-1], bounds[1:]):
@@ -693,7 +713,8 @@ class PoissonSafetyFunction:
                                  lev.rhs[:, k0:k1], lev.omega,
                                  lev.regular[:, k0:k1], None if lev.u2 is None else lev.u2[:, k0:k1],
                                  None if lev.arms is None else lev.arms[:, k0:k1],
-                                 packed=None if lev.packed is None else tuple(a[:, k0:k1] for a in lev.packed))
+                                 packed=None if lev.packed is None else tuple(a[:, k0:k1] for a in lev.packed),
+                                 tile=lev.tile)
                           for lev in self._levels]
             sh._dirichlet = self._dirichlet[:, k0:k1]
             sh._off_cells, sh._off_count = self._off_cells[:, k0:k1], self._off_count[:, k0:k1]
@@ -719,6 +740,16 @@ class PoissonSafetyFunction:
         pool = ThreadPoolExecutor(max_workers=len(shards), thread_name_prefix="poisson-slices")
         weakref.finalize(self, pool.shutdown, False)  # the threads go with the solver
         return shards, pool
+
+    def _on_shards_norms(self, method: str, *args) -> None:
+        """``_on_shards(method, *args)`` for a method that accumulates the residual norms into each shard's own
+        ``_r2`` / ``_b2`` (zeroed first), then their sums added into this solver's."""
+        for sh in self._shards:
+            sh._r2.zero_()
+            sh._b2.zero_()
+        self._on_shards(method, *args)
+        self._r2.assign(self._r2.numpy() + sum(sh._r2.numpy() for sh in self._shards))
+        self._b2.assign(self._b2.numpy() + sum(sh._b2.numpy() for sh in self._shards))
 
     def _on_shards(self, method: str, *args) -> None:
         """Run ``method(*args)`` of every shard, one per thread, and wait (an exception is raised here)."""
@@ -1188,7 +1219,10 @@ class PoissonSafetyFunction:
         V-cycle. When the block level is the finest, all of it is one launch of the block V-cycle (its ``fmg``
         mode: the nested start on every level)."""
         if self._shards:
-            self._on_shards("_full_multigrid")
+            if self._fused_norms:  # (the finest level's V-cycle gives the norms)
+                self._on_shards_norms("_full_multigrid")
+            else:
+                self._on_shards("_full_multigrid")
             return
         if self._block_level == 0:  # all of it inside the block V-cycle
             self._block_vcycle(0, norms=self._fused_norms, fmg=True)
@@ -1286,6 +1320,17 @@ class PoissonSafetyFunction:
             wp.launch(kpois.check_convergence, dim=1, device=self.device, inputs=inputs, outputs=outputs)
 
     @property
+    def _slice_vcycles(self) -> bool:
+        """Whether the CPU's V-cycles from the finest level are ``_slice_vcycle``'s one launch (``_CPU_SLICE_VCYCLE``:
+        the row kernels, every level packed)."""
+        return self._cpu_rows and _CPU_SLICE_VCYCLE and all(lev.packed is not None for lev in self._levels)
+
+    @property
+    def _slice_norms(self) -> bool:
+        """Whether those launches add the residual norms too (``_CPU_SLICE_NORMS``)."""
+        return _CPU_SLICE_NORMS and self._slice_vcycles
+
+    @property
     def _packed_norms(self) -> bool:
         """Whether the V-cycle's norms are the tiled finest level's per-tile partials (``_packed_tiles``), which the
         check reduces itself."""
@@ -1293,9 +1338,10 @@ class PoissonSafetyFunction:
 
     @property
     def _max_skip(self) -> int:
-        """V-cycles whose check ``check_convergence`` may skip in a row: 0 where the norms are not a launch of
-        their own (fused into the V-cycle: nothing to skip) or under GCR (its iterations read the norms)."""
-        if self.config.solver != "multigrid" or self._gcr is not None or self._fused_norms:
+        """V-cycles whose check ``check_convergence`` may skip in a row: 0 where the norms are fused into a V-cycle
+        that always computes them (nothing to skip; the CPU's V-cycle a slice at a time skips them as their own
+        launch would) or under GCR (its iterations read the norms)."""
+        if self.config.solver != "multigrid" or self._gcr is not None or (self._fused_norms and not self._slice_norms):
             return 0
         return self.config.max_skipped_checks
 
@@ -1305,12 +1351,7 @@ class PoissonSafetyFunction:
         ``reduce`` False: only the per-block partials into ``_norm_parts`` (``reduce_check_convergence`` adds them)."""
         skip = self._no_skip if skip is None else skip
         if self._shards:
-            for sh in self._shards:
-                sh._r2.zero_()
-                sh._b2.zero_()
-            self._on_shards("_norms", skip)
-            self._r2.assign(self._r2.numpy() + sum(sh._r2.numpy() for sh in self._shards))
-            self._b2.assign(self._b2.numpy() + sum(sh._b2.numpy() for sh in self._shards))
+            self._on_shards_norms("_norms", skip)
             return
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
@@ -1382,24 +1423,29 @@ class PoissonSafetyFunction:
         top = self._levels[0]
         if self._shards:
             self._on_shards("_relax", None, self.config.check_every, top.omega)
-            return
-        self._relax(top, self.config.check_every, top.omega)
+        else:
+            self._relax(top, self.config.check_every, top.omega)
         if self._fused_norms:  # the V-cycle branch accumulates them itself
             self._norms()
 
     def _vcycle_top(self) -> None:
         if self._shards:
-            self._on_shards("_vcycle", 0)
+            if self._fused_norms:
+                self._on_shards_norms("_vcycle", 0, True, True, self._skip)
+            else:
+                self._on_shards("_vcycle", 0)
             return
         if self._grid is not None:
             self._grid_vcycle()
             return
-        self._vcycle(0, norms=self._fused_norms, reduce=not self._packed_norms)
+        self._vcycle(0, norms=self._fused_norms, reduce=not self._packed_norms, skip=self._skip)
 
-    def _vcycle(self, li: int, norms: bool = False, reduce: bool = True) -> None:
+    def _vcycle(self, li: int, norms: bool = False, reduce: bool = True, skip=None) -> None:
         """One V-cycle from level ``li`` down; with ``norms`` (level 0, under the tile smoother, when level 0 is the
-        block level or is tiled) its launches also accumulate the residual norms (``_fused_norms``); ``reduce``
-        False: a tiled level 0 leaves them as its per-tile partials (``_packed_norm_parts``) for the check."""
+        block level or is tiled, the CPU's V-cycle a slice at a time) its launches also accumulate the residual norms
+        (``_fused_norms``); ``reduce`` False: a tiled level 0 leaves them as its per-tile partials
+        (``_packed_norm_parts``) for the check; ``skip``: the skipped checks' counter that the CPU's V-cycle a slice
+        at a time follows (default: never skipped)."""
         cfg = self.config
         lev = self._levels[li]
         if li == self._block_level:
@@ -1415,7 +1461,7 @@ class PoissonSafetyFunction:
             self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u, norms=norms)
             return
         if self._cpu_rows and _CPU_SLICE_VCYCLE and all(lv.packed is not None for lv in self._levels[li:]):
-            self._slice_vcycle(li)  # the whole V-cycle a slice at a time
+            self._slice_vcycle(li, norms, skip)  # the whole V-cycle a slice at a time
             return
         if self._cpu_rows and lev.packed is not None and _CPU_FUSED_STEPS:  # each step a slice at a time
             n, K, dev, om = self.nworld, cfg.num_theta, self.device, wp.float64(self._smooth_omega)
@@ -1442,9 +1488,10 @@ class PoissonSafetyFunction:
         self._prolong(li)
         self._relax(lev, cfg.post_smooth, self._smooth_omega)
 
-    def _slice_vcycle(self, li: int) -> None:
+    def _slice_vcycle(self, li: int, norms: bool = False, skip=None) -> None:
         """One V-cycle from level ``li`` down in one launch of a thread a slice (``kernels.poisson.vcycle_slices_packed``;
-        the CPU's packed levels): the values of the per-level launches."""
+        the CPU's packed levels): the values of the per-level launches; with ``norms`` (``li`` 0) the residual norms
+        added into ``_r2`` / ``_b2`` too, as ``_norms(skip)`` adds them."""
         cfg, last = self.config, self._levels[-1]
         key = tuple(id(lev.u) for lev in self._levels)  # GCR swaps in its own finest level for its V-cycle
         if self._row_levels is None or self._row_levels[0] != key:
@@ -1454,7 +1501,10 @@ class PoissonSafetyFunction:
         wp.launch(kpois.vcycle_slices_packed, dim=(self.nworld, cfg.num_theta), device=self.device,
                   inputs=[li, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps, wp.float64(self._smooth_omega),
                           wp.float64(last.omega), wp.float64(self._correction_scale), self._row_levels[1],
-                          self._dirichlet, self._active])
+                          self._dirichlet, self._active, int(norms), wp.float64(cfg.min_fraction),
+                          self._levels[0].phi, self._off_cells, self._off_count, int(_CPU_NATIVE_OFF_MASK),
+                          self._no_skip if skip is None else skip],
+                  outputs=[self._r2, self._b2])
 
     def _packed_tiles(self, lev: _Level, sweeps: int, u_in, u_out, coarse: _Level, restrict: bool,
                       norms: bool = False, reduce: bool = True) -> None:
@@ -1464,7 +1514,7 @@ class PoissonSafetyFunction:
         ``_relax``). The same values as those launches. With ``norms`` (the finest level) the residual norms of
         ``u_out`` too, as ``_norms`` would give them: per-tile partials into ``_packed_norm_parts``, added into
         ``_r2`` / ``_b2`` where ``reduce`` (else the check adds them)."""
-        n, K, side = self.nworld, self.config.num_theta, self._packed_tile
+        n, K, side = self.nworld, self.config.num_theta, lev.tile
         tiles = -(-lev.ny // side) * -(-lev.nx // side)
         with self._tile_launch_guard():
             wp.launch_tiled(kpois.packed_tile_kernel(sweeps, side), dim=(n, K, tiles),
@@ -1541,7 +1591,7 @@ class PoissonSafetyFunction:
             "dots": dots, "dots_flat": dots.reshape(n * (m + 2)),
             # u2 (the tile smoother's scratch within one V-cycle) is shared with the finest level.
             "level": _Level(top.nx, top.ny, top.resolution, top.phi, z, r, top.omega, top.regular, top.u2,
-                            packed=top.packed),
+                            packed=top.packed, tile=top.tile),
         }
         self._gcr_cycles0 = 0
 
