@@ -37,9 +37,7 @@ Variants of the committed code, switched at run time through module knobs (no fi
              a slice (poisson._PACKED_TILE_MIN_CELLS)
   ptnorms0   the tiled finest level's residual norms a launch of their own (poisson._PACKED_TILE_NORMS off);
              ptile120: packed tiles from 100^2 cells a slice (120^2's finest level too, with the norms fused),
-             ptile120n0: ... without the norms fused; ptile120s16: packed tiles from 50^2 cells, 16 a side on the
-             levels whose 32-tiles are fewer than the SMs (poisson._PACKED_TILE_SMALL; 120^2: 60^2 on 16-tiles, 120^2
-             on 32-tiles); ptile120m50: packed tiles of 32 from 50^2 cells
+             ptile120n0: ... without the norms fused; ptile120m50: packed tiles of 32 from 50^2 cells
   cpusteps   (the CPU) a V-cycle as two launches a level (a step and its restriction, the prolongation and a step,
              a thread a slice each) instead of one launch a thread a slice through every level
              (poisson._CPU_SLICE_VCYCLE); cpusplit: three launches a level (sweeps, restriction, prolongation;
@@ -126,7 +124,6 @@ VARIANTS = {"default": {},
             "ptnorms0": {"_PACKED_TILE_NORMS": False},
             "ptile120": {"_PACKED_TILE_MIN_CELLS": 100 * 100},
             "ptile120n0": {"_PACKED_TILE_MIN_CELLS": 100 * 100, "_PACKED_TILE_NORMS": False},
-            "ptile120s16": {"_PACKED_TILE_MIN_CELLS": 50 * 50, "_PACKED_TILE_SMALL": 16},
             "ptile120m50": {"_PACKED_TILE_MIN_CELLS": 50 * 50},
             "grid": {"_GRID_VCYCLE": {"cuda": 1 << 40, "cpu": 0}},
             "bshared": {"_BLOCK_SHARED": True}, "bglobal": {"_BLOCK_SHARED": False},

@@ -3446,24 +3446,25 @@ def packed_tile_fits(sweeps: int, tile: int, block_dim: int) -> bool:
     return 24 * packed_tile_cells(sweeps, tile) + warp_shared_bytes(block_dim) <= BLOCK_SHARED_BYTES
 
 
-def packed_tile_kernel(sweeps: int, tile: int):
+def packed_tile_kernel(sweeps: int, tile: int, norms: bool = False):
     """The kernel of one smoothing step of a per-cell level on packed rows (``sweep_packed``'s arithmetic): ``sweeps``
     red-black sweeps of ``u_in`` (+ ``scale`` x the prolonged coarse correction ``e`` where ``prolong`` is 1, as
     ``prolong_add``), the tile cells written to ``u_out``; with ``restrict`` 1 also the residual restricted to the
     coarse level (as ``restrict_residual_packed``: ``rhs_coarse_out``, ``u_coarse_out`` = 0). So a V-cycle's level
     is two launches instead of 2 sweeps x 2 colours + restriction + prolongation (V(1,1): six). The same values as
-    those launches, bit for bit. With ``norms`` 1 (the finest level's post-smoothing) also each tile's sums of
+    those launches, bit for bit. With ``norms`` (the finest level's post-smoothing; a kernel of its own, so that
+    the others keep their registers) also each tile's sums of
     ||b - A u||^2 and ||b||^2 over its cells after the sweeps (``tile_norm_residual``: the rows that certify
     convergence, as ``residual_norms_cells``) into ``norm_parts_out[w, k * tiles + t]``, so a V-cycle needs no
     launch of its own for its check (``reduce_check_convergence`` adds the partials in a fixed order). An inactive world's tiles copy ``u_in`` (its restriction is still written, as
     ``restrict_residual_packed`` does). ``tile`` even (coarse cells align with the tiles). Launch with
     ``wp.launch_tiled`` over [w, k, ceil(ny / tile) ceil(nx / tile)] (tiles row-major); ``scratch``: 3
     ``packed_tile_cells`` doubles, the region on the CPU (Warp runs a block as one thread there; CUDA uses shared
-    memory and never reads it). Cached per (sweeps, tile)."""
-    key = (int(sweeps), int(tile))
+    memory and never reads it). Cached per (sweeps, tile, norms)."""
+    key = (int(sweeps), int(tile), bool(norms))
     if key in _PACKED_TILE_KERNELS:
         return _PACKED_TILE_KERNELS[key]
-    SWEEPS, TILE = key
+    SWEEPS, TILE, NORMS = key
     if TILE % 2:
         raise ValueError(f"packed_tile_kernel: the tile side must be even, got {TILE}")
     HALO = 2 * SWEEPS + 1
@@ -3498,7 +3499,6 @@ def packed_tile_kernel(sweeps: int, tile: int):
         e: wp.array4d(dtype=wp.float64),
         u_in: wp.array4d(dtype=wp.float64),
         scratch: wp.array(dtype=wp.float64),
-        norms: int,
         s_min: wp.float64,
         phi: wp.array4d(dtype=float),
         # Out:
@@ -3569,11 +3569,11 @@ def packed_tile_kernel(sweeps: int, tile: int):
             if gx < nx and gy < ny:
                 h = (iy + HALO) * SIDE + ix + HALO
                 u_out[w, k, gy, gx] = U[h]
-                if norms == 1:
+                if wp.static(NORMS):
                     r = tile_norm_residual(s_min, phi, M[h], U, B[h], h, SIDE, d, w, k, gy, gx)
                     r2 += r * r
                     b2 += B[h] * B[h]
-        if norms == 1:  # the tile's partial sums (one block reduction of both), added in order by the check
+        if wp.static(NORMS):  # the tile's partial sums (one block reduction of both), added in order by the check
             sums = wp.tile_sum(wp.tile(wp.vec2d(r2, b2), preserve_type=True))[0]
             if lane == 0:
                 slot = k * ntx * ((ny + TILE - 1) // TILE) + t

@@ -299,10 +299,6 @@ too; loading two cells a thread before storing either spilled under the register
 256^2). CPU (tests): only with ``_CPU_ROW_KERNELS`` False (the CUDA kernels' wiring on the CPU)."""
 _PACKED_TILE_BLOCK_DIM = 256
 """Threads per block of ``packed_tile_kernel``."""
-_PACKED_TILE_SMALL = 0
-"""On CUDA, the side of the packed tiles (even; 0: ``_PACKED_TILES``'s) on a tiled level whose tiles of
-``_PACKED_TILES``' side would be fewer than the device's SMs (worlds x slices x tiles): more, smaller blocks where
-the GPU would otherwise sit half idle, at the cost of a larger halo share."""
 _PACKED_TILE_NORMS = True
 """Where the finest level is tiled (``_PACKED_TILES``), its post-smoothing launch also writes the residual norms'
 per-tile partial sums (``packed_tile_kernel``'s ``norms``), which the check adds: a V-cycle's check needs no
@@ -373,7 +369,7 @@ class _Level:
     arms: wp.array = None  # coarse levels: the stored arms of their rows (kernels.poisson.coarse_arms)
     arms_flat: wp.array = None  # CUDA: the same memory as floats [w, k, iy, 4 ix + arm] (coarse_arms_split)
     packed: tuple | None = None  # per-cell levels (_PACKED_ROWS): (rows, W) packed once a frame (kpois.sweep_packed)
-    tile: int = 0  # packed tiles' side on this level (_PACKED_TILES, _PACKED_TILE_SMALL), 0: none
+    tile: int = 0  # packed tiles' side on this level (_PACKED_TILES), 0: none
 
 
 def _arms_tiled_threads(block: int) -> int:
@@ -573,20 +569,16 @@ class PoissonSafetyFunction:
             self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1]) if lev.packed is not None
                                   and lev.nx * lev.ny >= _PACKED_TILE_MIN_CELLS}
         if self._tiled_levels:
-            small = _PACKED_TILE_SMALL if dev.is_cuda and all(
-                kpois.packed_tile_fits(sw, _PACKED_TILE_SMALL, _PACKED_TILE_BLOCK_DIM)
-                for sw in (cfg.pre_smooth, cfg.post_smooth)) else 0
             for li in self._tiled_levels:
                 lev = self._levels[li]
+                lev.tile = self._packed_tile
                 if lev.u2 is None:
                     lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
-                side = self._packed_tile
-                lev.tile = small if small and n * K * -(-lev.ny // side) * -(-lev.nx // side) < dev.sm_count else side
-            sides = {self._levels[li].tile for li in self._tiled_levels}
             for sweeps in {cfg.pre_smooth, cfg.post_smooth}:  # the kernels exist from here on
-                for side in sides:
-                    kpois.packed_tile_kernel(sweeps, side)
-            cells = max(kpois.packed_tile_cells(sw, side) for sw in (cfg.pre_smooth, cfg.post_smooth) for side in sides)
+                kpois.packed_tile_kernel(sweeps, self._packed_tile)
+            if _PACKED_TILE_NORMS and 0 in self._tiled_levels:
+                kpois.packed_tile_kernel(cfg.post_smooth, self._packed_tile, True)
+            cells = max(kpois.packed_tile_cells(sw, self._packed_tile) for sw in (cfg.pre_smooth, cfg.post_smooth))
             self._packed_tile_scratch = wp.zeros(1 if dev.is_cuda else 3 * cells, dtype=wp.float64, device=dev)
         # A tiled finest level's post-smoothing launch also writes the residual norms' per-tile partials, which the
         # check adds itself (reduce_check_convergence): no launch of the norms a V-cycle.
@@ -1517,12 +1509,12 @@ class PoissonSafetyFunction:
         n, K, side = self.nworld, self.config.num_theta, lev.tile
         tiles = -(-lev.ny // side) * -(-lev.nx // side)
         with self._tile_launch_guard():
-            wp.launch_tiled(kpois.packed_tile_kernel(sweeps, side), dim=(n, K, tiles),
+            wp.launch_tiled(kpois.packed_tile_kernel(sweeps, side, norms), dim=(n, K, tiles),
                             block_dim=_PACKED_TILE_BLOCK_DIM, device=self.device,
                             inputs=[wp.float64(self._smooth_omega), int(not restrict),
                                     wp.float64(self._correction_scale), int(restrict), lev.regular, *lev.packed,
                                     lev.rhs, self._dirichlet, self._active, coarse.u, u_in,
-                                    self._packed_tile_scratch, int(norms), wp.float64(self.config.min_fraction),
+                                    self._packed_tile_scratch, wp.float64(self.config.min_fraction),
                                     lev.phi],
                             outputs=[u_out, coarse.rhs if restrict else self._unused4,
                                      coarse.u if restrict else self._unused4, self._packed_norm_parts])
