@@ -1010,9 +1010,12 @@ def add_slice_norms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array
 
 @wp.func
 def cell_norm_terms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
-                    rhs: wp.array4d(dtype=wp.float64), dirichlet: wp.array2d(dtype=int), w: int, i: int):
+                    rhs: wp.array4d(dtype=wp.float64), dirichlet: wp.array2d(dtype=int),
+                    regular: wp.array4d(dtype=wp.uint8), masked: int, w: int, i: int):
     """(residual, right-hand side) of the finest level's cell ``i`` (row-major over [k, iy, ix]) of world w, for
-    the residual norms (``residual_norms_cells``)."""
+    the residual norms (``residual_norms_cells``). ``masked`` 1: a cell on the plain-cell mask ``regular`` takes
+    its 5-point row without loading phi (the same bits: the mask holds only cells whose cut-cell row is that row;
+    ``residual_norms_slices`` does the same)."""
     ny = phi.shape[2]
     nx = phi.shape[3]
     k = i // (ny * nx)
@@ -1022,20 +1025,18 @@ def cell_norm_terms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array
     # Every value the row may need is loaded before the first branch (as in sweep_packed): neighbours at
     # clamped indices, which the row ignores at the grid's edge.
     jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
-    d = dirichlet[w, k]
-    p = phi[w, k, iy, ix]
-    ql = phi[w, k, iy, jl]
-    qr = phi[w, k, iy, jr]
-    qd = phi[w, k, jd, ix]
-    qu = phi[w, k, ju, ix]
     uc = u[w, k, iy, ix]
     ul = u[w, k, iy, jl]
     ur = u[w, k, iy, jr]
     ud = u[w, k, jd, ix]
     uu = u[w, k, ju, ix]
     b = rhs[w, k, iy, ix]
-    r = fine_residual_of(s_min, p, ql, qr, qd, qu, uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1),
-                         int(iy > 0), int(iy < ny - 1), d)
+    if masked == 1:
+        if regular[w, k, iy, ix] == wp.uint8(1):
+            return b - (ul + ur + ud + uu - wp.float64(4.0) * uc), b
+    r = fine_residual_of(s_min, phi[w, k, iy, ix], phi[w, k, iy, jl], phi[w, k, iy, jr], phi[w, k, jd, ix],
+                         phi[w, k, ju, ix], uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1), int(iy > 0),
+                         int(iy < ny - 1), dirichlet[w, k])
     return r, b
 
 
@@ -1047,11 +1048,13 @@ def residual_norms_cells(
     u: wp.array4d(dtype=wp.float64),
     rhs: wp.array4d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
+    regular: wp.array4d(dtype=wp.uint8),
+    masked: int,
     skip: wp.array(dtype=int),
     # Out:
     parts_out: wp.array3d(dtype=wp.float64),
 ):
-    """``residual_norms_slices`` with threads over cells (the CUDA form): thread ``lane`` of block ``blk`` adds the
+    """``residual_norms_slices`` with threads over cells (the CUDA form; ``masked``: ``cell_norm_terms``): thread ``lane`` of block ``blk`` adds the
     cells ``blk * block + lane`` + j x (blocks x block) of world w (one cell each where the grid has at most that
     many: the solver sizes ``blocks`` by the device's SMs, so that on a large grid each thread walks many cells and
     the block reductions are few); each block's two sums (block reductions, no atomics) go to
@@ -1067,7 +1070,7 @@ def residual_norms_cells(
     r2 = wp.float64(0.0)
     b2 = wp.float64(0.0)
     for i in range(blk * wp.block_dim() + lane, K * ny * nx, parts_out.shape[1] * wp.block_dim()):
-        r, b = cell_norm_terms(s_min, phi, u, rhs, dirichlet, w, i)
+        r, b = cell_norm_terms(s_min, phi, u, rhs, dirichlet, regular, masked, w, i)
         r2 += r * r
         b2 += b * b
     sums = wp.tile_sum(wp.tile(wp.vec2d(r2, b2), preserve_type=True))[0]  # one block reduction of both sums
@@ -3196,7 +3199,7 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
                 r2 = zero
                 b2 = zero
                 for i in range(start, cells, stride):
-                    r, b = cell_norm_terms(s_min, phi, L0.u, L0.rhs, dirichlet, w, i)
+                    r, b = cell_norm_terms(s_min, phi, L0.u, L0.rhs, dirichlet, L0.regular, 1, w, i)
                     r2 += r * r
                     b2 += b * b
                 if late != 0:

@@ -1492,8 +1492,9 @@ def test_reductions_launch_one_cell_a_thread_up_to_a_budget_of_blocks_an_sm():
 def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(device, few_blocks):
     """residual_norms_cells / measure_regions_cells (threads over cells, block reductions) = the CPU's slice and
     row kernels (residual_norms_slices on the cells list_off_mask lists, measure_regions), with one cell a thread
-    and with a few blocks whose threads stride over many cells (a large grid on CUDA); the row kernel's off-mask
-    cells in C++ (``off_mask_residual_squares``) give the bits of its Warp loop."""
+    and with a few blocks whose threads stride over many cells (a large grid on CUDA), its plain cells' rows on the
+    mask or from phi (the same bits); the row kernel's off-mask cells in C++ (``off_mask_residual_squares``) give
+    the bits of its Warp loop."""
     import warp as wp
     from layered_safety.kernels import poisson as kp
 
@@ -1539,12 +1540,18 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])
         else:
             full = -(-K * top.ny * top.nx // bd)
-            parts = wp.full((n, 3 if few_blocks else full, 2), 7.0, dtype=wp.float64, device=device)
-            wp.launch_tiled(kp.residual_norms_cells, dim=(n, parts.shape[1]), block_dim=bd,
-                            device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, psf._no_skip],
-                            outputs=[parts])
-            wp.launch_tiled(kp.reduce_norms, dim=(n,), block_dim=bd, device=device, inputs=[parts, psf._no_skip],
-                            outputs=[r2, b2])
+            got = []
+            for masked in (1, 0):  # the plain cells' rows on the mask (mark_regular's, above) / every row from phi
+                parts = wp.full((n, 3 if few_blocks else full, 2), 7.0, dtype=wp.float64, device=device)
+                wp.launch_tiled(kp.residual_norms_cells, dim=(n, parts.shape[1]), block_dim=bd,
+                                device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, top.regular,
+                                                       masked, psf._no_skip], outputs=[parts])
+                r2.zero_()
+                b2.zero_()
+                wp.launch_tiled(kp.reduce_norms, dim=(n,), block_dim=bd, device=device, inputs=[parts, psf._no_skip],
+                                outputs=[r2, b2])
+                got.append((r2.numpy().copy(), b2.numpy().copy()))
+            np.testing.assert_allclose(got[0], got[1], rtol=0 if wp.get_device(device).is_cpu else 1e-12)
             blocks = 2 if few_blocks else -(-top.ny * top.nx // bd)
             parts = wp.full(n * K * blocks * 6, 7.0, dtype=float, device=device)  # every slot is written
             wp.launch_tiled(kp.measure_regions_cells, dim=(n, K, blocks), block_dim=bd,

@@ -224,6 +224,10 @@ the level fewer a V-cycle). Opt-in: it loses (H200, 2026-12-13, frame graph with
 120 x 120 x 18, 3.78 / 3.43 ms at 256 x 256 x 32, 20.5 / 17.1 ms at 512 x 512 x 64). Each cell of the first half
 sweep prolongs five values (90 registers against the plain sweep's 32): 419 us a launch at 512 x 512 x 64 against
 125 + 192 us for the sweep and the prolongation it replaces."""
+_CUDA_NORMS_MASK = True
+"""On CUDA, the residual norms' plain cells (the finest level's plain-cell mask, where it is packed) take their
+5-point rows without loading phi (``kernels.poisson.cell_norm_terms``; the same bits); False: every cell's row
+from phi."""
 _REDUCE_BLOCKS_PER_SM = 4
 """On CUDA, blocks of ``_BLOCK_DIM`` threads per SM of the device that the reductions over every cell (residual
 norms, region statistics) launch at most, in all: on a larger grid each thread adds several cells, so the block
@@ -1348,9 +1352,10 @@ class PoissonSafetyFunction:
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         if dev.is_cuda:
+            masked = int(_CUDA_NORMS_MASK and top.packed is not None)  # (where mark_regular fills the mask)
             wp.launch_tiled(kpois.residual_norms_cells, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM,
-                            device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, skip],
-                            outputs=[self._norm_parts])
+                            device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular, masked,
+                                                skip], outputs=[self._norm_parts])
             if not reduce:
                 return
             wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=dev,
