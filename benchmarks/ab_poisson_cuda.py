@@ -35,10 +35,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
              2026-12-14 02:50 UTC), ptile0: none (the per-cell launches); ptile16t128, ptile32t512: with 128 / 512
              threads a block (default 256); ptile32m16k, ptile32m64k: only on levels of at least 128^2 / 256^2 cells
              a slice (poisson._PACKED_TILE_MIN_CELLS)
-  normsphi   the residual norms' launch builds every cell's row from phi (poisson._CUDA_NORMS_MASK off)
-  ptnorms0   the tiled finest level's residual norms a launch of their own (poisson._PACKED_TILE_NORMS off);
-             ptile120: packed tiles from 100^2 cells a slice (120^2's finest level too, with the norms fused),
-             ptile120n0: ... without the norms fused; ptile120m50: packed tiles of 32 from 50^2 cells
+  ptile120   packed tiles from 100^2 cells a slice (120^2's finest level too); ptile120m50: from 50^2 (its 60^2
+             level too)
   cpusteps   (the CPU) a V-cycle as two launches a level (a step and its restriction, the prolongation and a step,
              a thread a slice each) instead of one launch a thread a slice through every level
              (poisson._CPU_SLICE_VCYCLE); cpusplit: three launches a level (sweeps, restriction, prolongation;
@@ -122,10 +120,7 @@ VARIANTS = {"default": {},
             "ptile32t512": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_BLOCK_DIM": 512},
             "ptile32m16k": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_MIN_CELLS": 16384},
             "ptile32m64k": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_MIN_CELLS": 65536},
-            "ptnorms0": {"_PACKED_TILE_NORMS": False},
-            "normsphi": {"_CUDA_NORMS_MASK": False},
             "ptile120": {"_PACKED_TILE_MIN_CELLS": 100 * 100},
-            "ptile120n0": {"_PACKED_TILE_MIN_CELLS": 100 * 100, "_PACKED_TILE_NORMS": False},
             "ptile120m50": {"_PACKED_TILE_MIN_CELLS": 50 * 50},
             "grid": {"_GRID_VCYCLE": {"cuda": 1 << 40, "cpu": 0}},
             "bshared": {"_BLOCK_SHARED": True}, "bglobal": {"_BLOCK_SHARED": False},

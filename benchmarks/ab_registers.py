@@ -31,8 +31,7 @@ def cases(psf):
     out = {
         "residual_norms_cells": (kp.residual_norms_cells, dict(
             dim=(n, psf._norm_parts.shape[1]), block_dim=P._BLOCK_DIM,
-            inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, top.regular, 1, psf._no_skip],
-            outputs=[psf._norm_parts])),
+            inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, psf._no_skip], outputs=[psf._norm_parts])),
         "measure_regions_cells": (kp.measure_regions_cells, dict(
             dim=(n, K, psf._region_blocks), block_dim=P._BLOCK_DIM,
             inputs=[psf.map_config.resolution, psf._region_blocks, top.phi], outputs=[psf._region_parts])),

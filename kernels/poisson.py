@@ -1010,12 +1010,9 @@ def add_slice_norms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array
 
 @wp.func
 def cell_norm_terms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
-                    rhs: wp.array4d(dtype=wp.float64), dirichlet: wp.array2d(dtype=int),
-                    regular: wp.array4d(dtype=wp.uint8), masked: int, w: int, i: int):
+                    rhs: wp.array4d(dtype=wp.float64), dirichlet: wp.array2d(dtype=int), w: int, i: int):
     """(residual, right-hand side) of the finest level's cell ``i`` (row-major over [k, iy, ix]) of world w, for
-    the residual norms (``residual_norms_cells``). ``masked`` 1: a cell on the plain-cell mask ``regular`` takes
-    its 5-point row without loading phi (the same bits: the mask holds only cells whose cut-cell row is that row;
-    ``residual_norms_slices`` does the same)."""
+    the residual norms (``residual_norms_cells``)."""
     ny = phi.shape[2]
     nx = phi.shape[3]
     k = i // (ny * nx)
@@ -1025,18 +1022,20 @@ def cell_norm_terms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array
     # Every value the row may need is loaded before the first branch (as in sweep_packed): neighbours at
     # clamped indices, which the row ignores at the grid's edge.
     jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
+    d = dirichlet[w, k]
+    p = phi[w, k, iy, ix]
+    ql = phi[w, k, iy, jl]
+    qr = phi[w, k, iy, jr]
+    qd = phi[w, k, jd, ix]
+    qu = phi[w, k, ju, ix]
     uc = u[w, k, iy, ix]
     ul = u[w, k, iy, jl]
     ur = u[w, k, iy, jr]
     ud = u[w, k, jd, ix]
     uu = u[w, k, ju, ix]
     b = rhs[w, k, iy, ix]
-    if masked == 1:
-        if regular[w, k, iy, ix] == wp.uint8(1):
-            return b - (ul + ur + ud + uu - wp.float64(4.0) * uc), b
-    r = fine_residual_of(s_min, phi[w, k, iy, ix], phi[w, k, iy, jl], phi[w, k, iy, jr], phi[w, k, jd, ix],
-                         phi[w, k, ju, ix], uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1), int(iy > 0),
-                         int(iy < ny - 1), dirichlet[w, k])
+    r = fine_residual_of(s_min, p, ql, qr, qd, qu, uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1),
+                         int(iy > 0), int(iy < ny - 1), d)
     return r, b
 
 
@@ -1048,13 +1047,11 @@ def residual_norms_cells(
     u: wp.array4d(dtype=wp.float64),
     rhs: wp.array4d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
-    regular: wp.array4d(dtype=wp.uint8),
-    masked: int,
     skip: wp.array(dtype=int),
     # Out:
     parts_out: wp.array3d(dtype=wp.float64),
 ):
-    """``residual_norms_slices`` with threads over cells (the CUDA form; ``masked``: ``cell_norm_terms``): thread ``lane`` of block ``blk`` adds the
+    """``residual_norms_slices`` with threads over cells (the CUDA form): thread ``lane`` of block ``blk`` adds the
     cells ``blk * block + lane`` + j x (blocks x block) of world w (one cell each where the grid has at most that
     many: the solver sizes ``blocks`` by the device's SMs, so that on a large grid each thread walks many cells and
     the block reductions are few); each block's two sums (block reductions, no atomics) go to
@@ -1070,7 +1067,7 @@ def residual_norms_cells(
     r2 = wp.float64(0.0)
     b2 = wp.float64(0.0)
     for i in range(blk * wp.block_dim() + lane, K * ny * nx, parts_out.shape[1] * wp.block_dim()):
-        r, b = cell_norm_terms(s_min, phi, u, rhs, dirichlet, regular, masked, w, i)
+        r, b = cell_norm_terms(s_min, phi, u, rhs, dirichlet, w, i)
         r2 += r * r
         b2 += b * b
     sums = wp.tile_sum(wp.tile(wp.vec2d(r2, b2), preserve_type=True))[0]  # one block reduction of both sums
@@ -3199,7 +3196,7 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
                 r2 = zero
                 b2 = zero
                 for i in range(start, cells, stride):
-                    r, b = cell_norm_terms(s_min, phi, L0.u, L0.rhs, dirichlet, L0.regular, 1, w, i)
+                    r, b = cell_norm_terms(s_min, phi, L0.u, L0.rhs, dirichlet, w, i)
                     r2 += r * r
                     b2 += b * b
                 if late != 0:
@@ -3416,28 +3413,6 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
 _PACKED_TILE_KERNELS = {}
 
 
-@wp.func
-def tile_norm_residual(s_min: wp.float64, phi: wp.array4d(dtype=float), mask: wp.float64,
-                       U: wp.array(dtype=wp.float64), b: wp.float64, h: int, side: int, dirichlet: int, w: int, k: int,
-                       gy: int, gx: int):
-    """The residual that certifies convergence (``residual_norms_slices``' arithmetic) of finest cell (gy, gx), at
-    slot ``h`` of a tile region ``U`` (``side`` slots a row) whose neighbours of it are current: a plain cell's
-    5-point row on the mask, every other cell's cut-cell row from phi (read here, never from the packed rows)."""
-    ny = phi.shape[2]
-    nx = phi.shape[3]
-    jl, jr, jd, ju = clamped_neighbours(gy, gx, ny, nx)
-    uc = U[h]
-    ul = U[h + jl - gx]
-    ur = U[h + jr - gx]
-    ud = U[h + (jd - gy) * side]
-    uu = U[h + (ju - gy) * side]
-    if mask == wp.float64(1.0):
-        return b - (ul + ur + ud + uu - wp.float64(4.0) * uc)
-    return fine_residual_of(s_min, phi[w, k, gy, gx], phi[w, k, gy, jl], phi[w, k, gy, jr], phi[w, k, jd, gx],
-                            phi[w, k, ju, gx], uc, ul, ur, ud, uu, b, int(gx > 0), int(gx < nx - 1), int(gy > 0),
-                            int(gy < ny - 1), dirichlet)
-
-
 def packed_tile_cells(sweeps: int, tile: int) -> int:
     """Cells of a ``packed_tile_kernel(sweeps, tile)`` block's region (its shared memory: 24 B a cell)."""
     return (int(tile) + 2 * (2 * int(sweeps) + 1)) ** 2
@@ -3449,25 +3424,21 @@ def packed_tile_fits(sweeps: int, tile: int, block_dim: int) -> bool:
     return 24 * packed_tile_cells(sweeps, tile) + warp_shared_bytes(block_dim) <= BLOCK_SHARED_BYTES
 
 
-def packed_tile_kernel(sweeps: int, tile: int, norms: bool = False):
+def packed_tile_kernel(sweeps: int, tile: int):
     """The kernel of one smoothing step of a per-cell level on packed rows (``sweep_packed``'s arithmetic): ``sweeps``
     red-black sweeps of ``u_in`` (+ ``scale`` x the prolonged coarse correction ``e`` where ``prolong`` is 1, as
     ``prolong_add``), the tile cells written to ``u_out``; with ``restrict`` 1 also the residual restricted to the
     coarse level (as ``restrict_residual_packed``: ``rhs_coarse_out``, ``u_coarse_out`` = 0). So a V-cycle's level
     is two launches instead of 2 sweeps x 2 colours + restriction + prolongation (V(1,1): six). The same values as
-    those launches, bit for bit. With ``norms`` (the finest level's post-smoothing; a kernel of its own, so that
-    the others keep their registers) also each tile's sums of
-    ||b - A u||^2 and ||b||^2 over its cells after the sweeps (``tile_norm_residual``: the rows that certify
-    convergence, as ``residual_norms_cells``) into ``norm_parts_out[w, k * tiles + t]``, so a V-cycle needs no
-    launch of its own for its check (``reduce_check_convergence`` adds the partials in a fixed order). An inactive world's tiles copy ``u_in`` (its restriction is still written, as
+    those launches, bit for bit. An inactive world's tiles copy ``u_in`` (its restriction is still written, as
     ``restrict_residual_packed`` does). ``tile`` even (coarse cells align with the tiles). Launch with
     ``wp.launch_tiled`` over [w, k, ceil(ny / tile) ceil(nx / tile)] (tiles row-major); ``scratch``: 3
     ``packed_tile_cells`` doubles, the region on the CPU (Warp runs a block as one thread there; CUDA uses shared
-    memory and never reads it). Cached per (sweeps, tile, norms)."""
-    key = (int(sweeps), int(tile), bool(norms))
+    memory and never reads it). Cached per (sweeps, tile)."""
+    key = (int(sweeps), int(tile))
     if key in _PACKED_TILE_KERNELS:
         return _PACKED_TILE_KERNELS[key]
-    SWEEPS, TILE, NORMS = key
+    SWEEPS, TILE = key
     if TILE % 2:
         raise ValueError(f"packed_tile_kernel: the tile side must be even, got {TILE}")
     HALO = 2 * SWEEPS + 1
@@ -3502,13 +3473,10 @@ def packed_tile_kernel(sweeps: int, tile: int, norms: bool = False):
         e: wp.array4d(dtype=wp.float64),
         u_in: wp.array4d(dtype=wp.float64),
         scratch: wp.array(dtype=wp.float64),
-        s_min: wp.float64,
-        phi: wp.array4d(dtype=float),
         # Out:
         u_out: wp.array4d(dtype=wp.float64),
         rhs_coarse_out: wp.array4d(dtype=wp.float64),
         u_coarse_out: wp.array4d(dtype=wp.float64),
-        norm_parts_out: wp.array3d(dtype=wp.float64),
     ):
         w, k, t, lane = wp.tid()
         bd = wp.block_dim()
@@ -3562,26 +3530,13 @@ def packed_tile_kernel(sweeps: int, tile: int, norms: bool = False):
                     U[c] = packed_relaxed(wp.uint8(int(M[c])), rows, diag, w, k, gy * nx + gx, B[c], old, ul, ur,
                                           ud, uu, omega)
             block_barrier(flag)
-        r2 = zero
-        b2 = zero
         for c in range(lane, TILE * TILE, bd):
             iy = c // TILE
             ix = c - iy * TILE
             gx = gx0 + HALO + ix
             gy = gy0 + HALO + iy
             if gx < nx and gy < ny:
-                h = (iy + HALO) * SIDE + ix + HALO
-                u_out[w, k, gy, gx] = U[h]
-                if wp.static(NORMS):
-                    r = tile_norm_residual(s_min, phi, M[h], U, B[h], h, SIDE, d, w, k, gy, gx)
-                    r2 += r * r
-                    b2 += B[h] * B[h]
-        if wp.static(NORMS):  # the tile's partial sums (one block reduction of both), added in order by the check
-            sums = wp.tile_sum(wp.tile(wp.vec2d(r2, b2), preserve_type=True))[0]
-            if lane == 0:
-                slot = k * ntx * ((ny + TILE - 1) // TILE) + t
-                norm_parts_out[w, slot, 0] = sums[0]
-                norm_parts_out[w, slot, 1] = sums[1]
+                u_out[w, k, gy, gx] = U[(iy + HALO) * SIDE + ix + HALO]
         if restrict == 1:
             ncy = rhs_coarse_out.shape[2]
             ncx = rhs_coarse_out.shape[3]

@@ -851,35 +851,33 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
 def test_cpu_slice_norms_are_the_norms_launch(device, monkeypatch, cfg):
     """The residual norms added by the CPU's V-cycle a slice at a time (``_CPU_SLICE_NORMS``) are those of the
     launch of their own after it, bit for bit: whole solves of two worlds, cold and warm (the full-multigrid start
-    ends with them too), on one thread and on two ``cpu_threads`` shards (each its own accumulators), give the same
-    h, V-cycles, sweeps, checks and residual (skipped checks included), and the SOR solver (whose sweeps add no
-    norms) is unchanged."""
+    ends with them too), on one thread and on two ``cpu_threads`` shards (each its own accumulators; compared at the
+    same count of threads, whose sums add in their own order), give the same h, V-cycles, sweeps, checks and
+    residual (skipped checks included), and the SOR solver (whose sweeps add no norms) is unchanged."""
     import layered_safety.poisson as P
 
-    runs = []
+    runs = {}
     for fused in (False, True):
         monkeypatch.setattr(P, "_CPU_SLICE_NORMS", fused)
         for threads in (1, 2):
-            mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
-            psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1),
-                                           ls.PoissonConfig(num_theta=3, **cfg),
+            mc = ls.MapConfig(size_cells=(96, 96), resolution=RES)
+            psf = ls.PoissonSafetyFunction(mc, ls.Footprint.go2(), ls.PoissonConfig(num_theta=3, **cfg),
                                            device=device, nworld=2, cpu_threads=threads)
             assert psf._fused_norms == fused and psf._slice_vcycles
-            rng = np.random.default_rng(9)
-            maps = np.stack([random_map(rng, 72, blobs=3 + 4 * w)[:56, :72] for w in range(2)]).astype(np.float32)
             frames = []
-            for t in range(3):
-                maps[0, 5 + t:9 + t, 5:12] = 1.0
-                for f in psf.update_batch(maps, np.zeros((2, 2)), 0.1 * t):
+            for t, occ in enumerate(_moving_maps()):  # warm frames of moving obstacles, and an empty world
+                batch = np.stack([occ, np.zeros_like(occ)]).astype(np.float32)
+                for f in psf.update_batch(batch, np.zeros((2, 2)), 0.1 * t):
                     d = f.diagnostics
                     frames.append((f.values.numpy().copy(), d.cycles, d.sweeps, d.checks, d.residual, f.converged))
-            runs.append(frames)
-    for run in runs[1:]:
-        for a, b in zip(runs[0], run):
+            runs[fused, threads] = frames
+    for threads in (1, 2):
+        for a, b in zip(runs[False, threads], runs[True, threads]):
             assert a[1:] == b[1:] and a[5]
             np.testing.assert_array_equal(a[0], b[0])
-    if cfg.get("solver") != "sor":  # the V-cycles ran, and some of their checks were skipped
-        assert max(a[1] for a in runs[0]) > 2 and any(a[3] < a[1] for a in runs[0])
+    if cfg.get("solver") != "sor":  # the V-cycles ran, and some of the warm frames' checks were skipped (a cold
+        # frame's count of V-cycles includes its full-multigrid start, which is never checked)
+        assert max(a[1] for a in runs[True, 1]) > 2 and any(a[3] < a[1] for a in runs[True, 1][2:])
 
 
 @pytest.mark.cpu_only("the CPU's row kernels")
@@ -919,8 +917,7 @@ def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile
     """Whole solves (two worlds, a cold frame with the full-multigrid start and a warm one, GCR's copy of the finest
     level) with the per-cell levels smoothed by packed tiles
     (``_PACKED_TILES``: each smoothing step one launch, the restriction or the prolongation fused in) give the bits
-    of CUDA's per-cell launches: h, every world's V-cycles, and the coarse levels' last right-hand sides (the
-    checks' norms come from the tiles' partial sums, added in another order, and end the same V-cycles). Tiles
+    of CUDA's per-cell launches: h, every world's V-cycles, and the coarse levels' last right-hand sides. Tiles
     that do not divide the levels (6 on 72 x 56), levels smaller than a tile (32 on 36 x 28 and 18 x 14)."""
     import layered_safety.poisson as P
 
@@ -935,8 +932,6 @@ def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile
                                        device=device, nworld=2)
         assert psf._block_level == 3 and psf._packed_tile == side
         assert psf._tiled_levels == ({0, 1, 2} if side else set())
-        # a tiled finest level's last launch of a V-cycle gives the check its norms (no GCR: its own launch)
-        assert psf._packed_norms == bool(side and cfg.get("acceleration") != "gcr")
         frames = two_frames_72x56(psf)
         runs.append((frames, [lev.rhs.numpy().copy() for lev in psf._levels[1:4]]))
     (fa, ra), (fb, rb) = runs
@@ -1035,19 +1030,9 @@ def test_packed_tiles_are_the_per_cell_launches(device, monkeypatch, sweeps):
         want = lev.u.numpy().copy()
         lev.u.zero_()
         lev.u2.assign(u0)
-        psf._r2.zero_()
-        psf._b2.zero_()
-        psf._packed_tiles(lev, sweeps, lev.u2, lev.u, coarse, restrict=False, norms=li == 0)
+        psf._packed_tiles(lev, sweeps, lev.u2, lev.u, coarse, restrict=False)
         np.testing.assert_array_equal(lev.u.numpy(), want)
         np.testing.assert_array_equal(want[1], u0[1])
-        if li == 0:  # the finest level's launch also gives the residual norms of its result, as _norms does
-            got = (psf._r2.numpy().copy(), psf._b2.numpy().copy())
-            psf._r2.zero_()
-            psf._b2.zero_()
-            psf._norms()
-            np.testing.assert_allclose(got[0], psf._r2.numpy(), rtol=1e-12)
-            np.testing.assert_allclose(got[1], psf._b2.numpy(), rtol=1e-12)
-            assert got[0].min() > 0 and got[1].min() > 0
 
 
 @pytest.mark.parametrize("li", [0, 1])
@@ -1492,9 +1477,8 @@ def test_reductions_launch_one_cell_a_thread_up_to_a_budget_of_blocks_an_sm():
 def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(device, few_blocks):
     """residual_norms_cells / measure_regions_cells (threads over cells, block reductions) = the CPU's slice and
     row kernels (residual_norms_slices on the cells list_off_mask lists, measure_regions), with one cell a thread
-    and with a few blocks whose threads stride over many cells (a large grid on CUDA), its plain cells' rows on the
-    mask or from phi (the same bits); the row kernel's off-mask cells in C++ (``off_mask_residual_squares``) give
-    the bits of its Warp loop."""
+    and with a few blocks whose threads stride over many cells (a large grid on CUDA); the row kernel's off-mask
+    cells in C++ (``off_mask_residual_squares``) give the bits of its Warp loop."""
     import warp as wp
     from layered_safety.kernels import poisson as kp
 
@@ -1540,18 +1524,12 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
             wp.launch(kp.measure_regions, dim=(n, K, top.ny), device=device, inputs=[RES, top.phi], outputs=[stats])
         else:
             full = -(-K * top.ny * top.nx // bd)
-            got = []
-            for masked in (1, 0):  # the plain cells' rows on the mask (mark_regular's, above) / every row from phi
-                parts = wp.full((n, 3 if few_blocks else full, 2), 7.0, dtype=wp.float64, device=device)
-                wp.launch_tiled(kp.residual_norms_cells, dim=(n, parts.shape[1]), block_dim=bd,
-                                device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, top.regular,
-                                                       masked, psf._no_skip], outputs=[parts])
-                r2.zero_()
-                b2.zero_()
-                wp.launch_tiled(kp.reduce_norms, dim=(n,), block_dim=bd, device=device, inputs=[parts, psf._no_skip],
-                                outputs=[r2, b2])
-                got.append((r2.numpy().copy(), b2.numpy().copy()))
-            np.testing.assert_allclose(got[0], got[1], rtol=0 if wp.get_device(device).is_cpu else 1e-12)
+            parts = wp.full((n, 3 if few_blocks else full, 2), 7.0, dtype=wp.float64, device=device)
+            wp.launch_tiled(kp.residual_norms_cells, dim=(n, parts.shape[1]), block_dim=bd,
+                            device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, psf._no_skip],
+                            outputs=[parts])
+            wp.launch_tiled(kp.reduce_norms, dim=(n,), block_dim=bd, device=device, inputs=[parts, psf._no_skip],
+                            outputs=[r2, b2])
             blocks = 2 if few_blocks else -(-top.ny * top.nx // bd)
             parts = wp.full(n * K * blocks * 6, 7.0, dtype=float, device=device)  # every slot is written
             wp.launch_tiled(kp.measure_regions_cells, dim=(n, K, blocks), block_dim=bd,

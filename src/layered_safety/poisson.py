@@ -224,10 +224,6 @@ the level fewer a V-cycle). Opt-in: it loses (H200, 2026-12-13, frame graph with
 120 x 120 x 18, 3.78 / 3.43 ms at 256 x 256 x 32, 20.5 / 17.1 ms at 512 x 512 x 64). Each cell of the first half
 sweep prolongs five values (90 registers against the plain sweep's 32): 419 us a launch at 512 x 512 x 64 against
 125 + 192 us for the sweep and the prolongation it replaces."""
-_CUDA_NORMS_MASK = True
-"""On CUDA, the residual norms' plain cells (the finest level's plain-cell mask, where it is packed) take their
-5-point rows without loading phi (``kernels.poisson.cell_norm_terms``; the same bits); False: every cell's row
-from phi."""
 _REDUCE_BLOCKS_PER_SM = 4
 """On CUDA, blocks of ``_BLOCK_DIM`` threads per SM of the device that the reductions over every cell (residual
 norms, region statistics) launch at most, in all: on a larger grid each thread adds several cells, so the block
@@ -303,11 +299,6 @@ too; loading two cells a thread before storing either spilled under the register
 256^2). CPU (tests): only with ``_CPU_ROW_KERNELS`` False (the CUDA kernels' wiring on the CPU)."""
 _PACKED_TILE_BLOCK_DIM = 256
 """Threads per block of ``packed_tile_kernel``."""
-_PACKED_TILE_NORMS = True
-"""Where the finest level is tiled (``_PACKED_TILES``), its post-smoothing launch also writes the residual norms'
-per-tile partial sums (``packed_tile_kernel``'s ``norms``), which the check adds: a V-cycle's check needs no
-``residual_norms_cells`` launch (at 512 x 512 x 64 one was ~0.3 ms against a V-cycle's ~1.3 ms). False: the norms
-are a launch of their own, and checks may be skipped (``PoissonConfig.max_skipped_checks``)."""
 _PACKED_TILE_MIN_CELLS = 128 * 128
 """Packed tiles (``_PACKED_TILES``) only on the per-cell levels of at least this many cells a slice: below it
 (120 x 120 and 60 x 60 at 120 x 120 x 18) a tile launch has too few blocks to hide its passes' latency and the
@@ -373,7 +364,6 @@ class _Level:
     arms: wp.array = None  # coarse levels: the stored arms of their rows (kernels.poisson.coarse_arms)
     arms_flat: wp.array = None  # CUDA: the same memory as floats [w, k, iy, 4 ix + arm] (coarse_arms_split)
     packed: tuple | None = None  # per-cell levels (_PACKED_ROWS): (rows, W) packed once a frame (kpois.sweep_packed)
-    tile: int = 0  # packed tiles' side on this level (_PACKED_TILES), 0: none
 
 
 def _arms_tiled_threads(block: int) -> int:
@@ -575,22 +565,12 @@ class PoissonSafetyFunction:
         if self._tiled_levels:
             for li in self._tiled_levels:
                 lev = self._levels[li]
-                lev.tile = self._packed_tile
                 if lev.u2 is None:
                     lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
             for sweeps in {cfg.pre_smooth, cfg.post_smooth}:  # the kernels exist from here on
                 kpois.packed_tile_kernel(sweeps, self._packed_tile)
-            if _PACKED_TILE_NORMS and 0 in self._tiled_levels:
-                kpois.packed_tile_kernel(cfg.post_smooth, self._packed_tile, True)
             cells = max(kpois.packed_tile_cells(sw, self._packed_tile) for sw in (cfg.pre_smooth, cfg.post_smooth))
             self._packed_tile_scratch = wp.zeros(1 if dev.is_cuda else 3 * cells, dtype=wp.float64, device=dev)
-        # A tiled finest level's post-smoothing launch also writes the residual norms' per-tile partials, which the
-        # check adds itself (reduce_check_convergence): no launch of the norms a V-cycle.
-        side = max(self._levels[0].tile, 1)
-        tiled = _PACKED_TILE_NORMS and 0 in self._tiled_levels
-        self._packed_norm_parts = wp.zeros((n, K * -(-ny // side) * -(-nx // side) if tiled else 1,
-                                            2), dtype=wp.float64, device=dev)
-        self._fused_norms = self._fused_norms or (_PACKED_TILE_NORMS and 0 in self._tiled_levels)
         # The CPU's V-cycle a slice at a time adds each slice's norms at its end.
         self._fused_norms = self._fused_norms or self._slice_norms
         shape = (n, K, ny, nx)
@@ -697,7 +677,7 @@ class PoissonSafetyFunction:
         threads = min(int(cpu_threads), K)
         if self.device.is_cuda or threads == 1 or self._gcr is not None:
             return None, None
-        # Each shard's norms go to its own accumulators, which _gather_norms adds: in the shards' V-cycles where the
+        # Each shard's norms go to its own accumulators, which _on_shards_norms adds: in the shards' V-cycles where the
         # CPU's V-cycle a slice at a time computes them, else by _norms after the V-cycle.
         self._fused_norms = self._slice_norms
         bounds = np.linspace(0, K, threads + 1).round().astype(int)
@@ -709,8 +689,7 @@ class PoissonSafetyFunction:
                                  lev.rhs[:, k0:k1], lev.omega,
                                  lev.regular[:, k0:k1], None if lev.u2 is None else lev.u2[:, k0:k1],
                                  None if lev.arms is None else lev.arms[:, k0:k1],
-                                 packed=None if lev.packed is None else tuple(a[:, k0:k1] for a in lev.packed),
-                                 tile=lev.tile)
+                                 packed=None if lev.packed is None else tuple(a[:, k0:k1] for a in lev.packed))
                           for lev in self._levels]
             sh._dirichlet = self._dirichlet[:, k0:k1]
             sh._off_cells, sh._off_count = self._off_cells[:, k0:k1], self._off_count[:, k0:k1]
@@ -1299,8 +1278,7 @@ class PoissonSafetyFunction:
         # CUDA: the norms' partials are added by the check's own launch (``reduce_check_convergence``), as are the
         # grid V-cycle's (which computes them itself)
         grid = multigrid and self._grid is not None
-        tiles = multigrid and self._packed_norms
-        fused_check = (self.device.is_cuda and not self._fused_norms) or grid or tiles
+        fused_check = (self.device.is_cuda and not self._fused_norms) or grid
         if not self._fused_norms and not grid:
             self._norms(self._skip, reduce=not fused_check)
         inputs = [wp.float64(cfg.tolerance),
@@ -1310,8 +1288,7 @@ class PoissonSafetyFunction:
         outputs = [self._state, self._rel, self._active, self._mode, self._skip]
         if fused_check:
             wp.launch_tiled(kpois.reduce_check_convergence, dim=(1,), block_dim=_BLOCK_DIM, device=self.device,
-                            inputs=[self._grid["parts"] if grid else self._packed_norm_parts if tiles else
-                                    self._norm_parts, *inputs], outputs=outputs)
+                            inputs=[self._grid["parts"] if grid else self._norm_parts, *inputs], outputs=outputs)
         else:
             wp.launch(kpois.check_convergence, dim=1, device=self.device, inputs=inputs, outputs=outputs)
 
@@ -1325,12 +1302,6 @@ class PoissonSafetyFunction:
     def _slice_norms(self) -> bool:
         """Whether those launches add the residual norms too (``_CPU_SLICE_NORMS``)."""
         return _CPU_SLICE_NORMS and self._slice_vcycles
-
-    @property
-    def _packed_norms(self) -> bool:
-        """Whether the V-cycle's norms are the tiled finest level's per-tile partials (``_packed_tiles``), which the
-        check reduces itself."""
-        return self._fused_norms and _PACKED_TILE_NORMS and 0 in self._tiled_levels
 
     @property
     def _max_skip(self) -> int:
@@ -1352,10 +1323,9 @@ class PoissonSafetyFunction:
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         if dev.is_cuda:
-            masked = int(_CUDA_NORMS_MASK and top.packed is not None)  # (where mark_regular fills the mask)
             wp.launch_tiled(kpois.residual_norms_cells, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM,
-                            device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, top.regular, masked,
-                                                skip], outputs=[self._norm_parts])
+                            device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, skip],
+                            outputs=[self._norm_parts])
             if not reduce:
                 return
             wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=dev,
@@ -1428,21 +1398,20 @@ class PoissonSafetyFunction:
     def _vcycle_top(self) -> None:
         if self._shards:
             if self._fused_norms:
-                self._on_shards_norms("_vcycle", 0, True, True, self._skip)
+                self._on_shards_norms("_vcycle", 0, True, self._skip)
             else:
                 self._on_shards("_vcycle", 0)
             return
         if self._grid is not None:
             self._grid_vcycle()
             return
-        self._vcycle(0, norms=self._fused_norms, reduce=not self._packed_norms, skip=self._skip)
+        self._vcycle(0, norms=self._fused_norms, skip=self._skip)
 
-    def _vcycle(self, li: int, norms: bool = False, reduce: bool = True, skip=None) -> None:
+    def _vcycle(self, li: int, norms: bool = False, skip=None) -> None:
         """One V-cycle from level ``li`` down; with ``norms`` (level 0, under the tile smoother, when level 0 is the
-        block level or is tiled, the CPU's V-cycle a slice at a time) its launches also accumulate the residual norms
-        (``_fused_norms``); ``reduce`` False: a tiled level 0 leaves them as its per-tile partials
-        (``_packed_norm_parts``) for the check; ``skip``: the skipped checks' counter that the CPU's V-cycle a slice
-        at a time follows (default: never skipped)."""
+        block level, the CPU's V-cycle a slice at a time) its launches also accumulate the residual norms
+        (``_fused_norms``); ``skip``: the skipped checks' counter that the CPU's V-cycle a slice at a time follows
+        (default: never skipped)."""
         cfg = self.config
         lev = self._levels[li]
         if li == self._block_level:
@@ -1473,8 +1442,7 @@ class PoissonSafetyFunction:
         if li in self._tiled_levels:  # u -> u2 (smoothed, restricted) -> u (+ correction, smoothed)
             self._packed_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, coarse, restrict=True)
             self._vcycle(li + 1)
-            self._packed_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse, restrict=False, norms=norms,
-                               reduce=reduce)
+            self._packed_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse, restrict=False)
             return
         self._relax(lev, cfg.pre_smooth, self._smooth_omega)
         self._restrict(lev, coarse)
@@ -1503,29 +1471,22 @@ class PoissonSafetyFunction:
                           self._no_skip if skip is None else skip],
                   outputs=[self._r2, self._b2])
 
-    def _packed_tiles(self, lev: _Level, sweeps: int, u_in, u_out, coarse: _Level, restrict: bool,
-                      norms: bool = False, reduce: bool = True) -> None:
+    def _packed_tiles(self, lev: _Level, sweeps: int, u_in, u_out, coarse: _Level, restrict: bool) -> None:
         """``u_out`` = ``sweeps`` red-black sweeps of ``u_in`` on ``lev``'s packed rows, in one launch
         (``kernels.poisson.packed_tile_kernel``): with ``restrict`` the residual restricted to ``coarse`` too (as
         ``_relax`` then ``_restrict``), else ``coarse``'s correction prolonged first (as ``_prolong`` then
-        ``_relax``). The same values as those launches. With ``norms`` (the finest level) the residual norms of
-        ``u_out`` too, as ``_norms`` would give them: per-tile partials into ``_packed_norm_parts``, added into
-        ``_r2`` / ``_b2`` where ``reduce`` (else the check adds them)."""
-        n, K, side = self.nworld, self.config.num_theta, lev.tile
+        ``_relax``). The same values as those launches."""
+        n, K, side = self.nworld, self.config.num_theta, self._packed_tile
         tiles = -(-lev.ny // side) * -(-lev.nx // side)
         with self._tile_launch_guard():
-            wp.launch_tiled(kpois.packed_tile_kernel(sweeps, side, norms), dim=(n, K, tiles),
+            wp.launch_tiled(kpois.packed_tile_kernel(sweeps, side), dim=(n, K, tiles),
                             block_dim=_PACKED_TILE_BLOCK_DIM, device=self.device,
                             inputs=[wp.float64(self._smooth_omega), int(not restrict),
                                     wp.float64(self._correction_scale), int(restrict), lev.regular, *lev.packed,
                                     lev.rhs, self._dirichlet, self._active, coarse.u, u_in,
-                                    self._packed_tile_scratch, wp.float64(self.config.min_fraction),
-                                    lev.phi],
+                                    self._packed_tile_scratch],
                             outputs=[u_out, coarse.rhs if restrict else self._unused4,
-                                     coarse.u if restrict else self._unused4, self._packed_norm_parts])
-            if norms and reduce:
-                wp.launch_tiled(kpois.reduce_norms, dim=(n,), block_dim=_BLOCK_DIM, device=self.device,
-                                inputs=[self._packed_norm_parts, self._no_skip], outputs=[self._r2, self._b2])
+                                     coarse.u if restrict else self._unused4])
 
     def _smooth_tiles(self, lev: _Level, sweeps: int, u_in, u_out, correction, coarse: _Level | None = None,
                       norms: bool = False) -> None:
@@ -1588,7 +1549,7 @@ class PoissonSafetyFunction:
             "dots": dots, "dots_flat": dots.reshape(n * (m + 2)),
             # u2 (the tile smoother's scratch within one V-cycle) is shared with the finest level.
             "level": _Level(top.nx, top.ny, top.resolution, top.phi, z, r, top.omega, top.regular, top.u2,
-                            packed=top.packed, tile=top.tile),
+                            packed=top.packed),
         }
         self._gcr_cycles0 = 0
 
