@@ -8,7 +8,9 @@ size, the first run of it having been disturbed by other work on the machine) an
 C++; its 120 x 120 x 18 points from the second run of that size alone, `..._s6_bench_120.json`). H100 80GB HBM3: the second
 session's A/B ("session start": the code at 5c3bc17, the first session's solver), the fifth session's bench
 (commit 5b15a76), the sixth's (commit 97a343a, 20 k points) and the seventh's; H200: the seventh session's
-load-first kernels and the eighth session's final code; H100 the tenth session's bench; the seventh session's CPU bench at 120 x 120 x 18 with ``cpu_threads=2``. See benchmarks/RESULTS.md.
+load-first kernels and the eighth session's final code; H100 the tenth and twelfth sessions' benches; the seventh and
+twelfth sessions' CPU benches at 120 x 120 x 18 (the twelfth's on one thread and with ``cpu_threads=2``). See
+benchmarks/RESULTS.md.
 """
 import json
 import os
@@ -43,6 +45,12 @@ def records():
              for r in load("h200_2026-12-13_s8_bench.json")["records"] if r["stage"] == "pipeline"]
     recs += [dict(r, solver="multigrid, tenth session")
              for r in load("h100_2026-12-14_s10_bench.json")["records"] if r["stage"] == "pipeline"]
+    recs += [dict(r, solver="multigrid, twelfth session")
+             for r in load("h100_2026-12-14_s12_bench.json")["records"] if r["stage"] == "pipeline"]
+    recs += [dict(r, solver="multigrid, twelfth session")
+             for r in load("cpu_2026-12-14_s12_bench_120_t1.json")["records"] if r["stage"] == "pipeline"]
+    recs += [dict(r, solver="multigrid, twelfth session, cpu_threads=2")
+             for r in load("cpu_2026-12-14_s12_bench_120_t2.json")["records"] if r["stage"] == "pipeline"]
     recs += [dict(r, solver="multigrid, seventh session, cpu_threads=2")
              for r in load("cpu_2026-12-13_s7_bench_120_t2.json")["records"] if r["stage"] == "pipeline"]
     recs += [dict(r, solver="multigrid, fifth session") for r in load("h100_2026-12-13_s5_bench.json")["records"]
