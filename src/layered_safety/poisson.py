@@ -123,7 +123,8 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   derivatives: ``*_rows`` kernels, chosen by ``_cpu_rows``); no block V-cycle there. A whole V-cycle is one launch
   of a thread a slice through every level (``vcycle_slices_packed``, ``_CPU_SLICE_VCYCLE``: slices are independent,
   so a slice's levels stay in its core's cache through the cycle), each sweep one pass down the rows
-  (``relax_slice_packed``), and the norms take the cells off the mask in C++ too (``off_mask_residual_squares``).
+  (``relax_slice_packed``), each slice's residual norms added at the end of its V-cycle (``_CPU_SLICE_NORMS``),
+  and the norms take the cells off the mask in C++ too (``off_mask_residual_squares``).
 * on CUDA, with ``_GRID_VCYCLE``, each V-cycle of the convergence loop is one persistent launch instead
   (``kernels.poisson.grid_vcycle_kernel``): one block of ``_SLICE_BLOCK_DIM`` threads an SM, every block resident,
   the per-level launches' passes (their per-cell functions, ``sweep_packed_at``, ``restrict_packed_at``,
