@@ -25,36 +25,37 @@ def load(name):
     return json.load(open(os.path.join(DATA, name)))
 
 
+def pipeline(name, label=None):
+    """The pipeline records of the bench run ``name`` (``label``: their solver's name in the chart)."""
+    recs = [r for r in load(name)["records"] if r["stage"] == "pipeline"]
+    return [dict(r, solver=label) for r in recs] if label else recs
+
+
+def replaced(name, rerun):
+    """The pipeline records of ``name`` but those of the sizes and point counts that ``rerun`` ran again."""
+    return [r for r in pipeline(name)
+            if not any((q["nx"], q["num_points"]) == (r["nx"], r["num_points"]) for q in rerun)]
+
+
 def records():
-    recs = [r for r in load("cpu_2026-12-13_bench.json")["records"] if r["stage"] == "pipeline"]
-    rerun = [r for r in load("cpu_2026-12-13_s5_bench_120_rerun.json")["records"] if r["stage"] == "pipeline"]
-    fifth = [r for r in load("cpu_2026-12-13_s5_bench.json")["records"] if r["stage"] == "pipeline"
-             and not any((q["nx"], q["num_points"]) == (r["nx"], r["num_points"]) for q in rerun)]
-    recs += [dict(r, solver="multigrid, fifth session") for r in fifth + rerun]
-    rerun6 = [r for r in load("cpu_2026-12-13_s6_bench_120.json")["records"] if r["stage"] == "pipeline"]
-    sixth = [r for r in load("cpu_2026-12-13_s6_bench.json")["records"] if r["stage"] == "pipeline"
-             and not any((q["nx"], q["num_points"]) == (r["nx"], r["num_points"]) for q in rerun6)]
-    recs += [dict(r, solver="multigrid, sixth session") for r in sixth + rerun6]
-    recs += [dict(r, solver="multigrid, sixth session") for r in load("h100_2026-12-13_s6_bench.json")["records"]
-             if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, seventh session") for r in load("h100_2026-12-13_s7_bench.json")["records"]
-             if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, seventh session, load-first kernels")
-             for r in load("h200_2026-12-13_s7_loads_bench.json")["records"] if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, eighth session (V(1,1), strided reductions)")
-             for r in load("h200_2026-12-13_s8_bench.json")["records"] if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, tenth session")
-             for r in load("h100_2026-12-14_s10_bench.json")["records"] if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, twelfth session")
-             for r in load("h100_2026-12-14_s12_bench.json")["records"] if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, twelfth session")
-             for r in load("cpu_2026-12-14_s12_bench_120_t1.json")["records"] if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, twelfth session, cpu_threads=2")
-             for r in load("cpu_2026-12-14_s12_bench_120_t2.json")["records"] if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, seventh session, cpu_threads=2")
-             for r in load("cpu_2026-12-13_s7_bench_120_t2.json")["records"] if r["stage"] == "pipeline"]
-    recs += [dict(r, solver="multigrid, fifth session") for r in load("h100_2026-12-13_s5_bench.json")["records"]
-             if r["stage"] == "pipeline"]
+    recs = pipeline("cpu_2026-12-13_bench.json")
+    rerun = pipeline("cpu_2026-12-13_s5_bench_120_rerun.json")
+    recs += [dict(r, solver="multigrid, fifth session")
+             for r in replaced("cpu_2026-12-13_s5_bench.json", rerun) + rerun]
+    rerun6 = pipeline("cpu_2026-12-13_s6_bench_120.json")
+    recs += [dict(r, solver="multigrid, sixth session")
+             for r in replaced("cpu_2026-12-13_s6_bench.json", rerun6) + rerun6]
+    for name, label in (("h100_2026-12-13_s6_bench.json", "sixth session"),
+                        ("h100_2026-12-13_s7_bench.json", "seventh session"),
+                        ("h200_2026-12-13_s7_loads_bench.json", "seventh session, load-first kernels"),
+                        ("h200_2026-12-13_s8_bench.json", "eighth session (V(1,1), strided reductions)"),
+                        ("h100_2026-12-14_s10_bench.json", "tenth session"),
+                        ("h100_2026-12-14_s12_bench.json", "twelfth session"),
+                        ("cpu_2026-12-14_s12_bench_120_t1.json", "twelfth session"),
+                        ("cpu_2026-12-14_s12_bench_120_t2.json", "twelfth session, cpu_threads=2"),
+                        ("cpu_2026-12-13_s7_bench_120_t2.json", "seventh session, cpu_threads=2"),
+                        ("h100_2026-12-13_s5_bench.json", "fifth session")):
+        recs += pipeline(name, "multigrid, " + label)
     for r in load("h100_2026-12-13_ab_poisson.json"):
         if r["variant"] == "base":
             nx, ny, k = map(int, r["grid"].split("x"))
