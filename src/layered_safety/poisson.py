@@ -1293,11 +1293,15 @@ class PoissonSafetyFunction:
         else:
             wp.launch(kpois.check_convergence, dim=1, device=self.device, inputs=inputs, outputs=outputs)
 
+    def _slice_vcycle_from(self, li: int) -> bool:
+        """Whether the CPU's V-cycle from level ``li`` down is ``_slice_vcycle``'s one launch (``_CPU_SLICE_VCYCLE``:
+        the row kernels, every level from ``li`` packed)."""
+        return self._cpu_rows and _CPU_SLICE_VCYCLE and all(lev.packed is not None for lev in self._levels[li:])
+
     @property
     def _slice_vcycles(self) -> bool:
-        """Whether the CPU's V-cycles from the finest level are ``_slice_vcycle``'s one launch (``_CPU_SLICE_VCYCLE``:
-        the row kernels, every level packed)."""
-        return self._cpu_rows and _CPU_SLICE_VCYCLE and all(lev.packed is not None for lev in self._levels)
+        """Whether the CPU's V-cycles from the finest level are ``_slice_vcycle``'s one launch."""
+        return self._slice_vcycle_from(0)
 
     @property
     def _slice_norms(self) -> bool:
@@ -1427,7 +1431,7 @@ class PoissonSafetyFunction:
             self._vcycle(li + 1)
             self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u, norms=norms)
             return
-        if self._cpu_rows and _CPU_SLICE_VCYCLE and all(lv.packed is not None for lv in self._levels[li:]):
+        if self._slice_vcycle_from(li):
             self._slice_vcycle(li, norms, skip)  # the whole V-cycle a slice at a time
             return
         if self._cpu_rows and lev.packed is not None and _CPU_FUSED_STEPS:  # each step a slice at a time
