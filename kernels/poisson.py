@@ -80,16 +80,22 @@ def arms_pinned(p: float, sl: wp.float64, sr: wp.float64, sd: wp.float64, su: wp
 
 
 @wp.func
+def arm_weights(sl: wp.float64, al: wp.float64, sr: wp.float64, ar: wp.float64, sd: wp.float64, ad: wp.float64,
+                su: wp.float64, au: wp.float64):
+    """The Shortley-Weller weights of a cell's four neighbours (-x, +x, -y, +y) from its arms' lengths s and
+    active flags a: 2 a / (s (s + s_opposite)) (``sw_row``, ``row_weights``)."""
+    two = wp.float64(2.0)
+    return (al * two / (sl * (sl + sr)), ar * two / (sr * (sl + sr)), ad * two / (sd * (sd + su)),
+            au * two / (su * (sd + su)))
+
+
+@wp.func
 def sw_row(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp.float64, ar: wp.float64, vr: wp.float64,
            sd: wp.float64, ad: wp.float64, vd: wp.float64, su: wp.float64, au: wp.float64, vu: wp.float64,
            s_min: wp.float64):
     """(W, S, pinned) of a cell from its four arms (length, active, value at the end; -x, +x, -y, +y)."""
-    two = wp.float64(2.0)
     pinned = arms_pinned(p, sl, sr, sd, su, s_min)
-    wl = al * two / (sl * (sl + sr))
-    wr = ar * two / (sr * (sl + sr))
-    wd = ad * two / (sd * (sd + su))
-    wu = au * two / (su * (sd + su))
+    wl, wr, wd, wu = arm_weights(sl, al, sr, ar, sd, ad, su, au)
     W = wl + wr + wd + wu
     S = wl * vl + wr * vr + wd * vd + wu * vu
     return W, S, pinned
@@ -2466,12 +2472,8 @@ def row_weights(p: float, sl: wp.float64, al: wp.float64, vl: wp.float64, sr: wp
     value ``v`` is 1 for a plain link and 0 for a cut or border arm (whose end value is 0). W = 0: pinned (as
     ``arms_row``, a row without active arms too). ``packed_sum_of`` then gives ``sw_row``'s S with the same
     operations in the same order."""
-    two = wp.float64(2.0)
     zero = wp.float64(0.0)
-    wl = al * two / (sl * (sl + sr))
-    wr = ar * two / (sr * (sl + sr))
-    wd = ad * two / (sd * (sd + su))
-    wu = au * two / (su * (sd + su))
+    wl, wr, wd, wu = arm_weights(sl, al, sr, ar, sd, ad, su, au)
     W = wl + wr + wd + wu
     if arms_pinned(p, sl, sr, sd, su, s_min) == 1 or W == zero:
         return wp.vec4d(zero, zero, zero, zero), zero
