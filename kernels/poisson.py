@@ -665,6 +665,8 @@ def vcycle_slices_packed(
     top: int,
     pre_smooth: int,
     post_smooth: int,
+    coarse_pre_smooth: int,
+    coarse_post_smooth: int,
     coarse_sweeps: int,
     omega: wp.float64,
     coarse_omega: wp.float64,
@@ -683,7 +685,8 @@ def vcycle_slices_packed(
     r2_out: wp.array(dtype=wp.float64),
     b2_out: wp.array(dtype=wp.float64),
 ):
-    """A whole V-cycle from level ``top`` of ``levels`` (the CPU's packed levels, finest first) a slice a thread:
+    """A whole V-cycle from level ``top`` of ``levels`` (the CPU's packed levels, finest first) a slice a thread
+    (``pre_smooth`` / ``post_smooth`` sweeps on level 0, ``coarse_pre_smooth`` / ``coarse_post_smooth`` below it):
     the launches of ``smooth_restrict_slices_packed`` down, ``sweep_slices_packed`` on the coarsest level and
     ``prolong_smooth_slices_packed`` up, each slice through every level before the next (slices are independent,
     so the values are those launches'), so a slice's levels stay in its core's cache through the cycle. With
@@ -696,7 +699,10 @@ def vcycle_slices_packed(
     for li in range(top, last):
         f = levels[li]
         c = levels[li + 1]
-        smooth_restrict_slice(act, pre_smooth, omega, f.regular, f.rows, f.diag, f.rhs, f.u, c.rhs, c.u, w, k)
+        pre = coarse_pre_smooth
+        if li == 0:
+            pre = pre_smooth
+        smooth_restrict_slice(act, pre, omega, f.regular, f.rows, f.diag, f.rhs, f.u, c.rhs, c.u, w, k)
     d = dirichlet[w, k]
     if act == 1:
         c = levels[last]
@@ -706,7 +712,10 @@ def vcycle_slices_packed(
             li = last - 1 - j
             f = levels[li]
             c = levels[li + 1]
-            prolong_smooth_slice(scale, c.u, gs, post_smooth, omega, f.regular, f.rows, f.diag, f.rhs, f.u, w, k)
+            post = coarse_post_smooth
+            if li == 0:
+                post = post_smooth
+            prolong_smooth_slice(scale, c.u, gs, post, omega, f.regular, f.rows, f.diag, f.rhs, f.u, w, k)
     if norms == 1 and skip[0] == 0:
         f = levels[top]
         add_slice_norms(s_min, phi, f.u, f.rhs, d, f.regular, off_cells, off_count[w, k], native, w, k, r2_out,
@@ -2808,6 +2817,8 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
         fmg: int,
         pre_smooth: int,
         post_smooth: int,
+        coarse_pre_smooth: int,
+        coarse_post_smooth: int,
         coarse_sweeps: int,
         smooth_omega: wp.float64,
         coarse_omega: wp.float64,
@@ -2827,7 +2838,9 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
         flag: Any,
     ):
         """The block V-cycle of slice (w, k) by the ``bd`` threads of one block (``lane``: this thread); returns
-        this thread's share of the slice's ||b - A u||^2 and ||b||^2 with ``norms`` = 1 (else 0, 0)."""
+        this thread's share of the slice's ||b - A u||^2 and ||b||^2 with ``norms`` = 1 (else 0, 0). Smoothing:
+        ``pre_smooth`` / ``post_smooth`` sweeps on the block's own level, ``coarse_pre_smooth`` /
+        ``coarse_post_smooth`` on the levels below it but the coarsest (``coarse_sweeps``)."""
         gs = ghost_sign(dirichlet[w, k])
         zero = wp.float64(0.0)
         R = r_s[w, k]
@@ -2870,7 +2883,9 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
                 lnx = NX0 >> lev
                 lny = NY0 >> lev
                 prolong = up
-                sweeps = post_smooth
+                sweeps = coarse_post_smooth
+                if lev == 0:
+                    sweeps = post_smooth
                 om = smooth_omega
                 restrict = int(0)
                 if up == 1:
@@ -2879,7 +2894,9 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
                     sweeps = coarse_sweeps
                     om = coarse_omega
                 else:
-                    sweeps = pre_smooth
+                    sweeps = coarse_pre_smooth
+                    if lev == 0:
+                        sweeps = pre_smooth
                     restrict = 1
                     if step == 0 and fmg == 1 and top < LEVELS - 1:
                         prolong = 1
@@ -2906,6 +2923,8 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
         fmg: int,
         pre_smooth: int,
         post_smooth: int,
+        coarse_pre_smooth: int,
+        coarse_post_smooth: int,
         coarse_sweeps: int,
         smooth_omega: wp.float64,
         coarse_omega: wp.float64,
@@ -2928,8 +2947,8 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
                 wp.tile_store(norm_parts_out[w, k], wp.tile_zeros(shape=2, dtype=wp.float64))
             return
         flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
-        r2, b2 = slice_vcycle_body(cycles, fmg, pre_smooth, post_smooth, coarse_sweeps, smooth_omega, coarse_omega,
-                                   correction_scale, norms, rhs, dirichlet, r_s, d_s, u_s, b_s, u_out, w, k, lane,
+        r2, b2 = slice_vcycle_body(cycles, fmg, pre_smooth, post_smooth, coarse_pre_smooth, coarse_post_smooth,
+                                   coarse_sweeps, smooth_omega, coarse_omega, correction_scale, norms, rhs, dirichlet, r_s, d_s, u_s, b_s, u_out, w, k, lane,
                                    wp.block_dim(), flag)
         if norms == 1:  # this slice's sums; reduce_norms adds the slices in a fixed order
             wp.tile_store(norm_parts_out[w, k], wp.tile_sum(wp.tile(r2)), offset=0)
@@ -3180,8 +3199,10 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
         for sl in range(blk, nslices, blocks):  # the block level: a slice a block
             w = sl // dirichlet.shape[1]
             if active[w] != 0:
-                body(1, 0, pre_smooth, post_smooth, coarse_sweeps, smooth_omega, coarse_omega, correction_scale, 0,
-                     L4.rhs, dirichlet, r_s, d_s, u_s, b_s, L4.u, w, sl % dirichlet.shape[1], lane, bd, flag)
+                # (every level the same sweeps: the solver uses this kernel only then, see _make_grid_vcycle)
+                body(1, 0, pre_smooth, post_smooth, pre_smooth, post_smooth, coarse_sweeps, smooth_omega, coarse_omega,
+                     correction_scale, 0, L4.rhs, dirichlet, r_s, d_s, u_s, b_s, L4.u, w, sl % dirichlet.shape[1],
+                     lane, bd, flag)
         epoch, late = grid_sync(counter, epoch, timeout_ns, state, late)
         for up in range(levels - top):  # up
             li = levels - 1 - up

@@ -508,7 +508,9 @@ def test_bad_input():
                                  dict(forcing_value=1.0), dict(border="open"), dict(tolerance=0),
                                  dict(max_sweeps=0), dict(omega=2.0), dict(dhdt_time_constant=-1.0),
                                  dict(solver="cg"), dict(gradient_stencil=0), dict(acceleration="bicgstab"),
-                                 dict(pre_smooth=-1), dict(post_smooth=1.5), dict(pre_smooth=0, post_smooth=0)])
+                                 dict(pre_smooth=-1), dict(post_smooth=1.5), dict(pre_smooth=0, post_smooth=0),
+                                 dict(coarse_pre_smooth=-1), dict(coarse_post_smooth=0.5),
+                                 dict(coarse_pre_smooth=0, coarse_post_smooth=0)])
 def test_config_validation(bad):
     with pytest.raises(ConfigError):
         ls.PoissonConfig(**bad)
@@ -690,9 +692,15 @@ def test_smoothing_sweeps_left_to_the_device_are_fixed_by_the_solver(device):
     assert (cfg.smoothing_for(False).pre_smooth, cfg.smoothing_for(False).post_smooth) == (2, 2)
     one = ls.PoissonConfig(pre_smooth=0).smoothing_for(True)
     assert (one.pre_smooth, one.post_smooth) == (0, 1)
+    assert (one.coarse_pre_smooth, one.coarse_post_smooth) == (0, 1)  # None: the finest level's
+    coarse = ls.PoissonConfig(pre_smooth=1, post_smooth=0, coarse_post_smooth=3).smoothing_for(False)
+    assert (coarse.pre_smooth, coarse.post_smooth, coarse.coarse_pre_smooth, coarse.coarse_post_smooth) == (1, 0, 1, 3)
+    with pytest.raises(ConfigError):  # the coarse levels' sweeps as filled in must not be zero
+        ls.PoissonConfig(pre_smooth=0, post_smooth=1, coarse_post_smooth=0).smoothing_for(True)
     psf = make(32, 2, device=device)
     sweeps = 1 if psf.device.is_cuda else 2
     assert (psf.config.pre_smooth, psf.config.post_smooth) == (sweeps, sweeps)
+    assert (psf.config.coarse_pre_smooth, psf.config.coarse_post_smooth) == (sweeps, sweeps)
     field = psf.solve(random_map(np.random.default_rng(3), 32), (0.0, 0.0))
     # Each V-cycle (the full-multigrid start counts as one) adds its finest level's pre + post sweeps.
     d = field.diagnostics
@@ -804,7 +812,9 @@ def two_frames_72x56(psf):
     return frames
 
 
-@pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0}])
+@pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0},
+                                 {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 2,
+                                  "coarse_post_smooth": 3}])
 def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
     """Whole solves (two worlds, a cold and a warm frame, the full-multigrid start, GCR's copy of the finest level)
     with every per-cell level on packed rows (``_PACKED_ROWS``, the default), through the CPU's row kernels and
@@ -847,7 +857,9 @@ def test_packed_rows_solve_is_the_default_solve(device, monkeypatch, cfg):
 
 
 @pytest.mark.cpu_only("the CPU's row kernels")
-@pytest.mark.parametrize("cfg", [{}, {"border": "neumann", "pre_smooth": 1, "post_smooth": 3}, {"solver": "sor"}])
+@pytest.mark.parametrize("cfg", [{}, {"border": "neumann", "pre_smooth": 1, "post_smooth": 3}, {"solver": "sor"},
+                                 {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 2,
+                                  "coarse_post_smooth": 3}])
 def test_cpu_slice_norms_are_the_norms_launch(device, monkeypatch, cfg):
     """The residual norms added by the CPU's V-cycle a slice at a time (``_CPU_SLICE_NORMS``) are those of the
     launch of their own after it, bit for bit: whole solves of two worlds, cold and warm (the full-multigrid start
@@ -881,7 +893,9 @@ def test_cpu_slice_norms_are_the_norms_launch(device, monkeypatch, cfg):
 
 
 @pytest.mark.cpu_only("the CPU's row kernels")
-@pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0}])
+@pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0},
+                                 {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 2,
+                                  "coarse_post_smooth": 3}])
 def test_cpu_fused_steps_are_the_three_launches(device, monkeypatch, cfg):
     """The CPU's smoothing step and restriction (prolongation and smoothing step) of a packed level as one launch a
     thread a slice (``_CPU_FUSED_STEPS``), and a whole V-cycle as one launch a thread a slice
@@ -912,7 +926,8 @@ def test_cpu_fused_steps_are_the_three_launches(device, monkeypatch, cfg):
 
 @pytest.mark.parametrize("tile", [6, 32])
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0},
-                                 {"pre_smooth": 2, "post_smooth": 2}])
+                                 {"pre_smooth": 2, "post_smooth": 2},
+                                 {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 2, "coarse_post_smooth": 0}])
 def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile):
     """Whole solves (two worlds, a cold frame with the full-multigrid start and a warm one, GCR's copy of the finest
     level) with the per-cell levels smoothed by packed tiles
@@ -1270,16 +1285,19 @@ def _batch(device, n, K=2, nworld=1, seed=4, **cfg):
     return psf
 
 
-@pytest.mark.parametrize("border,pre,post,scale", [("dirichlet", 2, 2, 1.0), ("neumann", 2, 2, 1.0),
-                                                   ("dirichlet", 0, 3, 1.0), ("neumann", 3, 0, 1.0),
-                                                   ("dirichlet", 2, 2, 0.5)])
-def test_block_vcycle_matches_the_per_level_vcycle(device, monkeypatch, border, pre, post, scale):
+@pytest.mark.parametrize("border,pre,post,scale,coarse", [
+    ("dirichlet", 2, 2, 1.0, None), ("neumann", 2, 2, 1.0, None), ("dirichlet", 0, 3, 1.0, None),
+    ("neumann", 3, 0, 1.0, None), ("dirichlet", 2, 2, 0.5, None), ("dirichlet", 1, 1, 1.0, (3, 0)),
+    ("neumann", 1, 0, 1.0, (1, 2))])
+def test_block_vcycle_matches_the_per_level_vcycle(device, monkeypatch, border, pre, post, scale, coarse):
     """The block V-cycle (every level from 32 x 32 down to 1 x 1 in one launch, their phi and stored arms packed
-    into its scratch) = the V-cycle of the per-level kernels, from a nonzero guess, with an inactive world left alone."""
+    into its scratch) = the V-cycle of the per-level kernels, from a nonzero guess, with an inactive world left alone;
+    also with the levels below the finest smoothed otherwise (``coarse``: all of the block V-cycle's levels here)."""
     import layered_safety.poisson as P
 
     monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 1024, "cpu": 1024})  # the CPU's default has no block level
-    psf = _batch(device, (64, 64), nworld=2, border=border, pre_smooth=pre, post_smooth=post, min_coarse_cells=1)
+    cs = {} if coarse is None else {"coarse_pre_smooth": coarse[0], "coarse_post_smooth": coarse[1]}
+    psf = _batch(device, (64, 64), nworld=2, border=border, pre_smooth=pre, post_smooth=post, min_coarse_cells=1, **cs)
     assert psf._block_level == 1 and psf.num_levels == 7
     psf._correction_scale = scale
     psf._active.assign(np.array([1, 0], dtype=np.int32))
@@ -1306,16 +1324,20 @@ def _global_blocks(monkeypatch, cells=1 << 30):
     monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": cells, "cpu": cells})
 
 
-@pytest.mark.parametrize("n,border,pre,post,scale", [((64, 48), "dirichlet", 2, 2, 1.0),
-                                                     ((64, 48), "neumann", 2, 2, 1.0),
-                                                     ((64, 48), "dirichlet", 0, 3, 0.5),
-                                                     ((66, 66), "neumann", 3, 1, 1.0)])
-def test_slice_vcycle_matches_the_per_level_vcycle(device, monkeypatch, n, border, pre, post, scale):
+@pytest.mark.parametrize("n,border,pre,post,scale,coarse", [((64, 48), "dirichlet", 2, 2, 1.0, None),
+                                                            ((64, 48), "neumann", 2, 2, 1.0, None),
+                                                            ((64, 48), "dirichlet", 0, 3, 0.5, None),
+                                                            ((66, 66), "neumann", 3, 1, 1.0, None),
+                                                            ((64, 48), "dirichlet", 1, 1, 1.0, (2, 2)),
+                                                            ((66, 66), "neumann", 2, 0, 1.0, (0, 3))])
+def test_slice_vcycle_matches_the_per_level_vcycle(device, monkeypatch, n, border, pre, post, scale, coarse):
     """The slice V-cycle (``slice_vcycle_kernel``: every level from the finest down in global scratch, one launch,
     its residual norms fused) = the per-level kernels' V-cycle followed by ``_norms``, from a nonzero guess, with
-    an inactive world left alone. 66 x 66 coarsens to an odd 33 x 33."""
+    an inactive world left alone. 66 x 66 coarsens to an odd 33 x 33. ``coarse``: the levels below the finest
+    smoothed otherwise than it (``coarse_pre_smooth`` / ``coarse_post_smooth``)."""
     _global_blocks(monkeypatch)
-    psf = _batch(device, n, nworld=2, border=border, pre_smooth=pre, post_smooth=post)
+    cs = {} if coarse is None else {"coarse_pre_smooth": coarse[0], "coarse_post_smooth": coarse[1]}
+    psf = _batch(device, n, nworld=2, border=border, pre_smooth=pre, post_smooth=post, **cs)
     assert psf._block_level == 0 and psf._fused_norms and psf.num_levels >= 2
     psf._correction_scale = scale
     psf._active.assign(np.array([1, 0], dtype=np.int32))
@@ -1342,13 +1364,16 @@ def test_slice_vcycle_matches_the_per_level_vcycle(device, monkeypatch, n, borde
     np.testing.assert_allclose(b2_b[0], b2_l[0], rtol=1e-12)
 
 
-@pytest.mark.parametrize("n,border,scale", [((64, 48), "dirichlet", 1.0), ((66, 66), "neumann", 1.0),
-                                            ((64, 48), "dirichlet", 0.5)])
-def test_slice_vcycle_full_multigrid_start_is_the_per_level_one(device, monkeypatch, n, border, scale):
+@pytest.mark.parametrize("n,border,scale,coarse", [((64, 48), "dirichlet", 1.0, None), ((66, 66), "neumann", 1.0, None),
+                                                   ((64, 48), "dirichlet", 0.5, None), ((64, 48), "dirichlet", 1.0, (3, 1))])
+def test_slice_vcycle_full_multigrid_start_is_the_per_level_one(device, monkeypatch, n, border, scale, coarse):
     """The slice kernel's full-multigrid mode (one launch) = ``_full_multigrid`` through the per-level kernels, also
-    with a correction scale other than 1 (both prolong the coarser solution with it)."""
+    with a correction scale other than 1 (both prolong the coarser solution with it) and with the levels below the
+    finest smoothed otherwise (``coarse``)."""
     _global_blocks(monkeypatch)
-    psf = _batch(device, n, nworld=2, border=border)
+    cs = {} if coarse is None else {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": coarse[0],
+                                    "coarse_post_smooth": coarse[1]}
+    psf = _batch(device, n, nworld=2, border=border, **cs)
     assert psf._block_level == 0
     psf._correction_scale = scale
     psf._active.fill_(1)
@@ -1575,6 +1600,43 @@ def test_grid_vcycle_is_the_per_level_launches(device, monkeypatch, cfg):
             np.testing.assert_array_equal(a[0], b[0])
 
 
+def test_grid_vcycle_is_left_out_when_the_coarse_levels_smooth_otherwise(monkeypatch):
+    """The grid V-cycle runs every level with the finest level's sweeps, so a solver whose coarse levels smooth
+    otherwise (``coarse_pre_smooth`` / ``coarse_post_smooth``) keeps to the per-level launches."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
+    monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
+    monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": 1 << 40, "cpu": 1 << 40})
+    mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
+    for coarse, grid in ((None, True), (1, True), (2, False)):
+        cfg = ls.PoissonConfig(num_theta=2, pre_smooth=1, post_smooth=1, coarse_pre_smooth=coarse,
+                               coarse_post_smooth=coarse)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), cfg, device=TEST_DEVICE)
+        assert (psf._grid is not None) == grid
+
+
+def test_more_smoothing_below_the_finest_level_shrinks_the_residual_faster(device):
+    """V(1,1) on the finest level with V(2,2) on the levels below it (``coarse_pre_smooth`` /
+    ``coarse_post_smooth``: a more accurate coarse-grid correction) leaves a smaller residual after the same V-cycles
+    than V(1,1) everywhere on the crowded map, and converges to spsolve's h."""
+    residuals = []
+    for coarse in (None, 2):
+        f = make(128, 2, ls.Footprint.go2(), device, pre_smooth=1, post_smooth=1, coarse_pre_smooth=coarse,
+                 coarse_post_smooth=coarse, tolerance=1e-13, max_cycles=6).solve(crowded_map(), (0.0, 0.0))
+        assert f.diagnostics.cycles == 6 and not f.converged and not f.diagnostics.fallback
+        residuals.append(f.diagnostics.residual)
+    assert residuals[1] < 0.8 * residuals[0], residuals
+    f = make(128, 2, ls.Footprint.go2(), device, pre_smooth=1, post_smooth=1, coarse_pre_smooth=2,
+             coarse_post_smooth=2).solve(crowded_map(), (0.0, 0.0))
+    assert f.converged and not f.diagnostics.fallback
+    phi, h = f.clearance.numpy().copy(), f.values.numpy().copy()
+    for k in range(2):
+        A, b = reference_system(phi[k], *reference_flux_forcing(phi[k])[:2])
+        ref = spla.spsolve(A.tocsc(), b).reshape(phi[k].shape)
+        assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-5
+
+
 def test_block_vcycle_in_shared_memory_is_the_global_scratch_one(device, monkeypatch):
     """CUDA: the block V-cycle with its levels' u and b in shared memory (``_BLOCK_SHARED``) gives the bits of the
     one in global scratch: whole solves, cold and warm, two worlds, V(1,1) and V(2,2)."""
@@ -1729,7 +1791,9 @@ def test_boundary_sweep_lanes_with_worlds_of_different_boundary_counts(device):
 
 
 @pytest.mark.cpu_only("cpu_threads is a CPU feature (one thread per group of slices); CUDA ignores it")
-@pytest.mark.parametrize("cfg", [{}, {"solver": "sor"}, {"border": "neumann", "pre_smooth": 1, "post_smooth": 3}])
+@pytest.mark.parametrize("cfg", [{}, {"solver": "sor"}, {"border": "neumann", "pre_smooth": 1, "post_smooth": 3},
+                                 {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 2,
+                                  "coarse_post_smooth": 3}])
 def test_cpu_threads_give_the_same_solves(cfg, monkeypatch):
     """cpu_threads > 1 (each thread on its own slices) = one thread: the same cycles, h, dh/dt, clearance and packed
     derivatives, for two worlds over cold and warm frames, also through the tile smoother (serialised on the CPU)

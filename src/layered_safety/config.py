@@ -568,6 +568,11 @@ class PoissonConfig:
     dispatch)."""
     post_smooth: int | None = None
     """Multigrid post-smoothing sweeps per level. None: the device's default, as ``pre_smooth``."""
+    coarse_pre_smooth: int | None = None
+    """Multigrid pre-smoothing sweeps on every level below the finest (the coarsest level gets its own SOR sweeps).
+    None: the finest level's ``pre_smooth`` (as the device default fills it in; ``smoothing_for``)."""
+    coarse_post_smooth: int | None = None
+    """Multigrid post-smoothing sweeps on every level below the finest. None: the finest level's ``post_smooth``."""
     max_cycles: int = 200
     """Most multigrid V-cycles of one solve (``max_sweeps`` also applies)."""
     max_skipped_checks: int = 8
@@ -614,12 +619,15 @@ class PoissonConfig:
             _require(int(v) == v and v >= 1, f"PoissonConfig.{name} must be an integer >= 1, got {v!r}")
         _require(int(self.max_skipped_checks) == self.max_skipped_checks and self.max_skipped_checks >= 0,
                  f"PoissonConfig.max_skipped_checks must be an integer >= 0, got {self.max_skipped_checks!r}")
-        for name in ("pre_smooth", "post_smooth"):
+        for name in ("pre_smooth", "post_smooth", "coarse_pre_smooth", "coarse_post_smooth"):
             v = getattr(self, name)
             _require(v is None or (int(v) == v and v >= 0),
                      f"PoissonConfig.{name} must be None or an integer >= 0, got {v!r}")
         _require(self.pre_smooth is None or self.post_smooth is None or self.pre_smooth + self.post_smooth >= 1,
                  "PoissonConfig: pre_smooth + post_smooth must be >= 1")
+        _require(self.coarse_pre_smooth is None or self.coarse_post_smooth is None
+                 or self.coarse_pre_smooth + self.coarse_post_smooth >= 1,
+                 "PoissonConfig: coarse_pre_smooth + coarse_post_smooth must be >= 1")
         _require(self.omega is None or (math.isfinite(self.omega) and 0 < self.omega < 2),
                  f"PoissonConfig.omega must be None or lie in (0, 2), got {self.omega!r}")
         _require(self.dhdt_time_constant is None or (math.isfinite(self.dhdt_time_constant)
@@ -638,8 +646,15 @@ class PoissonConfig:
         return dataclasses.replace(self, **changes)
 
     def smoothing_for(self, is_cuda: bool) -> "PoissonConfig":
-        """This config with ``pre_smooth`` / ``post_smooth`` set: those left None take the device's default, 1 on
-        CUDA, 2 on the CPU (what a solver on that device runs; ``PoissonSafetyFunction.config``)."""
+        """This config with every smoothing count set (what a solver on that device runs;
+        ``PoissonSafetyFunction.config``): ``pre_smooth`` / ``post_smooth`` left None take the device's default,
+        1 on CUDA, 2 on the CPU; ``coarse_pre_smooth`` / ``coarse_post_smooth`` left None take the finest level's."""
         default = 1 if is_cuda else 2
-        return self.replace(pre_smooth=default if self.pre_smooth is None else self.pre_smooth,
-                            post_smooth=default if self.post_smooth is None else self.post_smooth)
+        pre = default if self.pre_smooth is None else self.pre_smooth
+        post = default if self.post_smooth is None else self.post_smooth
+        coarse_pre = pre if self.coarse_pre_smooth is None else self.coarse_pre_smooth
+        coarse_post = post if self.coarse_post_smooth is None else self.coarse_post_smooth
+        if coarse_pre + coarse_post == 0:  # (pre_smooth + post_smooth >= 1 holds for the finest level only)
+            raise ConfigError("PoissonConfig: coarse_pre_smooth + coarse_post_smooth must be >= 1")
+        return self.replace(pre_smooth=pre, post_smooth=post, coarse_pre_smooth=coarse_pre,
+                            coarse_post_smooth=coarse_post)

@@ -304,6 +304,8 @@ _PACKED_TILE_MIN_CELLS = 128 * 128
 """Packed tiles (``_PACKED_TILES``) only on the per-cell levels of at least this many cells a slice: below it
 (120 x 120 and 60 x 60 at 120 x 120 x 18) a tile launch has too few blocks to hide its passes' latency and the
 per-cell launches are as fast or faster (see ``_PACKED_TILES``)."""
+_PACKED_TILE_MIN_COARSE_CELLS = None
+"""The same threshold for the levels below the finest (None: ``_PACKED_TILE_MIN_CELLS``)."""
 _TILE = 16
 """Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps + 2)^2 region)."""
 _TILE_BLOCK_DIM = 256
@@ -553,7 +555,7 @@ class PoissonSafetyFunction:
         # Per-cell levels on packed rows smoothed by packed tiles (see _PACKED_TILES) ping-pong between u and u2.
         self._packed_tile = _PACKED_TILES["cuda" if dev.is_cuda else "cpu"] if not self._cpu_rows else 0
         if self._packed_tile and not all(kpois.packed_tile_fits(sw, self._packed_tile, _PACKED_TILE_BLOCK_DIM)
-                                         for sw in (cfg.pre_smooth, cfg.post_smooth)):
+                                         for sw in self._smoothing_counts()):
             self._packed_tile = 0  # too many sweeps for a tile's region in shared memory: the per-cell launches
         self._packed_tile_scratch = None
         self._tiled_levels = set()
@@ -561,16 +563,19 @@ class PoissonSafetyFunction:
         self._no_packed = (wp.zeros((1, 1, 1), dtype=wp.vec4d, device=dev), wp.zeros((1, 1, 1), dtype=wp.float64,
                                                                                       device=dev))
         if self._packed_tile:
+            coarse_min = _PACKED_TILE_MIN_COARSE_CELLS
+            coarse_min = _PACKED_TILE_MIN_CELLS if coarse_min is None else coarse_min
             self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1]) if lev.packed is not None
-                                  and lev.nx * lev.ny >= _PACKED_TILE_MIN_CELLS}
+                                  and lev.nx * lev.ny >= (coarse_min if li else _PACKED_TILE_MIN_CELLS)}
         if self._tiled_levels:
             for li in self._tiled_levels:
                 lev = self._levels[li]
                 if lev.u2 is None:
                     lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
-            for sweeps in {cfg.pre_smooth, cfg.post_smooth}:  # the kernels exist from here on
+            counts = {sw for li in self._tiled_levels for sw in self._smoothing(li)}
+            for sweeps in counts:  # the kernels exist from here on
                 kpois.packed_tile_kernel(sweeps, self._packed_tile)
-            cells = max(kpois.packed_tile_cells(sw, self._packed_tile) for sw in (cfg.pre_smooth, cfg.post_smooth))
+            cells = max(kpois.packed_tile_cells(sw, self._packed_tile) for sw in counts)
             self._packed_tile_scratch = wp.zeros(1 if dev.is_cuda else 3 * cells, dtype=wp.float64, device=dev)
         # The CPU's V-cycle a slice at a time adds each slice's norms at its end.
         self._fused_norms = self._fused_norms or self._slice_norms
@@ -640,6 +645,7 @@ class PoissonSafetyFunction:
         top = self._levels[0]
         if not (limit and self.nworld * cfg.num_theta * top.nx * top.ny <= limit and cfg.solver == "multigrid"
                 and self._gcr is None and not self._tile_smoother and bl is not None and 0 < bl <= kpois.GRID_LEVELS
+                and self._smoothing(0) == self._smoothing(1)
                 and all(lev.packed is not None for lev in self._levels[:bl])):
             return None
         # the block level's rows are in the block scratch (not read from here)
@@ -1293,6 +1299,16 @@ class PoissonSafetyFunction:
         else:
             wp.launch(kpois.check_convergence, dim=1, device=self.device, inputs=inputs, outputs=outputs)
 
+    def _smoothing(self, li: int) -> tuple[int, int]:
+        """(pre, post) smoothing sweeps of level ``li``: ``pre_smooth`` / ``post_smooth`` on the finest level,
+        ``coarse_pre_smooth`` / ``coarse_post_smooth`` below it."""
+        cfg = self.config
+        return (cfg.pre_smooth, cfg.post_smooth) if li == 0 else (cfg.coarse_pre_smooth, cfg.coarse_post_smooth)
+
+    def _smoothing_counts(self) -> set:
+        """Every smoothing count a level of this solver runs."""
+        return {*self._smoothing(0), *self._smoothing(1)}
+
     def _slice_vcycle_from(self, li: int) -> bool:
         """Whether the CPU's V-cycle from level ``li`` down is ``_slice_vcycle``'s one launch (``_CPU_SLICE_VCYCLE``:
         the row kernels, every level from ``li`` packed)."""
@@ -1419,6 +1435,7 @@ class PoissonSafetyFunction:
         (default: never skipped)."""
         cfg = self.config
         lev = self._levels[li]
+        pre, post = self._smoothing(li)
         if li == self._block_level:
             self._block_vcycle(li, norms)
             return
@@ -1427,9 +1444,9 @@ class PoissonSafetyFunction:
             return
         coarse = self._levels[li + 1]
         if self._tile_smoother and li == 0:  # u -> u2 (pre-smoothed, residual restricted) -> u (+ correction, smoothed)
-            self._smooth_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, None, coarse=coarse)
+            self._smooth_tiles(lev, pre, lev.u, lev.u2, None, coarse=coarse)
             self._vcycle(li + 1)
-            self._smooth_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse.u, norms=norms)
+            self._smooth_tiles(lev, post, lev.u2, lev.u, coarse.u, norms=norms)
             return
         if self._slice_vcycle_from(li):
             self._slice_vcycle(li, norms, skip)  # the whole V-cycle a slice at a time
@@ -1437,26 +1454,26 @@ class PoissonSafetyFunction:
         if self._cpu_rows and lev.packed is not None and _CPU_FUSED_STEPS:  # each step a slice at a time
             n, K, dev, om = self.nworld, cfg.num_theta, self.device, wp.float64(self._smooth_omega)
             wp.launch(kpois.smooth_restrict_slices_packed, dim=(n, K), device=dev,
-                      inputs=[cfg.pre_smooth, om, lev.regular, *lev.packed, lev.rhs, self._active],
+                      inputs=[pre, om, lev.regular, *lev.packed, lev.rhs, self._active],
                       outputs=[lev.u, coarse.rhs, coarse.u])
             self._vcycle(li + 1)
             wp.launch(kpois.prolong_smooth_slices_packed, dim=(n, K), device=dev,
-                      inputs=[wp.float64(self._correction_scale), coarse.u, self._dirichlet, cfg.post_smooth, om,
+                      inputs=[wp.float64(self._correction_scale), coarse.u, self._dirichlet, post, om,
                               lev.regular, *lev.packed, lev.rhs, self._active], outputs=[lev.u])
             return
         if li in self._tiled_levels:  # u -> u2 (smoothed, restricted) -> u (+ correction, smoothed)
-            self._packed_tiles(lev, cfg.pre_smooth, lev.u, lev.u2, coarse, restrict=True)
+            self._packed_tiles(lev, pre, lev.u, lev.u2, coarse, restrict=True)
             self._vcycle(li + 1)
-            self._packed_tiles(lev, cfg.post_smooth, lev.u2, lev.u, coarse, restrict=False)
+            self._packed_tiles(lev, post, lev.u2, lev.u, coarse, restrict=False)
             return
-        self._relax(lev, cfg.pre_smooth, self._smooth_omega)
+        self._relax(lev, pre, self._smooth_omega)
         self._restrict(lev, coarse)
         self._vcycle(li + 1)
-        if self._fused_prolong(lev) and cfg.post_smooth > 0:  # the prolongation inside the first sweep
-            self._relax(lev, cfg.post_smooth, self._smooth_omega, correction=coarse)
+        if self._fused_prolong(lev) and post > 0:  # the prolongation inside the first sweep
+            self._relax(lev, post, self._smooth_omega, correction=coarse)
             return
         self._prolong(li)
-        self._relax(lev, cfg.post_smooth, self._smooth_omega)
+        self._relax(lev, post, self._smooth_omega)
 
     def _slice_vcycle(self, li: int, norms: bool = False, skip=None) -> None:
         """One V-cycle from level ``li`` down in one launch of a thread a slice (``kernels.poisson.vcycle_slices_packed``;
@@ -1469,7 +1486,8 @@ class PoissonSafetyFunction:
             structs = [_cell_level(lev, self._no_packed) for lev in self._levels]
             self._row_levels = (key, wp.array(structs, dtype=kpois.CellLevel, device=self.device))
         wp.launch(kpois.vcycle_slices_packed, dim=(self.nworld, cfg.num_theta), device=self.device,
-                  inputs=[li, cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps, wp.float64(self._smooth_omega),
+                  inputs=[li, cfg.pre_smooth, cfg.post_smooth, cfg.coarse_pre_smooth, cfg.coarse_post_smooth,
+                          self._coarsest_sweeps, wp.float64(self._smooth_omega),
                           wp.float64(last.omega), wp.float64(self._correction_scale), self._row_levels[1],
                           self._dirichlet, self._active, int(norms), wp.float64(cfg.min_fraction),
                           self._levels[0].phi, self._off_cells, self._off_count, int(_CPU_NATIVE_OFF_MASK),
@@ -1524,7 +1542,8 @@ class PoissonSafetyFunction:
         with self._tile_launch_guard():
             wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=self._slice_block_dim,
                             device=self.device,
-                            inputs=[1, int(fmg), cfg.pre_smooth, cfg.post_smooth, self._coarsest_sweeps,
+                            inputs=[1, int(fmg), *self._smoothing(li), cfg.coarse_pre_smooth, cfg.coarse_post_smooth,
+                                    self._coarsest_sweeps,
                                     wp.float64(self._smooth_omega), wp.float64(last.omega),
                                     wp.float64(self._correction_scale), int(norms), lev.rhs, self._dirichlet, self._active, *self._block_scratch],
                             outputs=[lev.u, self._slice_norm_parts])
