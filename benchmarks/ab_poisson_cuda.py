@@ -12,11 +12,11 @@ Variants of the committed code, switched at run time through module knobs (no fi
   coarse8    at most 8 coarsest-level sweeps (the default before 2026-12-13 12:50 UTC; now 4)
   gcr        PoissonConfig(acceleration="gcr"): each cycle one GCR(4) iteration preconditioned by the V-cycle
   s11, s12, s21  1 + 1 / 1 + 2 / 2 + 1 smoothing sweeps
-  cs1, cs2, cs3  1 + 1 / 2 + 2 / 3 + 3 smoothing sweeps on the levels below the finest
-             (PoissonConfig.coarse_pre_smooth/coarse_post_smooth; default: the finest level's); s11cs2: 1 + 1 on the
-             finest, 2 + 2 below (the CPU's); cs2t: cs2 with packed tiles on the coarse levels from 50^2 cells a slice
-             (poisson._PACKED_TILE_MIN_COARSE_CELLS: 120^2's 60^2 level), t1: those tiles alone; cs2c8, cs2tc8: with
-             at most 8 coarsest sweeps
+  cs1, cs2, cs3  1 + 1 / 2 + 2 / 3 + 3 smoothing sweeps on the levels below the finest (cs12 / cs21: 1 + 2 /
+             2 + 1; PoissonConfig.coarse_pre_smooth/coarse_post_smooth; default: the finest level's); s11cs2 /
+             s11cs12: 1 + 1 on the finest, 2 + 2 / 1 + 2 below; cs2t: cs2 with packed tiles on the coarse levels
+             from 50^2 cells a slice (poisson._PACKED_TILE_MIN_COARSE_CELLS: 120^2's 60^2 level), t1: those tiles
+             alone; cs2c8, cs2tc8: with at most 8 coarsest sweeps
   s22, s3    2 + 2 / 3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default: the device's, 1 + 1 on
              CUDA since 2026-12-13 22:40 UTC, 2 + 2 before)
   unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
@@ -96,6 +96,9 @@ VARIANTS = {"default": {},
             "cs2": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2}},
             "cs3": {"config": {"coarse_pre_smooth": 3, "coarse_post_smooth": 3}},
             "cs1": {"config": {"coarse_pre_smooth": 1, "coarse_post_smooth": 1}},
+            "cs12": {"config": {"coarse_pre_smooth": 1, "coarse_post_smooth": 2}},
+            "cs21": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 1}},
+            "s11cs12": {"config": {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 1, "coarse_post_smooth": 2}},
             "s11cs2": {"config": {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 2, "coarse_post_smooth": 2}},
             "cs2t": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2},
                      "_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50},
