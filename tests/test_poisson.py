@@ -8,6 +8,7 @@ import numpy as np
 import pytest
 import scipy.sparse as sp
 import scipy.sparse.linalg as spla
+import warp as wp
 
 import layered_safety as ls
 from layered_safety.errors import ConfigError, InputShapeError, SolverError, TimestampError
@@ -684,27 +685,27 @@ def test_a_stale_skip_count_never_skips_the_initial_residual(device):
 
 
 def test_smoothing_sweeps_left_to_the_device_are_fixed_by_the_solver(device):
-    """pre_smooth / post_smooth None (the default): V(1,1) on CUDA, V(2,2) on the CPU, filled in as the solver's
-    own config (the caller's is left as it was); a value given is kept, also beside a None."""
+    """Smoothing counts left None (the default) are filled in as the solver's own config (the caller's is left as it
+    was): V(1,1) on the finest level on both devices, below it the finest level's on CUDA and V(2,2) on the CPU; a
+    value given is kept, also beside a None."""
     cfg = ls.PoissonConfig(num_theta=2)
-    assert cfg.pre_smooth is None and cfg.post_smooth is None
-    assert (cfg.smoothing_for(True).pre_smooth, cfg.smoothing_for(True).post_smooth) == (1, 1)
-    assert (cfg.smoothing_for(False).pre_smooth, cfg.smoothing_for(False).post_smooth) == (2, 2)
-    one = ls.PoissonConfig(pre_smooth=0).smoothing_for(True)
-    assert (one.pre_smooth, one.post_smooth) == (0, 1)
-    assert (one.coarse_pre_smooth, one.coarse_post_smooth) == (0, 1)  # None: the finest level's
-    coarse = ls.PoissonConfig(pre_smooth=1, post_smooth=0, coarse_post_smooth=3).smoothing_for(False)
-    assert (coarse.pre_smooth, coarse.post_smooth, coarse.coarse_pre_smooth, coarse.coarse_post_smooth) == (1, 0, 1, 3)
+    assert cfg.pre_smooth is None and cfg.post_smooth is None and cfg.coarse_pre_smooth is None
+    counts = lambda c: (c.pre_smooth, c.post_smooth, c.coarse_pre_smooth, c.coarse_post_smooth)  # noqa: E731
+    assert counts(cfg.smoothing_for(True)) == (1, 1, 1, 1)
+    assert counts(cfg.smoothing_for(False)) == (1, 1, 2, 2)
+    assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(True)) == (0, 1, 0, 1)  # CUDA: the finest level's
+    assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(False)) == (0, 1, 2, 2)
+    coarse = ls.PoissonConfig(pre_smooth=1, post_smooth=0, coarse_post_smooth=3).smoothing_for(True)
+    assert counts(coarse) == (1, 0, 1, 3)
     with pytest.raises(ConfigError):  # the coarse levels' sweeps as filled in must not be zero
         ls.PoissonConfig(pre_smooth=0, post_smooth=1, coarse_post_smooth=0).smoothing_for(True)
     psf = make(32, 2, device=device)
-    sweeps = 1 if psf.device.is_cuda else 2
-    assert (psf.config.pre_smooth, psf.config.post_smooth) == (sweeps, sweeps)
-    assert (psf.config.coarse_pre_smooth, psf.config.coarse_post_smooth) == (sweeps, sweeps)
+    coarse_sweeps = 1 if psf.device.is_cuda else 2
+    assert counts(psf.config) == (1, 1, coarse_sweeps, coarse_sweeps)
     field = psf.solve(random_map(np.random.default_rng(3), 32), (0.0, 0.0))
     # Each V-cycle (the full-multigrid start counts as one) adds its finest level's pre + post sweeps.
     d = field.diagnostics
-    assert field.converged and d.cycles > 1 and d.sweeps == d.cycles * 2 * sweeps
+    assert field.converged and d.cycles > 1 and d.sweeps == d.cycles * 2
 
 
 def test_max_skipped_checks_is_validated():
@@ -1581,8 +1582,10 @@ def test_grid_vcycle_is_the_per_level_launches(device, monkeypatch, cfg):
     for grid in (False, True):
         monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": (1 << 40) * grid, "cpu": (1 << 40) * grid})
         mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
-        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
-                                       device=device, nworld=2)
+        # (the grid V-cycle smooths every level as the finest: the CPU's default below it is otherwise)
+        pc = ls.PoissonConfig(num_theta=2, **cfg).smoothing_for(wp.get_device(device).is_cuda)
+        pc = pc.replace(coarse_pre_smooth=pc.pre_smooth, coarse_post_smooth=pc.post_smooth)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), pc, device=device, nworld=2)
         assert (psf._grid is not None) == grid and psf._block_level == 3
         rng = np.random.default_rng(9)
         maps = np.stack([random_map(rng, 72, blobs=3 + 4 * w)[:56, :72] for w in range(2)]).astype(np.float32)
@@ -1609,7 +1612,7 @@ def test_grid_vcycle_is_left_out_when_the_coarse_levels_smooth_otherwise(monkeyp
     monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
     monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": 1 << 40, "cpu": 1 << 40})
     mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
-    for coarse, grid in ((None, True), (1, True), (2, False)):
+    for coarse, grid in ((None, wp.get_device(TEST_DEVICE).is_cuda), (1, True), (2, False)):
         cfg = ls.PoissonConfig(num_theta=2, pre_smooth=1, post_smooth=1, coarse_pre_smooth=coarse,
                                coarse_post_smooth=coarse)
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), cfg, device=TEST_DEVICE)
@@ -1621,7 +1624,7 @@ def test_more_smoothing_below_the_finest_level_shrinks_the_residual_faster(devic
     ``coarse_post_smooth``: a more accurate coarse-grid correction) leaves a smaller residual after the same V-cycles
     than V(1,1) everywhere on the crowded map, and converges to spsolve's h."""
     residuals = []
-    for coarse in (None, 2):
+    for coarse in (1, 2):
         f = make(128, 2, ls.Footprint.go2(), device, pre_smooth=1, post_smooth=1, coarse_pre_smooth=coarse,
                  coarse_post_smooth=coarse, tolerance=1e-13, max_cycles=6).solve(crowded_map(), (0.0, 0.0))
         assert f.diagnostics.cycles == 6 and not f.converged and not f.diagnostics.fallback

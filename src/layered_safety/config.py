@@ -559,20 +559,24 @@ class PoissonConfig:
     check_every: int = 20
     """SOR sweeps between two residual checks."""
     pre_smooth: int | None = None
-    """Multigrid pre-smoothing red-black Gauss-Seidel sweeps per level. None: the device's default
-    (``smoothing_for``), V(1,1) on CUDA and V(2,2) on the CPU (the faster with ``cpu_threads=2``, the setting that
-    meets the CPU's 50 ms; on one CPU thread V(1,1) is ~3 % faster). Measured 2026-12-13 on the bench sequence (20 k
-    points): V(1,1) takes 8 V-cycles a frame instead of 6 and is faster on CUDA (H100 frame graph 1.10 vs 1.12 ms at
-    120 x 120 x 18, 3.64 vs 3.89 ms at 256 x 256 x 32, 19.2 vs 21.3 ms at 512 x 512 x 64) and on one CPU thread
-    (63.6 vs 65.6 ms), slower with ``cpu_threads=2`` (59.9 vs 55.4 ms; each V-cycle's launches pay the shards'
-    dispatch)."""
+    """Multigrid pre-smoothing red-black Gauss-Seidel sweeps on the finest level. None: the device's default
+    (``smoothing_for``): 1 (V(1,1) on the finest level) on CUDA and on the CPU. Measured 2026-12-13 on the bench
+    sequence (20 k points): V(1,1) everywhere takes 8 V-cycles a frame instead of 6 and is faster than V(2,2) on CUDA
+    (H100 frame graph 1.10 vs 1.12 ms at 120 x 120 x 18, 3.64 vs 3.89 ms at 256 x 256 x 32, 19.2 vs 21.3 ms at
+    512 x 512 x 64); see ``coarse_pre_smooth`` for the CPU."""
     post_smooth: int | None = None
-    """Multigrid post-smoothing sweeps per level. None: the device's default, as ``pre_smooth``."""
+    """Multigrid post-smoothing sweeps on the finest level. None: the device's default, as ``pre_smooth``."""
     coarse_pre_smooth: int | None = None
     """Multigrid pre-smoothing sweeps on every level below the finest (the coarsest level gets its own SOR sweeps).
-    None: the finest level's ``pre_smooth`` (as the device default fills it in; ``smoothing_for``)."""
+    None: the device's default (``smoothing_for``): 2 on the CPU, the finest level's on CUDA. More smoothing below
+    the finest level makes the coarse-grid correction more accurate: V(1,1) on the finest level with V(2,2) below
+    takes 7 V-cycles a frame on the bench sequence at 120 x 120 x 18 (warm and cold) instead of 8 / 8-9 for V(1,1)
+    everywhere, at little cost where the coarse levels are cheap (the CPU: interleaved frames, one thread, 49.1-49.4
+    vs 50.8-51.5 ms for V(2,2) everywhere and 50.8-51.0 ms for V(1,1) everywhere; two threads 32.3-34.0 vs
+    33.3-35.3 ms; 2026-12-14)."""
     coarse_post_smooth: int | None = None
-    """Multigrid post-smoothing sweeps on every level below the finest. None: the finest level's ``post_smooth``."""
+    """Multigrid post-smoothing sweeps on every level below the finest. None: the device's default, as
+    ``coarse_pre_smooth``."""
     max_cycles: int = 200
     """Most multigrid V-cycles of one solve (``max_sweeps`` also applies)."""
     max_skipped_checks: int = 8
@@ -647,13 +651,14 @@ class PoissonConfig:
 
     def smoothing_for(self, is_cuda: bool) -> "PoissonConfig":
         """This config with every smoothing count set (what a solver on that device runs;
-        ``PoissonSafetyFunction.config``): ``pre_smooth`` / ``post_smooth`` left None take the device's default,
-        1 on CUDA, 2 on the CPU; ``coarse_pre_smooth`` / ``coarse_post_smooth`` left None take the finest level's."""
-        default = 1 if is_cuda else 2
-        pre = default if self.pre_smooth is None else self.pre_smooth
-        post = default if self.post_smooth is None else self.post_smooth
-        coarse_pre = pre if self.coarse_pre_smooth is None else self.coarse_pre_smooth
-        coarse_post = post if self.coarse_post_smooth is None else self.coarse_post_smooth
+        ``PoissonSafetyFunction.config``): ``pre_smooth`` / ``post_smooth`` left None take the device's default
+        (1), ``coarse_pre_smooth`` / ``coarse_post_smooth`` left None the device's default for the levels below the
+        finest (the CPU: 2; CUDA: the finest level's count)."""
+        pre = 1 if self.pre_smooth is None else self.pre_smooth
+        post = 1 if self.post_smooth is None else self.post_smooth
+        coarse_pre, coarse_post = (pre, post) if is_cuda else (2, 2)
+        coarse_pre = coarse_pre if self.coarse_pre_smooth is None else self.coarse_pre_smooth
+        coarse_post = coarse_post if self.coarse_post_smooth is None else self.coarse_post_smooth
         if coarse_pre + coarse_post == 0:  # (pre_smooth + post_smooth >= 1 holds for the finest level only)
             raise ConfigError("PoissonConfig: coarse_pre_smooth + coarse_post_smooth must be >= 1")
         return self.replace(pre_smooth=pre, post_smooth=post, coarse_pre_smooth=coarse_pre,

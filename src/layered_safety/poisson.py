@@ -141,7 +141,8 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   ``_REDUCE_BLOCKS_PER_SM`` blocks an SM, each thread adding its cells in a fixed order, and the kernels whose
   heavy path is rare (a cut cell's row beside plain cells) are built with a register cap
   (``kernels.poisson.CAPPED_REGISTERS``), so an SM holds enough threads to hide the plain cells' loads; CUDA smooths
-  with V(1,1), the CPU with V(2,2) (``PoissonConfig.pre_smooth`` / ``post_smooth`` None).
+  with V(1,1), the CPU with V(1,1) on the finest level and V(2,2) below it (``PoissonConfig.pre_smooth`` /
+  ``post_smooth`` / ``coarse_pre_smooth`` / ``coarse_post_smooth`` None).
 
 The convergence loop is a ``wp.capture_while`` on a device flag (checked on the host each V-cycle on the CPU).
 
