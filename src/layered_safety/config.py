@@ -573,7 +573,11 @@ class PoissonConfig:
     takes 7 V-cycles a frame on the bench sequence at 120 x 120 x 18 (warm and cold) instead of 8 / 8-9 for V(1,1)
     everywhere, at little cost where the coarse levels are cheap (the CPU: interleaved frames, one thread, 49.1-49.4
     vs 50.8-51.5 ms for V(2,2) everywhere and 50.8-51.0 ms for V(1,1) everywhere; two threads 32.3-34.0 vs
-    33.3-35.3 ms; 2026-12-14)."""
+    33.3-35.3 ms; 2026-12-14). On CUDA, where a coarse level's sweep costs a launch like the finest's, no setting
+    won at every size (H100 frame graphs, 2026-12-14, benchmarks/RESULTS.md): 2 + 2 below the finest level with
+    packed tiles on its 60^2 level gave 0.98 / 1.05 ms warm / cold at 120 x 120 x 18 against 0.97 / 1.11 ms, 1 + 2
+    with those tiles 0.94 / 1.10 ms, 2.99 against 3.11 ms warm at 256 x 256 x 32 but 15.9 against 15.3 ms at
+    512 x 512 x 64, so CUDA keeps the finest level's counts."""
     coarse_post_smooth: int | None = None
     """Multigrid post-smoothing sweeps on every level below the finest. None: the device's default, as
     ``coarse_pre_smooth``."""

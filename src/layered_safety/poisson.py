@@ -306,7 +306,9 @@ _PACKED_TILE_MIN_CELLS = 128 * 128
 (120 x 120 and 60 x 60 at 120 x 120 x 18) a tile launch has too few blocks to hide its passes' latency and the
 per-cell launches are as fast or faster (see ``_PACKED_TILES``)."""
 _PACKED_TILE_MIN_COARSE_CELLS = None
-"""The same threshold for the levels below the finest (None: ``_PACKED_TILE_MIN_CELLS``)."""
+"""The same threshold for the levels below the finest (None: ``_PACKED_TILE_MIN_CELLS``). From 50^2 (120 x 120's
+60 x 60 level) with 2 + 2 sweeps there, H100, 2026-12-14: 0.981 against 1.011 ms for the per-cell launches at
+120 x 120 x 18 (and 0.972 ms for the default's 1 + 1 without tiles); see ``PoissonConfig.coarse_pre_smooth``."""
 _TILE = 16
 """Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps + 2)^2 region)."""
 _TILE_BLOCK_DIM = 256
