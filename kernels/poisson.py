@@ -2948,8 +2948,8 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
             return
         flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
         r2, b2 = slice_vcycle_body(cycles, fmg, pre_smooth, post_smooth, coarse_pre_smooth, coarse_post_smooth,
-                                   coarse_sweeps, smooth_omega, coarse_omega, correction_scale, norms, rhs, dirichlet, r_s, d_s, u_s, b_s, u_out, w, k, lane,
-                                   wp.block_dim(), flag)
+                                   coarse_sweeps, smooth_omega, coarse_omega, correction_scale, norms, rhs, dirichlet,
+                                   r_s, d_s, u_s, b_s, u_out, w, k, lane, wp.block_dim(), flag)
         if norms == 1:  # this slice's sums; reduce_norms adds the slices in a fixed order
             wp.tile_store(norm_parts_out[w, k], wp.tile_sum(wp.tile(r2)), offset=0)
             wp.tile_store(norm_parts_out[w, k], wp.tile_sum(wp.tile(b2)), offset=1)
