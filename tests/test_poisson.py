@@ -686,15 +686,17 @@ def test_a_stale_skip_count_never_skips_the_initial_residual(device):
 
 def test_smoothing_sweeps_left_to_the_device_are_fixed_by_the_solver(device):
     """Smoothing counts left None (the default) are filled in as the solver's own config (the caller's is left as it
-    was): V(1,1) on the finest level on both devices, below it the finest level's on CUDA and V(2,2) on the CPU; a
-    value given is kept, also beside a None."""
+    was): V(1,1) on the finest level on both devices, below it the finest level's on CUDA and V(2,2) on the CPU
+    unless the finest level's were given; a value given is kept, also beside a None."""
     cfg = ls.PoissonConfig(num_theta=2)
     assert cfg.pre_smooth is None and cfg.post_smooth is None and cfg.coarse_pre_smooth is None
     counts = lambda c: (c.pre_smooth, c.post_smooth, c.coarse_pre_smooth, c.coarse_post_smooth)  # noqa: E731
     assert counts(cfg.smoothing_for(True)) == (1, 1, 1, 1)
     assert counts(cfg.smoothing_for(False)) == (1, 1, 2, 2)
     assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(True)) == (0, 1, 0, 1)  # CUDA: the finest level's
-    assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(False)) == (0, 1, 2, 2)
+    # the CPU: a count given for the finest level serves the levels below it too, one left None takes 2 there
+    assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(False)) == (0, 1, 0, 2)
+    assert counts(ls.PoissonConfig(pre_smooth=3, post_smooth=3).smoothing_for(False)) == (3, 3, 3, 3)
     coarse = ls.PoissonConfig(pre_smooth=1, post_smooth=0, coarse_post_smooth=3).smoothing_for(True)
     assert counts(coarse) == (1, 0, 1, 3)
     with pytest.raises(ConfigError):  # the coarse levels' sweeps as filled in must not be zero
@@ -1612,9 +1614,11 @@ def test_grid_vcycle_is_left_out_when_the_coarse_levels_smooth_otherwise(monkeyp
     monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
     monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": 1 << 40, "cpu": 1 << 40})
     mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
-    for coarse, grid in ((None, wp.get_device(TEST_DEVICE).is_cuda), (1, True), (2, False)):
-        cfg = ls.PoissonConfig(num_theta=2, pre_smooth=1, post_smooth=1, coarse_pre_smooth=coarse,
-                               coarse_post_smooth=coarse)
+    ones = {"pre_smooth": 1, "post_smooth": 1}
+    for counts, grid in (({}, wp.get_device(TEST_DEVICE).is_cuda), (ones, True),
+                         ({**ones, "coarse_pre_smooth": 1, "coarse_post_smooth": 1}, True),
+                         ({**ones, "coarse_pre_smooth": 2, "coarse_post_smooth": 2}, False)):
+        cfg = ls.PoissonConfig(num_theta=2, **counts)
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), cfg, device=TEST_DEVICE)
         assert (psf._grid is not None) == grid
 

@@ -568,10 +568,10 @@ class PoissonConfig:
     """Multigrid post-smoothing sweeps on the finest level. None: the device's default, as ``pre_smooth``."""
     coarse_pre_smooth: int | None = None
     """Multigrid pre-smoothing sweeps on every level below the finest (the coarsest level gets its own SOR sweeps).
-    None: the device's default (``smoothing_for``): 2 on the CPU, the finest level's on CUDA. More smoothing below
-    the finest level makes the coarse-grid correction more accurate: V(1,1) on the finest level with V(2,2) below
-    takes 7 V-cycles a frame on the bench sequence at 120 x 120 x 18 (warm and cold) instead of 8 / 8-9 for V(1,1)
-    everywhere, at little cost where the coarse levels are cheap (the CPU: interleaved frames, one thread, 49.1-49.4
+    None: the finest level's ``pre_smooth`` where it is given, else the device's default (``smoothing_for``): 2 on
+    the CPU, the finest level's on CUDA. More smoothing below the finest level makes the coarse-grid correction
+    more accurate: V(1,1) on the finest level with V(2,2) below takes 7 V-cycles a frame on the bench sequence at
+    120 x 120 x 18 (warm and cold) instead of 8 / 8-9 for V(1,1) everywhere, at little cost where the coarse levels are cheap (the CPU: interleaved frames, one thread, 49.1-49.4
     vs 50.8-51.5 ms for V(2,2) everywhere and 50.8-51.0 ms for V(1,1) everywhere; two threads 32.3-34.0 vs
     33.3-35.3 ms; 2026-12-14). On CUDA, where a coarse level's sweep costs a launch like the finest's, no setting
     won at every size (H100 frame graphs, 2026-12-14, benchmarks/RESULTS.md): 2 + 2 below the finest level with
@@ -579,8 +579,8 @@ class PoissonConfig:
     with those tiles 0.94 / 1.10 ms, 2.99 against 3.11 ms warm at 256 x 256 x 32 but 15.9 against 15.3 ms at
     512 x 512 x 64, so CUDA keeps the finest level's counts."""
     coarse_post_smooth: int | None = None
-    """Multigrid post-smoothing sweeps on every level below the finest. None: the device's default, as
-    ``coarse_pre_smooth``."""
+    """Multigrid post-smoothing sweeps on every level below the finest. None: as ``coarse_pre_smooth`` (from
+    ``post_smooth``)."""
     max_cycles: int = 200
     """Most multigrid V-cycles of one solve (``max_sweeps`` also applies)."""
     max_skipped_checks: int = 8
@@ -656,13 +656,18 @@ class PoissonConfig:
     def smoothing_for(self, is_cuda: bool) -> "PoissonConfig":
         """This config with every smoothing count set (what a solver on that device runs;
         ``PoissonSafetyFunction.config``): ``pre_smooth`` / ``post_smooth`` left None take the device's default
-        (1), ``coarse_pre_smooth`` / ``coarse_post_smooth`` left None the device's default for the levels below the
-        finest (the CPU: 2; CUDA: the finest level's count)."""
+        (1); ``coarse_pre_smooth`` / ``coarse_post_smooth`` left None take the finest level's count where that was
+        given or the device is CUDA, else (the CPU with the finest level's count left None) 2."""
         pre = 1 if self.pre_smooth is None else self.pre_smooth
         post = 1 if self.post_smooth is None else self.post_smooth
-        coarse_pre, coarse_post = (pre, post) if is_cuda else (2, 2)
-        coarse_pre = coarse_pre if self.coarse_pre_smooth is None else self.coarse_pre_smooth
-        coarse_post = coarse_post if self.coarse_post_smooth is None else self.coarse_post_smooth
+
+        def below(coarse, given, finest):  # a count given for the finest level serves the levels below it too
+            if coarse is not None:
+                return coarse
+            return finest if is_cuda or given is not None else 2
+
+        coarse_pre = below(self.coarse_pre_smooth, self.pre_smooth, pre)
+        coarse_post = below(self.coarse_post_smooth, self.post_smooth, post)
         if coarse_pre + coarse_post == 0:  # (pre_smooth + post_smooth >= 1 holds for the finest level only)
             raise ConfigError("PoissonConfig: coarse_pre_smooth + coarse_post_smooth must be >= 1")
         return self.replace(pre_smooth=pre, post_smooth=post, coarse_pre_smooth=coarse_pre,
