@@ -980,6 +980,11 @@ def test_packed_tiles_need_their_region_to_fit_shared_memory(device, monkeypatch
                                        ls.PoissonConfig(num_theta=1, pre_smooth=pre, post_smooth=post), device=device)
         assert (psf._packed_tile == 32) == bool(psf._tiled_levels) == tiled
         assert all(lev.u2 is None for lev in psf._levels) != tiled
+    # each level by its own counts: 3 sweeps below the finest level leave only the finest one tiled
+    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(256, 256), resolution=RES), ls.Footprint.circle(0.0),
+                                   ls.PoissonConfig(num_theta=1, pre_smooth=1, post_smooth=1, coarse_pre_smooth=3,
+                                                    coarse_post_smooth=1), device=device)
+    assert psf._packed_tile == 32 and psf._tiled_levels == {0}
 
 
 def test_packed_tiles_serve_the_large_per_cell_levels_on_cuda(device):
@@ -1332,7 +1337,7 @@ def _global_blocks(monkeypatch, cells=1 << 30):
                                                             ((64, 48), "dirichlet", 0, 3, 0.5, None),
                                                             ((66, 66), "neumann", 3, 1, 1.0, None),
                                                             ((64, 48), "dirichlet", 1, 1, 1.0, (2, 2)),
-                                                            ((66, 66), "neumann", 2, 0, 1.0, (0, 3))])
+                                                            ((68, 68), "neumann", 2, 0, 1.0, (0, 3))])
 def test_slice_vcycle_matches_the_per_level_vcycle(device, monkeypatch, n, border, pre, post, scale, coarse):
     """The slice V-cycle (``slice_vcycle_kernel``: every level from the finest down in global scratch, one launch,
     its residual norms fused) = the per-level kernels' V-cycle followed by ``_norms``, from a nonzero guess, with
@@ -1341,7 +1346,7 @@ def test_slice_vcycle_matches_the_per_level_vcycle(device, monkeypatch, n, borde
     _global_blocks(monkeypatch)
     cs = {} if coarse is None else {"coarse_pre_smooth": coarse[0], "coarse_post_smooth": coarse[1]}
     psf = _batch(device, n, nworld=2, border=border, pre_smooth=pre, post_smooth=post, **cs)
-    assert psf._block_level == 0 and psf._fused_norms and psf.num_levels >= 2
+    assert psf._block_level == 0 and psf._fused_norms and psf.num_levels >= (3 if cs else 2)
     psf._correction_scale = scale
     psf._active.assign(np.array([1, 0], dtype=np.int32))
     lev = psf._levels[0]
@@ -1628,12 +1633,13 @@ def test_more_smoothing_below_the_finest_level_shrinks_the_residual_faster(devic
     ``coarse_post_smooth``: a more accurate coarse-grid correction) leaves a smaller residual after the same V-cycles
     than V(1,1) everywhere on the crowded map, and converges to spsolve's h."""
     residuals = []
-    for coarse in (1, 2):
-        f = make(128, 2, ls.Footprint.go2(), device, pre_smooth=1, post_smooth=1, coarse_pre_smooth=coarse,
+    for finest, coarse in ((1, 1), (1, 2), (2, 2)):
+        f = make(128, 2, ls.Footprint.go2(), device, pre_smooth=finest, post_smooth=finest, coarse_pre_smooth=coarse,
                  coarse_post_smooth=coarse, tolerance=1e-13, max_cycles=6).solve(crowded_map(), (0.0, 0.0))
         assert f.diagnostics.cycles == 6 and not f.converged and not f.diagnostics.fallback
         residuals.append(f.diagnostics.residual)
     assert residuals[1] < 0.8 * residuals[0], residuals
+    assert residuals[2] != residuals[1]  # (the finest level's counts stay its own)
     f = make(128, 2, ls.Footprint.go2(), device, pre_smooth=1, post_smooth=1, coarse_pre_smooth=2,
              coarse_post_smooth=2).solve(crowded_map(), (0.0, 0.0))
     assert f.converged and not f.diagnostics.fallback

@@ -176,7 +176,7 @@ from layered_safety.kernels import poisson as kpois
 
 from ._device import resolve_device
 from .config import MapConfig, PoissonConfig
-from .errors import ConfigError, InputShapeError, TimestampError
+from .errors import ConfigError, InputShapeError, SolverError, TimestampError
 from .field import SafetyField, _QueryCache
 from .footprint import Footprint
 
@@ -200,7 +200,7 @@ is one persistent launch (``kernels.poisson.grid_vcycle_kernel``: the per-level 
 barriers, every block resident) instead of ~20 launches; 0: never. The same passes, so the same V-cycles bit for bit
 (tested on the CPU, where it runs as one thread); its residual norms add the cells in another order (per block of its
 launch), so their last bits differ, and a solve whose residual lands within that rounding of the tolerance may stop a
-V-cycle apart."""
+V-cycle apart. Only where every level smooths with the finest level's counts (see ``_make_grid_vcycle``)."""
 _BLOCK_SHARED = True
 """The block V-cycle's u and b of every level in the block's shared memory (CUDA, where they fit
 ``kernels.poisson.BLOCK_SHARED_BYTES``) instead of global scratch (the packed rows stay there). H100, frame graph
@@ -306,9 +306,10 @@ _PACKED_TILE_MIN_CELLS = 128 * 128
 (120 x 120 and 60 x 60 at 120 x 120 x 18) a tile launch has too few blocks to hide its passes' latency and the
 per-cell launches are as fast or faster (see ``_PACKED_TILES``)."""
 _PACKED_TILE_MIN_COARSE_CELLS = None
-"""The same threshold for the levels below the finest (None: ``_PACKED_TILE_MIN_CELLS``). From 50^2 (120 x 120's
-60 x 60 level) with 2 + 2 sweeps there, H100, 2026-12-14: 0.981 against 1.011 ms for the per-cell launches at
-120 x 120 x 18 (and 0.972 ms for the default's 1 + 1 without tiles); see ``PoissonConfig.coarse_pre_smooth``."""
+"""The same threshold for the levels below the finest (None, the default: ``_PACKED_TILE_MIN_CELLS``). The A/B's
+``cs2t`` / ``cs12t`` set 50^2 (120 x 120's 60 x 60 level): with 2 + 2 sweeps there, H100, 2026-12-14, 0.981 against
+1.011 ms for the per-cell launches at 120 x 120 x 18 (0.972 ms for the default's 1 + 1 without tiles); see
+``PoissonConfig.coarse_pre_smooth``."""
 _TILE = 16
 """Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps + 2)^2 region)."""
 _TILE_BLOCK_DIM = 256
@@ -557,9 +558,6 @@ class PoissonSafetyFunction:
                                   wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.float64, device=dev))
         # Per-cell levels on packed rows smoothed by packed tiles (see _PACKED_TILES) ping-pong between u and u2.
         self._packed_tile = _PACKED_TILES["cuda" if dev.is_cuda else "cpu"] if not self._cpu_rows else 0
-        if self._packed_tile and not all(kpois.packed_tile_fits(sw, self._packed_tile, _PACKED_TILE_BLOCK_DIM)
-                                         for sw in self._smoothing_counts()):
-            self._packed_tile = 0  # too many sweeps for a tile's region in shared memory: the per-cell launches
         self._packed_tile_scratch = None
         self._tiled_levels = set()
         self._row_levels = None  # the CPU's levels as kernels.poisson.CellLevel structs (_slice_vcycle)
@@ -568,8 +566,13 @@ class PoissonSafetyFunction:
         if self._packed_tile:
             coarse_min = _PACKED_TILE_MIN_COARSE_CELLS
             coarse_min = _PACKED_TILE_MIN_CELLS if coarse_min is None else coarse_min
+            # (a level whose sweeps need a tile region larger than shared memory keeps its per-cell launches)
             self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1]) if lev.packed is not None
-                                  and lev.nx * lev.ny >= (coarse_min if li else _PACKED_TILE_MIN_CELLS)}
+                                  and lev.nx * lev.ny >= (coarse_min if li else _PACKED_TILE_MIN_CELLS)
+                                  and all(kpois.packed_tile_fits(sw, self._packed_tile, _PACKED_TILE_BLOCK_DIM)
+                                          for sw in self._smoothing(li))}
+            if not self._tiled_levels:
+                self._packed_tile = 0
         if self._tiled_levels:
             for li in self._tiled_levels:
                 lev = self._levels[li]
@@ -642,7 +645,8 @@ class PoissonSafetyFunction:
     def _make_grid_vcycle(self) -> dict | None:
         """The grid V-cycle's kernel and arrays where ``_GRID_VCYCLE`` selects it (else None): the levels above the
         block level per-cell and packed (at most ``kernels.poisson.GRID_LEVELS``), multigrid without GCR, no tile
-        smoother, no ``cpu_threads`` shards."""
+        smoother, no ``cpu_threads`` shards, every level smoothed with the finest level's counts (the kernel takes one
+        pair: not the CPU's default, V(2,2) below a V(1,1) finest level)."""
         dev, cfg, bl = self.device, self.config, self._block_level
         limit = _GRID_VCYCLE["cuda" if dev.is_cuda else "cpu"]
         top = self._levels[0]
@@ -1308,10 +1312,6 @@ class PoissonSafetyFunction:
         cfg = self.config
         return (cfg.pre_smooth, cfg.post_smooth) if li == 0 else (cfg.coarse_pre_smooth, cfg.coarse_post_smooth)
 
-    def _smoothing_counts(self) -> set:
-        """Every smoothing count a level of this solver runs."""
-        return {*self._smoothing(0), *self._smoothing(1)}
-
     def _slice_vcycle_from(self, li: int) -> bool:
         """Whether the CPU's V-cycle from level ``li`` down is ``_slice_vcycle``'s one launch (``_CPU_SLICE_VCYCLE``:
         the row kernels, every level from ``li`` packed)."""
@@ -1504,6 +1504,8 @@ class PoissonSafetyFunction:
         ``_relax``). The same values as those launches."""
         n, K, side = self.nworld, self.config.num_theta, self._packed_tile
         tiles = -(-lev.ny // side) * -(-lev.nx // side)
+        if not self.device.is_cuda and self._packed_tile_scratch.shape[0] < 3 * kpois.packed_tile_cells(sweeps, side):
+            raise SolverError(f"packed tiles: the CPU's scratch was sized for fewer than {sweeps} sweeps")
         with self._tile_launch_guard():
             wp.launch_tiled(kpois.packed_tile_kernel(sweeps, side), dim=(n, K, tiles),
                             block_dim=_PACKED_TILE_BLOCK_DIM, device=self.device,
