@@ -573,11 +573,12 @@ class PoissonConfig:
     more accurate: V(1,1) on the finest level with V(2,2) below takes 7 V-cycles a frame on the bench sequence at
     120 x 120 x 18 (warm and cold) instead of 8 / 8-9 for V(1,1) everywhere, at little cost where the coarse levels
     are cheap (the CPU: interleaved frames, one thread, 49.1-49.4 vs 50.8-51.5 ms for V(2,2) everywhere and
-    50.8-51.0 ms for V(1,1) everywhere; two threads 32.3-34.0 vs 33.3-35.3 ms; 2026-12-14). On CUDA, where a coarse level's sweep costs a launch like the finest's, no setting
-    won at every size (H100 frame graphs, 2026-12-14, benchmarks/RESULTS.md): 2 + 2 below the finest level with
-    packed tiles on its 60^2 level gave 0.98 / 1.05 ms warm / cold at 120 x 120 x 18 against 0.97 / 1.11 ms, 1 + 2
-    with those tiles 0.94 / 1.10 ms, 2.99 against 3.11 ms warm at 256 x 256 x 32 but 15.9 against 15.3 ms at
-    512 x 512 x 64, so CUDA keeps the finest level's counts."""
+    50.8-51.0 ms for V(1,1) everywhere; two threads 32.3-34.0 vs 33.3-35.3 ms; 2026-12-14). On CUDA, where a
+    coarse level's sweep costs a launch like the finest's, no setting won at every size (H100 frame graphs,
+    2026-12-14, benchmarks/RESULTS.md): 2 + 2 below the finest level with packed tiles on its 60^2 level gave
+    0.98 / 1.05 ms warm / cold at 120 x 120 x 18 against 0.97 / 1.11 ms, 1 + 2 with those tiles 0.94 / 1.10 ms,
+    2.99 against 3.11 ms warm at 256 x 256 x 32 but 15.9 against 15.3 ms at 512 x 512 x 64, so CUDA keeps the
+    finest level's counts."""
     coarse_post_smooth: int | None = None
     """Multigrid post-smoothing sweeps on every level below the finest. None: as ``coarse_pre_smooth`` (from
     ``post_smooth``)."""
@@ -633,10 +634,7 @@ class PoissonConfig:
                      f"PoissonConfig.{name} must be None or an integer >= 0, got {v!r}")
         _require(self.pre_smooth is None or self.post_smooth is None or self.pre_smooth + self.post_smooth >= 1,
                  "PoissonConfig: pre_smooth + post_smooth must be >= 1")
-        # the counts below the finest level as smoothing_for fills them in (a None there takes the finest level's
-        # count where that is given, else the device's default, which is never 0)
-        below = [c if c is not None else f for c, f in ((self.coarse_pre_smooth, self.pre_smooth),
-                                                         (self.coarse_post_smooth, self.post_smooth))]
+        below = self._coarse_counts_given()  # (a None left there takes the device's default, never 0)
         _require(None in below or sum(below) >= 1,
                  "PoissonConfig: the levels below the finest would get no smoothing sweep (coarse_pre_smooth and "
                  "coarse_post_smooth, each taken from pre_smooth / post_smooth where left None, are both 0)")
@@ -664,13 +662,14 @@ class PoissonConfig:
         given or the device is CUDA, else (the CPU with the finest level's count left None) 2."""
         pre = 1 if self.pre_smooth is None else self.pre_smooth
         post = 1 if self.post_smooth is None else self.post_smooth
-
-        def below(coarse, given, finest):  # a count given for the finest level serves the levels below it too
-            if coarse is not None:
-                return coarse
-            return finest if is_cuda or given is not None else 2
-
-        coarse_pre = below(self.coarse_pre_smooth, self.pre_smooth, pre)
-        coarse_post = below(self.coarse_post_smooth, self.post_smooth, post)
+        coarse_pre, coarse_post = (c if c is not None else (f if is_cuda else 2)
+                                   for c, f in zip(self._coarse_counts_given(), (pre, post)))
         return self.replace(pre_smooth=pre, post_smooth=post, coarse_pre_smooth=coarse_pre,
                             coarse_post_smooth=coarse_post)
+
+    def _coarse_counts_given(self) -> tuple:
+        """(pre, post) sweeps below the finest level as far as this config fixes them: ``coarse_pre_smooth`` /
+        ``coarse_post_smooth``, or where left None the finest level's count if given (it serves the levels below it
+        too), else None (the device's default; ``smoothing_for``)."""
+        return tuple(c if c is not None else f for c, f in ((self.coarse_pre_smooth, self.pre_smooth),
+                                                           (self.coarse_post_smooth, self.post_smooth)))

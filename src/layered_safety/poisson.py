@@ -1489,8 +1489,8 @@ class PoissonSafetyFunction:
             structs = [_cell_level(lev, self._no_packed) for lev in self._levels]
             self._row_levels = (key, wp.array(structs, dtype=kpois.CellLevel, device=self.device))
         wp.launch(kpois.vcycle_slices_packed, dim=(self.nworld, cfg.num_theta), device=self.device,
-                  inputs=[li, cfg.pre_smooth, cfg.post_smooth, cfg.coarse_pre_smooth, cfg.coarse_post_smooth,
-                          self._coarsest_sweeps, wp.float64(self._smooth_omega),
+                  inputs=[li, *self._smoothing(0), *self._smoothing(1), self._coarsest_sweeps,
+                          wp.float64(self._smooth_omega),
                           wp.float64(last.omega), wp.float64(self._correction_scale), self._row_levels[1],
                           self._dirichlet, self._active, int(norms), wp.float64(cfg.min_fraction),
                           self._levels[0].phi, self._off_cells, self._off_count, int(_CPU_NATIVE_OFF_MASK),
@@ -1547,8 +1547,7 @@ class PoissonSafetyFunction:
         with self._tile_launch_guard():
             wp.launch_tiled(self._block_kernel, dim=(self.nworld, cfg.num_theta), block_dim=self._slice_block_dim,
                             device=self.device,
-                            inputs=[1, int(fmg), *self._smoothing(li), cfg.coarse_pre_smooth, cfg.coarse_post_smooth,
-                                    self._coarsest_sweeps,
+                            inputs=[1, int(fmg), *self._smoothing(li), *self._smoothing(li + 1), self._coarsest_sweeps,
                                     wp.float64(self._smooth_omega), wp.float64(last.omega),
                                     wp.float64(self._correction_scale), int(norms), lev.rhs, self._dirichlet, self._active, *self._block_scratch],
                             outputs=[lev.u, self._slice_norm_parts])
