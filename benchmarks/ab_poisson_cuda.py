@@ -22,6 +22,9 @@ Variants of the committed code, switched at run time through module knobs (no fi
   unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
              (default: packed on CUDA only, poisson._PACKED_ROWS)
   split2, nosplit  coarse arms by a thread an arm from cells of 2 finest cells a side / never (default 4)
+  bits2, nobits  coarse arms' first changes of side from the sign bits from cells of 2 finest cells a side / never
+             (every sample walked, no sign-bits launch; default from 4, poisson._ARMS_BITS_FROM); notiled: no tiled
+             coarse arms (a thread an arm on every level from 4 finest cells a side); bits2notiled: both
   arms8, arms4  coarse arms by the tiled kernel from coarse cells of 8 / 4 finest cells a side (default 16)
   c2, c3     2 / 3 V-cycles (each with its norms and check) per iteration of the convergence loop
   tol3, tol9 tolerance 1e-3 / 1e-9 instead of 1e-6: fewer / more V-cycles, so the frame's cost per V-cycle is the
@@ -111,6 +114,10 @@ VARIANTS = {"default": {},
             "unpacked": {"_PACKED_ROWS": {"cuda": False, "cpu": False}},
             "packed": {"_PACKED_ROWS": {"cuda": True, "cpu": True}},
             "split2": {"_ARMS_SPLIT_BLOCK": 2},
+            "bits2": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}},
+            "nobits": {"_ARMS_BITS_FROM": {"cuda": 1 << 30, "cpu": 1 << 30}},
+            "notiled": {"_ARMS_TILED_BLOCK": 1 << 30},
+            "bits2notiled": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}, "_ARMS_TILED_BLOCK": 1 << 30},
             "nosplit": {"_ARMS_SPLIT_BLOCK": 1 << 30},
             "arms8": {"_ARMS_TILED_BLOCK": 8},
             "arms4": {"_ARMS_TILED_BLOCK": 4},

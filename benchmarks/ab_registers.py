@@ -56,7 +56,7 @@ def cases(psf):
             outputs=list(top.packed)))
     for li, coarse in enumerate(psf._levels[1:]):  # the coarse arms' kernel of each level, as _lift_slices picks it
         block = 2 << li
-        args = [block, psf.clamp_value, top.phi, coarse.phi]
+        args = [block, psf.clamp_value, top.phi, psf._sign_bits, P._ARMS_BITS_FROM["cuda"], coarse.phi]
         if block >= P._ARMS_TILED_BLOCK:
             out[f"coarse_arms_tiled{li}"] = (kp.coarse_arms_tiled, dict(
                 dim=(n, K, coarse.ny * coarse.nx), block_dim=P._arms_tiled_threads(block), inputs=args,

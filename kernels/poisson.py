@@ -1517,6 +1517,148 @@ def coarsen_clearance(
     phi_coarse_out[w, k, iy, ix] = v
 
 
+SIGN_WORD_BITS = 32
+"""Samples a word of ``sign_bits`` holds (one bit each)."""
+
+
+@wp.kernel
+def sign_bits(
+    # In:
+    phi0: wp.array4d(dtype=float),
+    # Out:
+    bits_out: wp.array4d(dtype=wp.uint32),
+):
+    """The side of every finest cell as bits, along both axes: ``bits_out[w, k, q, L]``, line L < ny is row L (bit j
+    of word q: phi0 at ix = 32 q + j is > 0), line ny + x is column x (the same along iy); bits past the window's
+    edge are 0. The coarse arms' walks (``walk_line``) read them to find a line's first change of side without
+    loading its samples; neighbouring lines' words are neighbours (a warp's walks of an arm's lines load them
+    together). Launch over [w, k, words, ny + nx]."""
+    w, k, q, line = wp.tid()
+    ny = phi0.shape[2]
+    nx = phi0.shape[3]
+    n = nx
+    if line >= ny:
+        n = ny
+    base = q * SIGN_WORD_BITS
+    word = wp.uint32(0)
+    if base < n:
+        for j in range(wp.min(SIGN_WORD_BITS, n - base)):
+            v = float(0.0)
+            if line < ny:
+                v = phi0[w, k, line, base + j]
+            else:
+                v = phi0[w, k, base + j, line - ny]
+            if v > 0.0:
+                word = word | (wp.uint32(1) << wp.uint32(j))
+    bits_out[w, k, q, line] = word
+
+
+@wp.func_native(SLICE_ROWS + """
+    const int nx = phi0.shape[3];
+    const int ny = phi0.shape[2];
+    const int words = bits.shape[2];
+    for (int q = 0; q < words; ++q) {  // word q of every line: bits[w, k, q, :]
+        unsigned int* B = (unsigned int*)row_of(bits, q);
+        for (int y = 0; y < ny; ++y) {  // rows
+            const float* P = (const float*)row_of(phi0, y);
+            unsigned int word = 0u;
+            for (int j = 0; j < 32 && 32 * q + j < nx; ++j) word |= (P[32 * q + j] > 0.0f ? 1u : 0u) << j;
+            B[y] = word;
+        }
+        unsigned int* C = B + ny;  // columns
+        for (int x = 0; x < nx; ++x) C[x] = 0u;
+        for (int j = 0; j < 32 && 32 * q + j < ny; ++j) {
+            const float* P = (const float*)row_of(phi0, 32 * q + j);
+            for (int x = 0; x < nx; ++x) C[x] |= (P[x] > 0.0f ? 1u : 0u) << j;
+        }
+    }
+""")
+def sign_bits_slice(phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32), w: int, k: int):
+    """``sign_bits`` of slice k."""
+    ...
+
+
+@wp.kernel
+def sign_bits_slices(
+    # In:
+    phi0: wp.array4d(dtype=float),
+    # Out:
+    bits_out: wp.array4d(dtype=wp.uint32),
+):
+    """``sign_bits`` a slice a thread, in C++ (the CPU; ``sign_bits_slice``). Launch over [w, k]."""
+    w, k = wp.tid()
+    sign_bits_slice(phi0, bits_out, w, k)
+
+
+@wp.func
+def low_bit(x: wp.uint32):
+    """Index of the lowest set bit of x (x != 0)."""
+    return int(wp.bit_count((x & (~x + wp.uint32(1))) - wp.uint32(1)))
+
+
+@wp.func
+def high_bit(x: wp.uint32):
+    """Index of the highest set bit of x (x != 0)."""
+    v = x | (x >> wp.uint32(1))
+    v = v | (v >> wp.uint32(2))
+    v = v | (v >> wp.uint32(4))
+    v = v | (v >> wp.uint32(8))
+    v = v | (v >> wp.uint32(16))
+    return int(wp.bit_count(v)) - 1
+
+
+@wp.func
+def word_mask(q: int, lo: int, hi: int):
+    """The bits of word ``q`` that lie in samples [lo, hi]."""
+    m = ~wp.uint32(0)
+    if q == lo // SIGN_WORD_BITS:
+        m = m & (~wp.uint32(0) << wp.uint32(lo % SIGN_WORD_BITS))
+    if q == hi // SIGN_WORD_BITS:
+        m = m & (~wp.uint32(0) >> wp.uint32(SIGN_WORD_BITS - 1 - hi % SIGN_WORD_BITS))
+    return m
+
+
+@wp.func
+def window_side(bits: wp.array4d(dtype=wp.uint32), w: int, k: int, line: int, lo: int, hi: int):
+    """1 if every sample of ``line`` in [lo, hi] is > 0, -1 if none is, 0 if they are mixed (``sign_bits``)."""
+    pos = int(0)
+    neg = int(0)
+    for q in range(lo // SIGN_WORD_BITS, hi // SIGN_WORD_BITS + 1):
+        m = word_mask(q, lo, hi)
+        b = bits[w, k, q, line]
+        if (b & m) != wp.uint32(0):
+            pos = 1
+        if (~b & m) != wp.uint32(0):
+            neg = 1
+    return pos - neg
+
+
+@wp.func
+def first_other_side(bits: wp.array4d(dtype=wp.uint32), w: int, k: int, line: int, lo: int, hi: int, pos: bool,
+                     up: int):
+    """The first sample of ``line`` in [lo, hi] (from ``lo`` up if ``up`` = 1, else from ``hi`` down) that is not on
+    side ``pos`` (phi > 0), or -1 (``sign_bits``)."""
+    q0 = lo // SIGN_WORD_BITS
+    q1 = hi // SIGN_WORD_BITS
+    found = int(-1)
+    i = int(0)
+    while i <= q1 - q0 and found < 0:
+        q = q0 + i
+        if up == 0:
+            q = q1 - i
+        b = bits[w, k, q, line]
+        if pos:
+            b = ~b
+        b = b & word_mask(q, lo, hi)
+        if b != wp.uint32(0):
+            if up == 1:
+                found = q * SIGN_WORD_BITS + low_bit(b)
+            else:
+                found = q * SIGN_WORD_BITS + high_bit(b)
+        i += 1
+    return found
+
+
 @wp.func
 def walk_sample(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, lane: int, along: int):
     """Finest phi at ``along`` on the walk's axis (clamped to the window: the edge cell repeats beyond it, which adds
@@ -1527,25 +1669,26 @@ def walk_sample(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, lane: 
 
 
 @wp.func
+def crossing(t_prev: float, prev: float, t: float, v: float):
+    """The linear zero crossing between samples (t_prev, prev) and (t, v) of a walk."""
+    return t_prev + (t - t_prev) * prev / (prev - v)
+
+
+@wp.func
 def walk_step(v: float, t: float, prev: float, t_prev: float, hit: int, d: float, pos: bool):
-    """One sample of ``walk_line``: the linear zero crossing between (t_prev, prev) and (t, v) if it is the first
+    """One sample of ``walk_samples``: the linear zero crossing between (t_prev, prev) and (t, v) if it is the first
     change of side; returns (prev, t_prev, hit, d) for the next sample."""
     if hit == 0 and (v > 0.0) != pos:
-        d = t_prev + (t - t_prev) * prev / (prev - v)
+        d = crossing(t_prev, prev, t, v)
         hit = 1
     return v, t, hit, d
 
 
 @wp.func
-def walk_line(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: int, start: int, lane: int,
+def walk_samples(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: int, start: int, lane: int,
               block: int, pos: bool):
-    """One fine line (``lane`` across the axis) of an arm of a coarse cell of ``block`` x ``block`` finest cells:
-    the piecewise-linear finest phi walked from the cell's centre (between fine cells ``start`` + block/2 - 1 and
-    ``start`` + block/2 on the axis) one coarse cell in direction ``step`` (+1/-1), to the neighbour's centre.
-    Returns (distance to the first change of side in coarse cells, 1 without one; 1 if the line counts, i.e.
-    its value at the centre is on the cell's side ``pos`` (phi > 0), else 0; 1 if it changed side). The samples
-    are loaded four at a time (a walk is otherwise a chain of dependent loads) and taken in order, up to the
-    first change of side."""
+    """``walk_line`` through every sample: they are loaded four at a time (a walk is otherwise a chain of
+    dependent loads) and taken in order, up to the first change of side."""
     m = start + block // 2 - 1
     first = m + 1
     if step < 0:
@@ -1585,6 +1728,65 @@ def walk_line(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: in
         i += 4
     prev, t_prev, hit, d = walk_step(0.5 * (e0 + e1), float(block), prev, t_prev, hit, d, pos)
     return wp.min(d / float(block), 1.0), 1, hit
+
+
+@wp.func
+def walk_line(phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32), bits_from: int, w: int, k: int,
+              axis: int, step: int, start: int, lane: int, block: int, pos: bool):
+    """One fine line (``lane`` across the axis) of an arm of a coarse cell of ``block`` x ``block`` finest cells:
+    the piecewise-linear finest phi walked from the cell's centre (between fine cells ``start`` + block/2 - 1 and
+    ``start`` + block/2 on the axis) one coarse cell in direction ``step`` (+1/-1), to the neighbour's centre:
+    the samples at t = 1/2, 3/2, .. block - 1/2 fine cells, then the neighbour's centre at t = block (samples
+    clamped to the window). Returns (distance to the first change of side in coarse cells, 1 without one; 1 if
+    the line counts, i.e. its value at the centre is on the cell's side ``pos`` (phi > 0), else 0; 1 if it
+    changed side). The sides come from ``bits`` (``sign_bits``): a line whose samples are all on one side loads
+    none of them, and one that changes side loads the two samples around its first change (and the centre's):
+    the same crossing, the same bits, as a walk through every sample (``walk_samples``, which blocks below
+    ``bits_from`` take)."""
+    if block < bits_from:
+        return walk_samples(phi0, w, k, axis, step, start, lane, block, pos)
+    n_along = phi0.shape[3]
+    line = lane
+    if axis == 1:
+        n_along = phi0.shape[2]
+        line = phi0.shape[2] + lane
+    m = start + block // 2 - 1
+    first = m + 1
+    if step < 0:
+        first = m
+    last = first + step * (block - 1)
+    lo = wp.max(wp.min(m, last + step), 0)  # every sample the walk reads: the centre's two, the walk, the end's two
+    hi = wp.min(wp.max(m + 1, last + step), n_along - 1)
+    side = window_side(bits, w, k, line, lo, hi)
+    if side != 0:
+        if (side > 0) == pos:
+            return float(1.0), 1, 0
+        return float(0.0), 0, 0
+    prev = 0.5 * (walk_sample(phi0, w, k, axis, lane, m) + walk_sample(phi0, w, k, axis, lane, m + 1))
+    if (prev > 0.0) != pos:
+        return float(0.0), 0, 0
+    up = int(1)
+    a = first
+    b = wp.min(last, n_along - 1)  # samples past the edge repeat the edge's: no first change among them
+    if step < 0:
+        up = 0
+        a = wp.max(last, 0)
+        b = first
+    j = first_other_side(bits, w, k, line, a, b, pos, up)
+    if j >= 0:
+        i = (j - first) * step
+        t_prev = float(0.0)
+        if i > 0:
+            prev = walk_sample(phi0, w, k, axis, lane, j - step)
+            t_prev = float(i - 1) + 0.5
+        d = crossing(t_prev, prev, float(i) + 0.5, walk_sample(phi0, w, k, axis, lane, j))
+        return wp.min(d / float(block), 1.0), 1, 1
+    e0 = walk_sample(phi0, w, k, axis, lane, last)
+    v = 0.5 * (e0 + walk_sample(phi0, w, k, axis, lane, last + step))
+    if (v > 0.0) != pos:
+        d = crossing(float(block - 1) + 0.5, e0, float(block), v)
+        return wp.min(d / float(block), 1.0), 1, 1
+    return float(1.0), 1, 0
 
 
 @wp.func
@@ -1675,6 +1877,8 @@ def coarse_arms(
     block: int,
     bound: float,
     phi0: wp.array4d(dtype=float),
+    bits: wp.array4d(dtype=wp.uint32),
+    bits_from: int,
     phi_c: wp.array4d(dtype=float),
     # Out:
     arms_out: wp.array4d(dtype=wp.vec4),
@@ -1687,14 +1891,17 @@ def coarse_arms(
     short: ~0.3 residual reduction a V-cycle on the bench maps instead of ~0.15). Pinned cells (phi_c = 0) get
     plain links (not read). ``bound``: a bound on |phi0| (the lifting's clamp; inf for a phi without one):
     a cell whose mean is within 0.5 / block^2 of it is wholly on one side (``no_walk_depth``), and its arms
-    towards a neighbour like it (or the border) need no walk. One thread a coarse cell; ``coarse_arms_tiled`` is the same with a thread block
-    a cell (CUDA, large blocks). Launch over the coarse grid."""
+    towards a neighbour like it (or the border) need no walk. ``bits``: ``phi0``'s sign bits (``sign_bits``), in
+    which the walks of blocks from ``bits_from`` finest cells a side find their first changes of side
+    (``walk_line``; below it they load every sample, ``walk_samples``: the same arms). One thread a coarse cell;
+    ``coarse_arms_tiled`` is the same with a thread block a cell (CUDA, large blocks). Launch over the coarse
+    grid."""
     w, k, iy, ix = wp.tid()
     deep = no_walk_depth(bound, block)
     out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
     arms = int(4)  # a loop, not four inlined walks (a constant range is unrolled: 150 registers a thread)
     for a in range(arms):
-        out[a] = walked_arm(block, deep, phi0, phi_c, w, k, iy, ix, a)
+        out[a] = walked_arm(block, deep, phi0, bits, bits_from, phi_c, w, k, iy, ix, a)
     arms_out[w, k, iy, ix] = out
 
 
@@ -1704,6 +1911,8 @@ def coarse_arms_rows(
     block: int,
     bound: float,
     phi0: wp.array4d(dtype=float),
+    bits: wp.array4d(dtype=wp.uint32),
+    bits_from: int,
     phi_c: wp.array4d(dtype=float),
     # Out:
     arms_out: wp.array4d(dtype=wp.vec4),
@@ -1715,13 +1924,13 @@ def coarse_arms_rows(
     for ix in range(phi_c.shape[3]):
         out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
         for a in range(4):
-            out[a] = walked_arm(block, deep, phi0, phi_c, w, k, iy, ix, a)
+            out[a] = walked_arm(block, deep, phi0, bits, bits_from, phi_c, w, k, iy, ix, a)
         arms_out[w, k, iy, ix] = out
 
 
 @wp.func
-def walked_arm(block: int, deep: float, phi0: wp.array4d(dtype=float), phi_c: wp.array4d(dtype=float), w: int,
-               k: int, iy: int, ix: int, a: int):
+def walked_arm(block: int, deep: float, phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32),
+               bits_from: int, phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int):
     """Arm ``a`` of coarse cell (iy, ix) (``coarse_arms``): its ``block`` fine lines walked, unless it needs no
     walk; a pinned cell's arms are plain links."""
     p = phi_c[w, k, iy, ix]
@@ -1735,7 +1944,7 @@ def walked_arm(block: int, deep: float, phi0: wp.array4d(dtype=float), phi_c: wp
         total = float(0.0)
         counted = float(0.0)
         for j in range(block):
-            d, c, h = walk_line(phi0, w, k, axis, step, start, across + j, block, p > 0.0)
+            d, c, h = walk_line(phi0, bits, bits_from, w, k, axis, step, start, across + j, block, p > 0.0)
             total += d
             counted += float(c)
             found += float(h)
@@ -1748,6 +1957,8 @@ def coarse_arms_split(
     block: int,
     bound: float,
     phi0: wp.array4d(dtype=float),
+    bits: wp.array4d(dtype=wp.uint32),
+    bits_from: int,
     phi_c: wp.array4d(dtype=float),
     # Out:
     arms_out: wp.array4d(dtype=float),
@@ -1758,7 +1969,8 @@ def coarse_arms_split(
     w, k, iy, t = wp.tid()
     ix = t // 4
     a = t - 4 * ix
-    arms_out[w, k, iy, t] = walked_arm(block, no_walk_depth(bound, block), phi0, phi_c, w, k, iy, ix, a)
+    deep = no_walk_depth(bound, block)
+    arms_out[w, k, iy, t] = walked_arm(block, deep, phi0, bits, bits_from, phi_c, w, k, iy, ix, a)
 
 
 @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=CAPPED_REGISTERS)
@@ -1767,6 +1979,8 @@ def coarse_arms_tiled(
     block: int,
     bound: float,
     phi0: wp.array4d(dtype=float),
+    bits: wp.array4d(dtype=wp.uint32),
+    bits_from: int,
     phi_c: wp.array4d(dtype=float),
     # Out:
     arms_out: wp.array4d(dtype=wp.vec4),
@@ -1806,7 +2020,7 @@ def coarse_arms_tiled(
         h = int(0)
         if walks[a] == 1:
             axis, step, start, across = arm_walk_frame(iy, ix, block, a)
-            d, n, h = walk_line(phi0, w, k, axis, step, start, across + t - a * block, block, p > 0.0)
+            d, n, h = walk_line(phi0, bits, bits_from, w, k, axis, step, start, across + t - a * block, block, p > 0.0)
         total[a] = total[a] + d
         counted[a] = counted[a] + float(n)
         found[a] = found[a] + float(h)

@@ -1912,24 +1912,86 @@ def reference_coarse_arms(phi0, block, dirichlet=True):
     return phic, arms
 
 
-def test_coarse_arms_match_the_reference_walk(device):
-    """``coarsen_clearance`` + ``coarse_arms`` = a plain-Python walk along every fine line (np.interp), on a field
-    with many crossings, thin walls and gaps, at block sizes 2, 4 and 8, in the four kernel forms."""
+def sign_bits_of(fine, device):
+    """``kernels.poisson.sign_bits`` of a finest phi [w, k, ny, nx] (the coarse arms' input)."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kp
 
-    rng = np.random.default_rng(3)
-    ny, nx = 24, 32
-    clamp = 0.8  # as the lifting clamps phi: whole blocks at +-clamp take coarse_arms' no-walk path (bound = clamp)
+    n, K, ny, nx = fine.shape
+    bits = wp.zeros((n, K, -(-max(nx, ny) // kp.SIGN_WORD_BITS), ny + nx), dtype=wp.uint32, device=device)
+    wp.launch(kp.sign_bits, dim=bits.shape, inputs=[fine], outputs=[bits], device=device)
+    return bits
+
+
+def test_sign_bits_are_the_sides_of_rows_and_columns(device):
+    """``sign_bits``: bit j of word q of line L ([w, k, q, L]) is phi > 0 at 32 q + j along row L (L < ny) or column
+    L - ny, 0 past the window's edge, on a window whose sides are not multiples of 32 (zeros are not > 0)."""
+    import warp as wp
+
+    rng = np.random.default_rng(11)
+    phi = rng.normal(size=(2, 3, 45, 70)).astype(np.float32)
+    phi[0, 1, 7, :] = 0.0
+    fine = wp.array(phi, dtype=float, device=device)
+    bits = sign_bits_of(fine, device).numpy()
+    assert bits.shape == (2, 3, 3, 45 + 70)
+    if not wp.get_device(device).is_cuda:  # the CPU's C++ form, a slice a thread: the same words
+        from layered_safety.kernels import poisson as kp
+
+        native = wp.full(bits.shape, 7, dtype=wp.uint32, device=device)
+        wp.launch(kp.sign_bits_slices, dim=(2, 3), inputs=[fine], outputs=[native], device=device)
+        np.testing.assert_array_equal(native.numpy(), bits)
+    for lines, n in ((phi > 0, 70), (np.swapaxes(phi > 0, 2, 3), 45)):
+        padded = np.zeros((*lines.shape[:3], 96), dtype=np.uint64)
+        padded[..., :n] = lines
+        want = (padded.reshape(*lines.shape[:3], 3, 32) << np.arange(32, dtype=np.uint64)).sum(axis=-1)
+        got = np.swapaxes(bits[..., :45] if n == 70 else bits[..., 45:], 2, 3)
+        np.testing.assert_array_equal(got, want.astype(np.uint32))
+
+
+def crossing_field(ny, nx, clamp, seed):
+    """A clamped phi with many crossings, thin walls and gaps, deep free and obstacle blocks and a pinned cell."""
+    rng = np.random.default_rng(seed)
     phi0 = np.clip(rng.normal(size=(ny, nx)) * 2.0 + 0.3, -clamp, clamp).astype(np.float32)
     phi0[16:, 20:] = clamp  # deep free blocks ...
     phi0[:8, 24:] = -clamp  # ... and deep obstacle blocks
     phi0[5, 3] = 0.0  # a pinned fine cell pins its coarse cells
     phi0[:, 13] = -0.2  # a one-cell wall ...
     phi0[10:12, 13] = 0.4  # ... with a gap
+    return phi0
+
+
+def sparse_field(ny, nx, clamp, seed):
+    """A clamped distance-like phi (cells) around a few discs and a wall with a gap: long runs on one side, so the
+    walks' first changes of side fall anywhere along lines of several sign words."""
+    rng = np.random.default_rng(seed)
+    yy, xx = np.mgrid[0:ny, 0:nx] + 0.5
+    d = np.full((ny, nx), np.inf)
+    for cy, cx, r in zip(rng.uniform(0, ny, 7), rng.uniform(0, nx, 7), rng.uniform(0.4, 3.0, 7)):
+        d = np.minimum(d, np.hypot(yy - cy, xx - cx) - r)
+    d = np.minimum(d, np.where((yy < 0.6 * ny) | (yy > 0.6 * ny + 5), np.abs(xx - 0.7 * nx) - 0.3, np.inf))
+    return np.clip(0.3 * d, -clamp, clamp).astype(np.float32)
+
+
+@pytest.mark.parametrize("field", ["crossings", "sparse"])
+def test_coarse_arms_match_the_reference_walk(device, field):
+    """``coarsen_clearance`` + ``coarse_arms`` = a plain-Python walk along every fine line (np.interp), in the four
+    kernel forms: on a field with many crossings, thin walls and gaps (24 x 32, blocks 2, 4, 8), and on a sparse one
+    whose lines span several sign words with their first change of side anywhere (64 x 96, blocks 2 to 32)."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    clamp = 0.8  # as the lifting clamps phi: whole blocks at +-clamp take coarse_arms' no-walk path (bound = clamp)
+    if field == "crossings":
+        ny, nx, blocks = 24, 32, (2, 4, 8)
+        phi0 = crossing_field(ny, nx, clamp, 3)
+    else:
+        ny, nx, blocks = 64, 96, (2, 4, 8, 16, 32)
+        phi0 = sparse_field(ny, nx, clamp, 5)
     fine = wp.array(phi0[None, None], dtype=float, device=device)
-    for block in (2, 4, 8):
+    bits = sign_bits_of(fine, device)
+    for block in blocks:
         shape = (1, 1, ny // block, nx // block)
         level = fine
         for b in range(1, block.bit_length()):
@@ -1938,12 +2000,14 @@ def test_coarse_arms_match_the_reference_walk(device):
             level = coarse
         phic_ref, arms_ref = reference_coarse_arms(phi0, block)
         np.testing.assert_allclose(level.numpy()[0, 0], phic_ref, rtol=1e-5, atol=1e-6)
-        for form, bound in (("cells", 1e30), ("cells", clamp), ("rows", 1e30), ("rows", clamp), ("split", 1e30),
-                            ("split", clamp), ("tiled", 1e30), ("tiled", clamp)):
+        forms = [(form, bound, bits_from) for form in ("cells", "rows", "split", "tiled") for bound in (1e30, clamp)
+                 for bits_from in (2, 1 << 30)]
+        for form, bound, bits_from in forms:
             # a thread a coarse cell / a coarse row / an arm (into the float view of the same memory) / a block a
-            # coarse cell (its lines shared); without and with the bound on |phi|
+            # coarse cell (its lines shared); without and with the bound on |phi|; the first changes of side found
+            # in the sign bits / by walking every sample
             arms = wp.zeros(shape, dtype=wp.vec4, device=device)
-            inputs = [block, bound, fine, level]
+            inputs = [block, bound, fine, bits, bits_from, level]
             if form == "cells":
                 wp.launch(kp.coarse_arms, dim=shape, inputs=inputs, outputs=[arms], device=device)
             elif form == "rows":
@@ -1958,9 +2022,9 @@ def test_coarse_arms_match_the_reference_walk(device):
             got = arms.numpy()[0, 0]
             np.testing.assert_allclose(got, arms_ref, rtol=1e-4, atol=1e-5)
             assert np.any((got >= 0) & (got < 1.5)) and np.any(got == -1.0) and np.any(got == 2.0)  # cut, border, link
-            if form == "cells":
+            if (form, bound, bits_from) == forms[0]:
                 cells = got
-            elif form == "rows":  # the CPU's C++ walk: the bits of the Warp one
+            elif form in ("cells", "rows"):  # one walk of each line in order: the same bits in every such form
                 np.testing.assert_array_equal(got, cells)
 
 
@@ -1991,7 +2055,8 @@ def test_a_zero_length_coarse_cut_pins_the_cell_not_a_border_arm(device):
     wp.launch(kp.coarsen_clearance, dim=mid.shape, inputs=[fine], outputs=[mid], device=device)
     wp.launch(kp.coarsen_clearance, dim=coarse.shape, inputs=[mid], outputs=[coarse], device=device)
     arms = wp.zeros(coarse.shape, dtype=wp.vec4, device=device)
-    wp.launch(kp.coarse_arms, dim=coarse.shape, inputs=[4, 1e30, fine, coarse], outputs=[arms], device=device)
+    wp.launch(kp.coarse_arms, dim=coarse.shape, inputs=[4, 1e30, fine, sign_bits_of(fine, device), 2, coarse],
+              outputs=[arms], device=device)
     a = arms.numpy()[0, 0, 0, 0]
     assert coarse.numpy()[0, 0, 0, 0] < 0 and a[1] == 0.0 and a[0] == -1.0  # +x: a zero cut; -x: the border
     assert reference_coarse_arms(phi0, 4)[1][0, 0, 1] == 0.0

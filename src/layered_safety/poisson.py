@@ -280,6 +280,11 @@ coalesced; ``_lanes``). 1: a thread a cell. More spread a thread's index arithme
 2026-12-14 02:20 UTC, frame graph with 1 / 2 / 4 cells a thread in one run: 0.996 / 0.991 / 0.993 ms at
 120 x 120 x 18, 3.320 / 3.266 / 3.253 ms at 256 x 256 x 32, 17.39 / 16.93 / 16.70 ms at 512 x 512 x 64 (-4 %);
 the same bits (a test compares them)."""
+_ARMS_BITS_FROM = {"cuda": 4, "cpu": 4}
+"""Coarse levels whose cells are at least this many finest cells a side find their arms' first changes of side in the
+finest phi's sign bits (``kernels.poisson.sign_bits``, ``walk_line``); below it their walks load every sample
+(``walk_samples``). Both give the same bits."""
+
 _ARMS_SPLIT_BLOCK = 4
 """On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
 arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
@@ -499,6 +504,9 @@ class PoissonSafetyFunction:
             if dev.is_cuda:  # a view of the same memory (lev.arms owns it)
                 lev.arms_flat = wp.array(ptr=lev.arms.ptr, dtype=float, shape=(n, K, lev.ny, 4 * lev.nx), device=dev)
         self._no_arms = wp.zeros((1, 1, 1, 1), dtype=wp.vec4, device=dev)  # the finest level's (not read)
+        # The finest phi's sides as bits along rows and columns, for the coarse arms' walks (kernels.poisson.sign_bits).
+        words = -(-max(nx, ny) // kpois.SIGN_WORD_BITS)
+        self._sign_bits = wp.zeros((n, K, words, ny + nx), dtype=wp.uint32, device=dev)
         top = self._levels[0]
         self._phi, self._u = top.phi, top.u
         self._coarsest_sweeps = _COARSEST_SWEEPS_PER_CELL * max(self._levels[-1].nx, self._levels[-1].ny)
@@ -712,7 +720,7 @@ class PoissonSafetyFunction:
                 sh._slice_norm_parts = self._slice_norm_parts[:, k0:k1]
             sh._verts, sh._table, sh._table_spans = self._verts[k0:k1], self._table[k0:k1], self._table_spans[k0:k1]
             sh._phi, sh._u = sh._levels[0].phi, sh._levels[0].u
-            for name in ("_stats", "_forcing", "_forcing_prev", "_u_prev", "_dhdt", "_dhdt_prev"):
+            for name in ("_stats", "_forcing", "_forcing_prev", "_u_prev", "_dhdt", "_dhdt_prev", "_sign_bits"):
                 setattr(sh, name, getattr(self, name)[:, k0:k1])
             sh._r2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
             sh._b2 = wp.zeros(self.nworld, dtype=wp.float64, device=self.device)
@@ -1091,6 +1099,13 @@ class PoissonSafetyFunction:
             if count > 0:
                 self._scatter(count)
         bound = self.clamp_value if source == "occupancy" else math.inf  # |phi| <= the clamp from the lifting only
+        bits, bits_from = self._sign_bits, _ARMS_BITS_FROM["cuda" if dev.is_cuda else "cpu"]
+        if len(self._levels) > 1 and bits_from <= 2 << (len(self._levels) - 2):  # a coarse level walks the bits
+            if self._cpu_rows:  # C++ slices
+                wp.launch(kpois.sign_bits_slices, dim=(n, K), device=dev, inputs=[phi], outputs=[bits])
+            else:
+                wp.launch(kpois.sign_bits, dim=bits.shape, device=dev, inputs=[phi],
+                          outputs=[bits])
         for li, (fine, coarse) in enumerate(zip(self._levels[:-1], self._levels[1:])):
             if self._cpu_rows:  # C++ rows
                 wp.launch(kpois.coarsen_clearance_rows, dim=(n, K, coarse.ny), device=dev, inputs=[fine.phi],
@@ -1099,7 +1114,7 @@ class PoissonSafetyFunction:
                 wp.launch(kpois.coarsen_clearance, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=[fine.phi],
                           outputs=[coarse.phi])
             block = 2 << li  # finest cells a side of a coarse cell
-            inputs = [block, bound, phi, coarse.phi]
+            inputs = [block, bound, phi, bits, bits_from, coarse.phi]
             if dev.is_cuda and block >= _ARMS_TILED_BLOCK:
                 wp.launch_tiled(kpois.coarse_arms_tiled, dim=(n, K, coarse.ny * coarse.nx),
                                 block_dim=_arms_tiled_threads(block), device=dev, inputs=inputs,
