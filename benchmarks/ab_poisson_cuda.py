@@ -25,6 +25,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
   bits2, nobits  coarse arms' first changes of side from the sign bits from cells of 2 finest cells a side / never
              (every sample walked, no sign-bits launch; default from 4, poisson._ARMS_BITS_FROM); notiled: no tiled
              coarse arms (a thread an arm on every level from 4 finest cells a side); bits2notiled: both
+  rhsrows0   the finest level's packed rows by a pack_block_level launch of their own (default: written by
+             assemble_rhs, poisson._FUSED_RHS_ROWS)
   arms8, arms4  coarse arms by the tiled kernel from coarse cells of 8 / 4 finest cells a side (default 16)
   c2, c3     2 / 3 V-cycles (each with its norms and check) per iteration of the convergence loop
   tol3, tol9 tolerance 1e-3 / 1e-9 instead of 1e-6: fewer / more V-cycles, so the frame's cost per V-cycle is the
@@ -117,6 +119,7 @@ VARIANTS = {"default": {},
             "bits2": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}},
             "nobits": {"_ARMS_BITS_FROM": {"cuda": 1 << 30, "cpu": 1 << 30}},
             "notiled": {"_ARMS_TILED_BLOCK": 1 << 30},
+            "rhsrows0": {"_FUSED_RHS_ROWS": False},
             "bits2notiled": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}, "_ARMS_TILED_BLOCK": 1 << 30},
             "nosplit": {"_ARMS_SPLIT_BLOCK": 1 << 30},
             "arms8": {"_ARMS_TILED_BLOCK": 8},

@@ -39,7 +39,8 @@ def cases(psf):
                                                outputs=[top.regular])),
         "assemble_rhs": (kp.assemble_rhs, dict(
             dim=top.u.shape, inputs=[top.nx, psf.map_config.resolution, s_min, top.phi, psf._forcing,
-                                     psf._dirichlet, top.regular], outputs=[top.rhs])),
+                                     psf._dirichlet, top.regular, int(top.packed is not None)],
+            outputs=[top.rhs, *(top.packed or psf._no_packed)])),
         "shift_initial_guess": (kp.shift_initial_guess, dict(
             dim=top.u.shape, inputs=[top.nx, psf._u_prev, top.phi, psf._forcing, psf._forcing_prev, psf._frame],
             outputs=[top.u])),

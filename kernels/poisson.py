@@ -2241,6 +2241,23 @@ def fine_pinned(p: float, ql: float, qr: float, qd: float, qu: float, il: int, i
     return arms_pinned(p, sl, sr, sd, su, s_min)
 
 
+@wp.func
+def pack_fine_row(p: float, ql: float, qr: float, qd: float, qu: float, il: int, ir: int, id: int, iu: int,
+                  dirichlet: int, s_min: wp.float64, rows_out: wp.array3d(dtype=wp.vec4d),
+                  diag_out: wp.array3d(dtype=wp.float64), w: int, k: int, c: int):
+    """The finest level's packed row of a cell (``pack_cell`` from phi: clearance p, its neighbours' q,
+    inside-window flags i) into slot ``c``; returns ``fine_pinned`` (the same arms' lengths)."""
+    one = wp.float64(1.0)
+    sl, al, vl = arm(p, il, ql, one, dirichlet)
+    sr, ar, vr = arm(p, ir, qr, one, dirichlet)
+    sd, ad, vd = arm(p, id, qd, one, dirichlet)
+    su, au, vu = arm(p, iu, qu, one, dirichlet)
+    weights, W = row_weights(p, sl, al, vl, sr, ar, vr, sd, ad, vd, su, au, vu, s_min)
+    rows_out[w, k, c] = weights
+    diag_out[w, k, c] = W
+    return arms_pinned(p, sl, sr, sd, su, s_min)
+
+
 @wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
 def assemble_rhs(
     # In:
@@ -2251,14 +2268,18 @@ def assemble_rhs(
     forcing: wp.array3d(dtype=wp.float64),
     dirichlet: wp.array2d(dtype=int),
     regular: wp.array4d(dtype=wp.uint8),
+    pack: int,
     # Out:
     rhs_out: wp.array4d(dtype=wp.float64),
+    rows_out: wp.array3d(dtype=wp.vec4d),
+    diag_out: wp.array3d(dtype=wp.float64),
 ):
     """b_i = res^2 f(sign phi_i), 0 on pinned cells (``fine_pinned``). ``regular``: the level's plain-cell mask
     (``mark_regular``; all 0 where it is not kept): a plain cell is never pinned, so only the others read their
-    neighbours, all four at once. Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ...
-    (``lanes``: nx on CUDA, a thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a
-    cell's)."""
+    neighbours, all four at once. ``pack`` = 1: those cells' packed rows too (``pack_fine_row``, what
+    ``pack_block_level`` with ``masked`` = 1 writes for the finest level; the mask must be kept), from the same
+    loads. Launch over [w, k, iy, lanes]: lane i does cells ix = i, i + lanes, ... (``lanes``: nx on CUDA, a
+    thread a cell; 1 on the CPU, a thread a row: Warp's cost per CPU thread exceeds a cell's)."""
     w, k, iy, lane = wp.tid()
     ny = phi.shape[2]
     nx = phi.shape[3]
@@ -2276,8 +2297,15 @@ def assemble_rhs(
             qr = phi[w, k, iy, jr]
             qd = phi[w, k, jd, ix]
             qu = phi[w, k, ju, ix]
-            pinned = fine_pinned(p, ql, qr, qd, qu, int(ix > 0), int(ix < nx - 1), int(iy > 0), int(iy < ny - 1),
-                                 d, s_min)
+            il = int(ix > 0)
+            ir = int(ix < nx - 1)
+            id = int(iy > 0)
+            iu = int(iy < ny - 1)
+            if pack == 1:
+                pinned = pack_fine_row(p, ql, qr, qd, qu, il, ir, id, iu, d, s_min, rows_out, diag_out, w, k,
+                                       iy * nx + ix)
+            else:
+                pinned = fine_pinned(p, ql, qr, qd, qu, il, ir, id, iu, d, s_min)
         f = f_occupied
         if p > 0.0:
             f = f_free

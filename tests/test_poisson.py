@@ -2184,13 +2184,27 @@ def test_assemble_rhs_on_the_plain_cell_mask_equals_the_full_rows(device):
     top = psf._levels[0]
     n, K = psf.nworld, psf.config.num_theta
     out = []
-    for mask in (top.regular, wp.zeros_like(top.regular)):
+    cells = (n, K, top.ny * top.nx)
+    for mask, pack in ((top.regular, 0), (wp.zeros_like(top.regular), 0), (top.regular, 1)):
         rhs = wp.full(top.rhs.shape, 7.0, dtype=wp.float64, device=device)
+        rows = (wp.full(cells, wp.vec4d(7.0, 7.0, 7.0, 7.0), dtype=wp.vec4d, device=device),
+                wp.full(cells, 7.0, dtype=wp.float64, device=device))
         wp.launch(kp.assemble_rhs, dim=(n, K, top.ny, top.nx), device=device,
-                  inputs=[top.nx, RES, wp.float64(0.3), top.phi, psf._forcing, psf._dirichlet, mask],
-                  outputs=[rhs])  # s_min 0.3: many pinned cells
+                  inputs=[top.nx, RES, wp.float64(0.3), top.phi, psf._forcing, psf._dirichlet, mask, pack],
+                  outputs=[rhs, *rows])  # s_min 0.3: many pinned cells
         out.append(rhs.numpy())
     np.testing.assert_array_equal(out[0], out[1])
+    np.testing.assert_array_equal(out[0], out[2])
+    # with pack = 1 the rows off the mask are pack_block_level's (masked), the others untouched
+    want = (wp.full(cells, wp.vec4d(7.0, 7.0, 7.0, 7.0), dtype=wp.vec4d, device=device),
+            wp.full(cells, 7.0, dtype=wp.float64, device=device))
+    wp.launch(kp.pack_block_level, dim=top.u.shape, device=device,
+              inputs=[0, wp.float64(0.3), top.phi, psf._no_arms, 0, psf._dirichlet, 1, top.regular], outputs=list(want))
+    for got, ref in zip(rows, want):
+        np.testing.assert_array_equal(got.numpy(), ref.numpy())
+    off = top.regular.numpy().reshape(cells) == 0
+    assert np.all(rows[1].numpy()[off] != 7.0) and np.all(rows[1].numpy()[~off] == 7.0)
+    assert np.any(rows[1].numpy()[off] == 0.0)  # pinned rows among them
     assert top.regular.numpy().any() and np.any(out[0] == 0.0) and np.all(out[0] != 7.0)
     # ... and the reference system's right-hand side, pinned rows (0) included
     phi, forcing, dirichlet = top.phi.numpy(), psf._forcing.numpy(), psf._dirichlet.numpy()

@@ -280,6 +280,11 @@ coalesced; ``_lanes``). 1: a thread a cell. More spread a thread's index arithme
 2026-12-14 02:20 UTC, frame graph with 1 / 2 / 4 cells a thread in one run: 0.996 / 0.991 / 0.993 ms at
 120 x 120 x 18, 3.320 / 3.266 / 3.253 ms at 256 x 256 x 32, 17.39 / 16.93 / 16.70 ms at 512 x 512 x 64 (-4 %);
 the same bits (a test compares them)."""
+_FUSED_RHS_ROWS = True
+"""The finest level's packed rows (where it has them and its rows are not the CPU's C++ ones) written by the
+right-hand side's launch (``kernels.poisson.assemble_rhs`` with ``pack``), from the loads it makes anyway, instead
+of a ``pack_block_level`` launch of their own. The same rows."""
+
 _ARMS_BITS_FROM = {"cuda": 4, "cpu": 4}
 """Coarse levels whose cells are at least this many finest cells a side find their arms' first changes of side in the
 finest phi's sign bits (``kernels.poisson.sign_bits``, ``walk_line``); below it their walks load every sample
@@ -1155,9 +1160,13 @@ class PoissonSafetyFunction:
         top = self._levels[0]
         lanes = self._lanes(top.nx)
         grid = (n, cfg.num_theta, top.ny, lanes)
+        # The finest level's packed rows from the right-hand side's launch (its loads), where a launch of
+        # pack_block_level would write them.
+        fused = _FUSED_RHS_ROWS and top.packed is not None and self._block_level != 0 and not self._cpu_rows
         wp.launch(kpois.assemble_rhs, dim=grid, device=dev,
                   inputs=[lanes, self.map_config.resolution, wp.float64(cfg.min_fraction), top.phi, self._forcing,
-                          self._dirichlet, top.regular], outputs=[top.rhs])
+                          self._dirichlet, top.regular, int(fused)],
+                  outputs=[top.rhs, *(top.packed if fused else self._no_packed)])
         if self._cpu_rows:  # C++ rows
             wp.launch(kpois.shift_initial_guess_rows, dim=grid[:3], device=dev,
                       inputs=[self._u_prev, top.phi, self._forcing, self._forcing_prev, self._frame], outputs=[top.u])
@@ -1169,7 +1178,7 @@ class PoissonSafetyFunction:
         offset = 0
         for li, lev in enumerate(self._levels):
             in_block = self._block_level is not None and li >= self._block_level
-            if lev.packed is None and not in_block:
+            if (lev.packed is None and not in_block) or (li == 0 and fused):
                 continue
             if not in_block and self._cpu_rows:
                 wp.launch(kpois.pack_level_rows, dim=(n, cfg.num_theta, lev.ny), device=dev,
