@@ -27,6 +27,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
              coarse arms (a thread an arm on every level from 4 finest cells a side); bits2notiled: both
   rhsrows0   the finest level's packed rows by a pack_block_level launch of their own (default: written by
              assemble_rhs, poisson._FUSED_RHS_ROWS)
+  map2       the mapping's convolution and update as two launches (mapping._FUSED_CONVOLUTION; default on CUDA:
+             one)
   arms8, arms4  coarse arms by the tiled kernel from coarse cells of 8 / 4 finest cells a side (default 16)
   c2, c3     2 / 3 V-cycles (each with its norms and check) per iteration of the convergence loop
   tol3, tol9 tolerance 1e-3 / 1e-9 instead of 1e-6: fewer / more V-cycles, so the frame's cost per V-cycle is the
@@ -120,6 +122,7 @@ VARIANTS = {"default": {},
             "nobits": {"_ARMS_BITS_FROM": {"cuda": 1 << 30, "cpu": 1 << 30}},
             "notiled": {"_ARMS_TILED_BLOCK": 1 << 30},
             "rhsrows0": {"_FUSED_RHS_ROWS": False},
+            "map2": {"mapping._FUSED_CONVOLUTION": {"cuda": False, "cpu": False}},
             "bits2notiled": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}, "_ARMS_TILED_BLOCK": 1 << 30},
             "nosplit": {"_ARMS_SPLIT_BLOCK": 1 << 30},
             "arms8": {"_ARMS_TILED_BLOCK": 8},
@@ -163,18 +166,21 @@ VARIANTS = {"default": {},
 def apply_variant(label):
     """Inside the block the solver module's knobs are those of variant ``label``; yields the PoissonConfig fields
     the variant sets (pass them on to the config)."""
+    import layered_safety.mapping as M
     import layered_safety.poisson as P
 
     knobs = dict(VARIANTS[label])
     config = knobs.pop("config", {})
-    saved = {name: getattr(P, name) for name in knobs if hasattr(P, name)}
+    modules = {name: M if name.startswith("mapping.") else P for name in knobs}  # "mapping.X": a mapping knob
+    attr = {name: name.removeprefix("mapping.") for name in knobs}
+    saved = {name: getattr(modules[name], attr[name]) for name in knobs if hasattr(modules[name], attr[name])}
     for name, value in knobs.items():
-        setattr(P, name, value)
+        setattr(modules[name], attr[name], value)
     try:
         yield config
     finally:
         for name, value in saved.items():
-            setattr(P, name, value)
+            setattr(modules[name], attr[name], value)
 
 
 def time_pipeline_graph(pipe):

@@ -164,6 +164,33 @@ def convolve_rows_stamped(
     rows_out[world, iy, ix] = acc
 
 
+@wp.func
+def cell_update(method: int, sigma: float, beta_plus: float, beta_minus: float, gamma0: float, tau_high: float,
+                tau_low: float, standard_threshold: float, m0: float, m_bar: float, gamma: wp.array3d(dtype=float),
+                occupancy: wp.array3d(dtype=float), shift: wp.vec2i, reset: int, dt: float,
+                gamma_out: wp.array3d(dtype=float), occupancy_out: wp.array3d(dtype=float), world: int, iy: int,
+                ix: int):
+    """The exact confidence step of eq. (continuous_confidence) and M_hat by eq. (hysteresis) of one cell from its
+    M0 and M_bar; the previous Gamma and M_hat are read through the rolling-window shift (cell [iy, ix] of this
+    frame is cell [iy + shift_y, ix + shift_x] of the previous one; cells new to the window start at Gamma_0 and
+    free)."""
+    g = gamma0
+    prev = float(0.0)
+    if reset == 0:
+        g = shifted_read(gamma, world, iy, ix, shift, gamma0)
+        if method == METHOD_CUSTOM:
+            prev = shifted_read(occupancy, world, iy, ix, shift, 0.0)
+    if reset == HOLD:
+        # A held frame (an empty cloud under empty_cloud="hold") keeps Gamma and M_hat as they were, for every
+        # method: M_hat of "naive" is M0 of the last frame that had points, not of the empty one.
+        gamma_out[world, iy, ix] = gamma[world, iy, ix]
+        occupancy_out[world, iy, ix] = occupancy[world, iy, ix]
+        return
+    g = confidence_step(method, sigma, beta_plus, beta_minus, g, m0, m_bar, dt)
+    gamma_out[world, iy, ix] = g
+    occupancy_out[world, iy, ix] = occupancy_step(method, tau_high, tau_low, standard_threshold, g, m0, prev)
+
+
 @wp.kernel
 def update_cells(
     # Model:
@@ -189,10 +216,8 @@ def update_cells(
     gamma_out: wp.array3d(dtype=float),
     occupancy_out: wp.array3d(dtype=float),
 ):
-    """The second (y) pass of M_bar = K * M0, the exact confidence step of eq. (continuous_confidence) and
-    M_hat by eq. (hysteresis), fused per cell; the previous Gamma and M_hat are read through the
-    rolling-window shift (cell [iy, ix] of this frame is cell [iy + shift_y, ix + shift_x] of the previous one;
-    cells new to the window start at Gamma_0 and free)."""
+    """The second (y) pass of M_bar = K * M0 (after ``convolve_rows_stamped``) and ``cell_update``, fused per
+    cell."""
     world, iy, ix = wp.tid()
     radius = (weights.shape[0] - 1) // 2
     ny = rows.shape[1]
@@ -202,19 +227,58 @@ def update_cells(
         if jy >= 0 and jy < ny:
             m_bar += weights[d + radius] * rows[world, jy, ix]
     convolved_out[world, iy, ix] = m_bar
-    g = gamma0
-    prev = float(0.0)
-    if reset[world] == 0:
-        g = shifted_read(gamma, world, iy, ix, shift[world], gamma0)
-        if method == METHOD_CUSTOM:
-            prev = shifted_read(occupancy, world, iy, ix, shift[world], 0.0)
-    if reset[world] == HOLD:
-        # A held frame (an empty cloud under empty_cloud="hold") keeps Gamma and M_hat as they were, for every
-        # method: M_hat of "naive" is M0 of the last frame that had points, not of the empty one.
-        gamma_out[world, iy, ix] = gamma[world, iy, ix]
-        occupancy_out[world, iy, ix] = occupancy[world, iy, ix]
-        return
-    m0 = point_map[world, iy, ix]
-    g = confidence_step(method, sigma, beta_plus, beta_minus, g, m0, m_bar, dt[world])
-    gamma_out[world, iy, ix] = g
-    occupancy_out[world, iy, ix] = occupancy_step(method, tau_high, tau_low, standard_threshold, g, m0, prev)
+    cell_update(method, sigma, beta_plus, beta_minus, gamma0, tau_high, tau_low, standard_threshold,
+                point_map[world, iy, ix], m_bar, gamma, occupancy, shift[world], reset[world], dt[world], gamma_out,
+                occupancy_out, world, iy, ix)
+
+
+@wp.kernel
+def update_cells_stamped(
+    # Model:
+    method: int,
+    sigma: float,
+    beta_plus: float,
+    beta_minus: float,
+    gamma0: float,
+    tau_high: float,
+    tau_low: float,
+    standard_threshold: float,
+    weights: wp.array(dtype=float),
+    # Data in:
+    stamp: wp.array3d(dtype=int),
+    frame_stamp: wp.array(dtype=int),
+    gamma: wp.array3d(dtype=float),
+    occupancy: wp.array3d(dtype=float),
+    shift: wp.array(dtype=wp.vec2i),
+    reset: wp.array(dtype=int),
+    dt: wp.array(dtype=float),
+    # Data out:
+    point_map_out: wp.array3d(dtype=float),
+    convolved_out: wp.array3d(dtype=float),
+    gamma_out: wp.array3d(dtype=float),
+    occupancy_out: wp.array3d(dtype=float),
+):
+    """``convolve_rows_stamped`` and ``update_cells`` in one launch: each cell sums its (2r + 1) rows' x passes
+    itself from the frame stamps (the same additions in the same order, so the same M_bar bits) instead of reading
+    them from a pass of their own. More loads a cell (cached), one launch fewer: the GPU form."""
+    world, iy, ix = wp.tid()
+    radius = (weights.shape[0] - 1) // 2
+    ny = stamp.shape[1]
+    nx = stamp.shape[2]
+    f = frame_stamp[world]
+    m_bar = float(0.0)
+    for dy in range(-radius, radius + 1):
+        jy = iy + dy
+        if jy >= 0 and jy < ny:
+            acc = float(0.0)
+            for dx in range(-radius, radius + 1):
+                jx = ix + dx
+                if jx >= 0 and jx < nx:
+                    if stamp[world, jy, jx] == f:
+                        acc += weights[dx + radius]
+            m_bar += weights[dy + radius] * acc
+    m0 = wp.where(stamp[world, iy, ix] == f, 1.0, 0.0)
+    point_map_out[world, iy, ix] = m0
+    convolved_out[world, iy, ix] = m_bar
+    cell_update(method, sigma, beta_plus, beta_minus, gamma0, tau_high, tau_low, standard_threshold, m0, m_bar,
+                gamma, occupancy, shift[world], reset[world], dt[world], gamma_out, occupancy_out, world, iy, ix)

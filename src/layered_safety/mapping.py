@@ -30,6 +30,12 @@ from .errors import InputShapeError, PointCloudError, TimestampError
 
 _METHOD_IDS = {"custom": 0, "standard": 1, "naive": 2}
 
+_FUSED_CONVOLUTION = {"cuda": True, "cpu": False}
+"""By device kind: M_bar's two passes and the confidence update in one launch (``kernels.mapping.update_cells_stamped``:
+each cell sums its rows' x passes from the frame stamps itself, (2r + 1)^2 loads a cell) instead of two
+(``convolve_rows_stamped``, then ``update_cells``: 2 (2r + 1)). The same maps, bit for bit; the GPU saves a
+launch, the CPU's one thread would pay for the loads."""
+
 
 def gaussian_kernel_1d(radius: int, sigma: float) -> np.ndarray:
     """The 1D factor g of the separable, unnormalised kernel K(dx, dy) = g(dx) g(dy), with g(0) = 1."""
@@ -428,12 +434,17 @@ class OccupancyMapper:
                               cfg.max_range, self._points, self._count, self._sensor_to_map, self._robot_pose_map,
                               self._frame_stamp],
                       outputs=[self._stamp, self._kept])
+        model = [method, cfg.evidence_threshold, cfg.beta_plus, cfg.beta_minus, cfg.gamma0, cfg.tau_high, cfg.tau_low,
+                 cfg.standard_threshold, self._weights]
+        state = [self._gammas[src], self._occupancies[src], self._shift, self._reset, self._dt]
+        if _FUSED_CONVOLUTION["cuda" if dev.is_cuda else "cpu"]:
+            wp.launch(kmap.update_cells_stamped, dim=grid, device=dev,
+                      inputs=[*model, self._stamp, self._frame_stamp, *state],
+                      outputs=[self._point_map, self._convolved, self._gammas[dst], self._occupancies[dst]])
+            return
         wp.launch(kmap.convolve_rows_stamped, dim=grid, device=dev, inputs=[self._weights, self._stamp, self._frame_stamp],
                   outputs=[self._point_map, self._rows])
-        wp.launch(kmap.update_cells, dim=grid, device=dev,
-                  inputs=[method, cfg.evidence_threshold, cfg.beta_plus, cfg.beta_minus, cfg.gamma0, cfg.tau_high,
-                          cfg.tau_low, cfg.standard_threshold, self._weights, self._rows, self._point_map,
-                          self._gammas[src], self._occupancies[src], self._shift, self._reset, self._dt],
+        wp.launch(kmap.update_cells, dim=grid, device=dev, inputs=[*model, self._rows, self._point_map, *state],
                   outputs=[self._convolved, self._gammas[dst], self._occupancies[dst]])
 
     def _map_view(self, w: int, num_points: int, held: bool) -> OccupancyMap:
