@@ -583,9 +583,11 @@ def stage_bytes(nx: int, ny: int, num_theta: int, num_points: int, sweeps: int, 
     coarse, lx, ly = 0, nx, ny  # coarse levels as the solver builds them (PoissonConfig.min_coarse_cells = 4)
     while lx % 2 == 0 and ly % 2 == 0 and lx // 2 >= 4 and ly // 2 >= 4:
         lx, ly, coarse = lx // 2, ly // 2, coarse + 1
-    # lifting: read M_hat, write phi on every level; the coarse arms read the finest phi once a coarse level and
-    # write 16 B a coarse cell (~1/3 of the cells)
-    lifting = 4 * c + 4 * ck * 4 / 3 + 4 * ck * coarse + 16 * ck / 3
+    # lifting: read M_hat, write phi on every level; the coarse arms read the finest phi once (the walks of the
+    # levels from 4 finest cells a side read its sign bits, 1/16 of its bytes a level, left out) and write 16 B a
+    # coarse cell (~1/3 of the cells). Until 2026-12-22 the floor had the arms read the finest phi once a coarse
+    # level, as the walks then did.
+    lifting = 4 * c + 4 * ck * 4 / 3 + 4 * ck * min(coarse, 1) + 16 * ck / 3
     return {"mapping": mapping_bytes(num_points, nx, ny), "lifting": int(lifting),
             "forcing": 12 * ck, "solve": int(solve), "derivatives": (8 * 4 + 8 * 2 + 64) * ck}
 
