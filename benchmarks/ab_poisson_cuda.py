@@ -22,7 +22,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
   unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
              (default: packed on CUDA only, poisson._PACKED_ROWS)
   split2, nosplit  coarse arms by a thread an arm from cells of 2 finest cells a side / never (default 4)
-  bits2, nobits  coarse arms' first changes of side from the sign bits from cells of 2 finest cells a side / never
+  bits2, nobits  coarse arms' first changes of side from the sign bits from cells of 2 finest cells a side (by a
+             thread an arm there: the per-cell kernel never reads the bits) / never
              (every sample walked, no sign-bits launch; default from 4, poisson._ARMS_BITS_FROM); notiled: no tiled
              coarse arms (a thread an arm on every level from 4 finest cells a side); bits2notiled: both
   rhsrows0   the finest level's packed rows by a pack_block_level launch of their own (default: written by
@@ -118,12 +119,13 @@ VARIANTS = {"default": {},
             "unpacked": {"_PACKED_ROWS": {"cuda": False, "cpu": False}},
             "packed": {"_PACKED_ROWS": {"cuda": True, "cpu": True}},
             "split2": {"_ARMS_SPLIT_BLOCK": 2},
-            "bits2": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}},
+            "bits2": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}, "_ARMS_SPLIT_BLOCK": 2},
             "nobits": {"_ARMS_BITS_FROM": {"cuda": 1 << 30, "cpu": 1 << 30}},
             "notiled": {"_ARMS_TILED_BLOCK": 1 << 30},
             "rhsrows0": {"_FUSED_RHS_ROWS": False},
             "map2": {"mapping._FUSED_CONVOLUTION": {"cuda": False, "cpu": False}},
-            "bits2notiled": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}, "_ARMS_TILED_BLOCK": 1 << 30},
+            "bits2notiled": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}, "_ARMS_SPLIT_BLOCK": 2,
+                             "_ARMS_TILED_BLOCK": 1 << 30},
             "nosplit": {"_ARMS_SPLIT_BLOCK": 1 << 30},
             "arms8": {"_ARMS_TILED_BLOCK": 8},
             "arms4": {"_ARMS_TILED_BLOCK": 4},

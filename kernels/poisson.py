@@ -1519,6 +1519,9 @@ def coarsen_clearance(
 
 SIGN_WORD_BITS = 32
 """Samples a word of ``sign_bits`` holds (one bit each)."""
+ARMS_SAMPLES_ONLY = wp.constant(1 << 30)
+"""A ``bits_from`` of the coarse arms' kernels from which no level reads the sign bits; passed as this constant, the
+compiler leaves the bits' code out of the kernel (``coarse_arms``: 130 -> 108 registers a thread for sm_90)."""
 
 
 @wp.kernel
@@ -1743,7 +1746,7 @@ def walk_line(phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32), 
     none of them, and one that changes side loads the two samples around its first change (and the centre's):
     the same crossing, the same bits, as a walk through every sample (``walk_samples``, which blocks below
     ``bits_from`` take)."""
-    if block < bits_from:
+    if bits_from >= ARMS_SAMPLES_ONLY or block < bits_from:  # (a constant ARMS_SAMPLES_ONLY: no bits code)
         return walk_samples(phi0, w, k, axis, step, start, lane, block, pos)
     n_along = phi0.shape[3]
     line = lane
@@ -1894,14 +1897,15 @@ def coarse_arms(
     towards a neighbour like it (or the border) need no walk. ``bits``: ``phi0``'s sign bits (``sign_bits``), in
     which the walks of blocks from ``bits_from`` finest cells a side find their first changes of side
     (``walk_line``; below it they load every sample, ``walk_samples``: the same arms). One thread a coarse cell;
-    ``coarse_arms_tiled`` is the same with a thread block a cell (CUDA, large blocks). Launch over the coarse
-    grid."""
+    this form (CUDA's 2-cell level) always loads the samples, whatever ``bits_from`` says: the bits' code would
+    raise its registers (``ARMS_SAMPLES_ONLY``). ``coarse_arms_rows`` / ``_split`` / ``_tiled``: the same with a
+    thread a coarse row / an arm / a block a cell. Launch over the coarse grid."""
     w, k, iy, ix = wp.tid()
     deep = no_walk_depth(bound, block)
     out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
     arms = int(4)  # a loop, not four inlined walks (a constant range is unrolled: 150 registers a thread)
     for a in range(arms):
-        out[a] = walked_arm(block, deep, phi0, bits, bits_from, phi_c, w, k, iy, ix, a)
+        out[a] = walked_arm(block, deep, phi0, bits, ARMS_SAMPLES_ONLY, phi_c, w, k, iy, ix, a)
     arms_out[w, k, iy, ix] = out
 
 
