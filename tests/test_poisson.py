@@ -2024,8 +2024,42 @@ def test_coarse_arms_match_the_reference_walk(device, field):
             assert np.any((got >= 0) & (got < 1.5)) and np.any(got == -1.0) and np.any(got == 2.0)  # cut, border, link
             if (form, bound, bits_from) == forms[0]:
                 cells = got
-            elif form in ("cells", "rows"):  # one walk of each line in order: the same bits in every such form
+            elif form != "tiled":  # each arm's lines in order (cells, rows, split): the same bits in every form
                 np.testing.assert_array_equal(got, cells)
+            if form == "tiled":  # its block reduction's own order, the same with the bits as with the samples
+                if bits_from == 2:
+                    tiled = got
+                else:
+                    np.testing.assert_array_equal(got, tiled)
+
+
+@pytest.mark.parametrize("size", [(24, 24), (40, 24), (64, 128)])
+def test_sign_bits_give_the_sample_walks_solve(device, monkeypatch, size):
+    """Whole solves with the coarse arms from the sign bits on every level they serve (``_ARMS_BITS_FROM`` 2 and 4;
+    on the 3-level grids only the coarsest level is from 4 finest cells a side) and from every sample (never):
+    the same arms on every level and the same h, bit for bit, two worlds, two frames."""
+    import layered_safety.poisson as P
+
+    mc = ls.MapConfig(size_cells=size, resolution=RES)
+    runs = []
+    for bits_from in (1 << 30, 4, 2):
+        monkeypatch.setattr(P, "_ARMS_BITS_FROM", {"cuda": bits_from, "cpu": bits_from})
+        monkeypatch.setattr(P, "_ARMS_SPLIT_BLOCK", 2)  # CUDA: the 2-cell level by a kernel that reads the bits
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3),
+                                       device=device, nworld=2)
+        out = []
+        rng = np.random.default_rng(8)
+        for t in (0.0, 0.1):
+            occ = (rng.random((2, size[1], size[0])) < 0.08).astype(np.float32)
+            fields = psf.update_batch(occ, [(0, 0)] * 2, t)
+            out.append([f.values.numpy().copy() for f in fields]
+                       + [lev.arms.numpy().copy() for lev in psf._levels[1:]])
+        runs.append(out)
+    assert len(psf._levels) >= 3
+    for run in runs[1:]:
+        for fa, fb in zip(runs[0], run):
+            for a, b in zip(fa, fb):
+                np.testing.assert_array_equal(a, b)
 
 
 def test_crowded_map_converges_in_few_v_cycles(device):
