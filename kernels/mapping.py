@@ -138,6 +138,22 @@ def stamp_points(
     wp.atomic_add(kept_out, world, i % KEPT_LANES, 1)
 
 
+@wp.func
+def stamped_row_sum(weights: wp.array(dtype=float), stamp: wp.array3d(dtype=int), f: int, world: int, iy: int,
+                    ix: int):
+    """The x pass of M_bar = K * M0 at cell (iy, ix): the weights of the cells of row iy within the kernel's radius
+    stamped ``f`` (this frame's M0), zero outside the window."""
+    radius = (weights.shape[0] - 1) // 2
+    nx = stamp.shape[2]
+    acc = float(0.0)
+    for d in range(-radius, radius + 1):
+        jx = ix + d
+        if jx >= 0 and jx < nx:
+            if stamp[world, iy, jx] == f:
+                acc += weights[d + radius]
+    return acc
+
+
 @wp.kernel
 def convolve_rows_stamped(
     # Model:
@@ -151,17 +167,9 @@ def convolve_rows_stamped(
 ):
     """M0 from the frame stamps, and the first (x) pass of M_bar = K * M0, zero outside the window."""
     world, iy, ix = wp.tid()
-    radius = (weights.shape[0] - 1) // 2
-    nx = stamp.shape[2]
     f = frame_stamp[world]
-    acc = float(0.0)
-    for d in range(-radius, radius + 1):
-        jx = ix + d
-        if jx >= 0 and jx < nx:
-            if stamp[world, iy, jx] == f:
-                acc += weights[d + radius]
     point_map_out[world, iy, ix] = wp.where(stamp[world, iy, ix] == f, 1.0, 0.0)
-    rows_out[world, iy, ix] = acc
+    rows_out[world, iy, ix] = stamped_row_sum(weights, stamp, f, world, iy, ix)
 
 
 @wp.func
@@ -259,24 +267,17 @@ def update_cells_stamped(
     occupancy_out: wp.array3d(dtype=float),
 ):
     """``convolve_rows_stamped`` and ``update_cells`` in one launch: each cell sums its (2r + 1) rows' x passes
-    itself from the frame stamps (the same additions in the same order, so the same M_bar bits) instead of reading
-    them from a pass of their own. More loads a cell (cached), one launch fewer: the GPU form."""
+    itself from the frame stamps (``stamped_row_sum``: the same additions in the same order, so the same M_bar
+    bits) instead of reading them from a pass of their own. More loads a cell (cached), one launch fewer: the GPU form."""
     world, iy, ix = wp.tid()
     radius = (weights.shape[0] - 1) // 2
     ny = stamp.shape[1]
-    nx = stamp.shape[2]
     f = frame_stamp[world]
     m_bar = float(0.0)
     for dy in range(-radius, radius + 1):
         jy = iy + dy
         if jy >= 0 and jy < ny:
-            acc = float(0.0)
-            for dx in range(-radius, radius + 1):
-                jx = ix + dx
-                if jx >= 0 and jx < nx:
-                    if stamp[world, jy, jx] == f:
-                        acc += weights[dx + radius]
-            m_bar += weights[dy + radius] * acc
+            m_bar += weights[dy + radius] * stamped_row_sum(weights, stamp, f, world, jy, ix)
     m0 = wp.where(stamp[world, iy, ix] == f, 1.0, 0.0)
     point_map_out[world, iy, ix] = m0
     convolved_out[world, iy, ix] = m_bar

@@ -2249,8 +2249,9 @@ def fine_pinned(p: float, ql: float, qr: float, qd: float, qu: float, il: int, i
 def pack_fine_row(p: float, ql: float, qr: float, qd: float, qu: float, il: int, ir: int, id: int, iu: int,
                   dirichlet: int, s_min: wp.float64, rows_out: wp.array3d(dtype=wp.vec4d),
                   diag_out: wp.array3d(dtype=wp.float64), w: int, k: int, c: int):
-    """The finest level's packed row of a cell (``pack_cell`` from phi: clearance p, its neighbours' q,
-    inside-window flags i) into slot ``c``; returns ``fine_pinned`` (the same arms' lengths)."""
+    """The finest level's packed row of a cell from phi (clearance p, its neighbours' q, inside-window flags i)
+    into slot ``c`` (``pack_cell``; ``assemble_rhs`` with ``pack``); returns ``fine_pinned`` (the same arms'
+    lengths)."""
     one = wp.float64(1.0)
     sl, al, vl = arm(p, il, ql, one, dirichlet)
     sr, ar, vr = arm(p, ir, qr, one, dirichlet)
@@ -2887,30 +2888,12 @@ def pack_cell(offset: int, s_min: wp.float64, phi: wp.array4d(dtype=float), arms
               use_arms: int, d: int, rows_out: wp.array3d(dtype=wp.vec4d), diag_out: wp.array3d(dtype=wp.float64),
               w: int, k: int, iy: int, ix: int):
     """The packed row of one cell (``pack_block_level``) into ``rows_out`` / ``diag_out`` at ``offset`` + its
-    row-major index."""
+    row-major index: from its stored arms (a coarse level) or from phi (the finest, ``pack_fine_row``)."""
     ny = phi.shape[2]
     nx = phi.shape[3]
     p = phi[w, k, iy, ix]
-    one = wp.float64(1.0)
-    sl = one
-    al = one
-    vl = one
-    sr = one
-    ar = one
-    vr = one
-    sd = one
-    ad = one
-    vd = one
-    su = one
-    au = one
-    vu = one
-    if use_arms == 1:
-        a = arms[w, k, iy, ix]
-        sl, al, vl = coarse_arm(a[0], one, d)
-        sr, ar, vr = coarse_arm(a[1], one, d)
-        sd, ad, vd = coarse_arm(a[2], one, d)
-        su, au, vu = coarse_arm(a[3], one, d)
-    else:
+    c = offset + iy * nx + ix
+    if use_arms == 0:
         ql = p
         qr = p
         qd = p
@@ -2931,11 +2914,14 @@ def pack_cell(offset: int, s_min: wp.float64, phi: wp.array4d(dtype=float), arms
         if iy < ny - 1:
             qu = phi[w, k, iy + 1, ix]
             iu = 1
-        sl, al, vl = arm(p, il, ql, one, d)
-        sr, ar, vr = arm(p, ir, qr, one, d)
-        sd, ad, vd = arm(p, id, qd, one, d)
-        su, au, vu = arm(p, iu, qu, one, d)
-    c = offset + iy * nx + ix
+        pack_fine_row(p, ql, qr, qd, qu, il, ir, id, iu, d, s_min, rows_out, diag_out, w, k, c)
+        return
+    one = wp.float64(1.0)
+    a = arms[w, k, iy, ix]
+    sl, al, vl = coarse_arm(a[0], one, d)
+    sr, ar, vr = coarse_arm(a[1], one, d)
+    sd, ad, vd = coarse_arm(a[2], one, d)
+    su, au, vu = coarse_arm(a[3], one, d)
     weights, W = row_weights(p, sl, al, vl, sr, ar, vr, sd, ad, vd, su, au, vu, s_min)
     rows_out[w, k, c] = weights
     diag_out[w, k, c] = W

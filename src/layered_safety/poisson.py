@@ -1109,8 +1109,7 @@ class PoissonSafetyFunction:
             if self._cpu_rows:  # C++ slices
                 wp.launch(kpois.sign_bits_slices, dim=(n, K), device=dev, inputs=[phi], outputs=[bits])
             else:
-                wp.launch(kpois.sign_bits, dim=bits.shape, device=dev, inputs=[phi],
-                          outputs=[bits])
+                wp.launch(kpois.sign_bits, dim=bits.shape, device=dev, inputs=[phi], outputs=[bits])
         for li, (fine, coarse) in enumerate(zip(self._levels[:-1], self._levels[1:])):
             if self._cpu_rows:  # C++ rows
                 wp.launch(kpois.coarsen_clearance_rows, dim=(n, K, coarse.ny), device=dev, inputs=[fine.phi],
