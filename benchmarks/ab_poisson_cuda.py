@@ -30,6 +30,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
              assemble_rhs, poisson._FUSED_RHS_ROWS)
   map2       the mapping's convolution and update as two launches (mapping._FUSED_CONVOLUTION; default on CUDA:
              one)
+  uncapped   every coarse_arms / coarse_arms_split launch uncapped (poisson._ARMS_CAPPED_FROM; default: the capped
+             twins from 2^18 threads a launch)
   arms8, arms4  coarse arms by the tiled kernel from coarse cells of 8 / 4 finest cells a side (default 16)
   c2, c3     2 / 3 V-cycles (each with its norms and check) per iteration of the convergence loop
   tol3, tol9 tolerance 1e-3 / 1e-9 instead of 1e-6: fewer / more V-cycles, so the frame's cost per V-cycle is the
@@ -124,6 +126,7 @@ VARIANTS = {"default": {},
             "notiled": {"_ARMS_TILED_BLOCK": 1 << 30},
             "rhsrows0": {"_FUSED_RHS_ROWS": False},
             "map2": {"mapping._FUSED_CONVOLUTION": {"cuda": False, "cpu": False}},
+            "uncapped": {"_ARMS_CAPPED_FROM": 1 << 62},
             "bits2notiled": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}, "_ARMS_SPLIT_BLOCK": 2,
                              "_ARMS_TILED_BLOCK": 1 << 30},
             "nosplit": {"_ARMS_SPLIT_BLOCK": 1 << 30},

@@ -1,5 +1,6 @@
 """CUDA A/B of per-thread register caps: the device time of single kernels of a perception frame as built in
-``layered_safety.kernels.poisson`` ("committed") and rebuilt with ``cuda_max_registers`` = 64 / 48 / 32.
+``layered_safety.kernels.poisson`` ("committed") and rebuilt with ``cuda_max_registers`` = 64 / 48 / 32 (or the
+caps in ``REG_CAPS``).
 
 The kernels run on the solver's own state after a few bench frames (every world active again), each launch
 captured ``REPEATS`` times into a graph and timed by CUDA events around the graph's replays (median of three), so
@@ -9,6 +10,7 @@ an entry is one launch's device time inside a graph. Where it comes from: ``kern
 
 On the CPU the kernels are launched once each (a check of the wiring) and no time is given.
 """
+import os
 import sys
 
 import numpy as np
@@ -17,7 +19,8 @@ import warp as wp
 wp.config.log_level = wp.LOG_WARNING
 
 REPEATS = 20
-CAPS = (None, 64, 48, 32)
+CAPS = tuple(int(c) or None for c in os.environ.get("REG_CAPS", "0,64,48,32").split(","))
+"""The caps compared (``REG_CAPS``, comma-separated; 0: the kernel as committed)."""
 
 
 def cases(psf):
@@ -106,7 +109,8 @@ def main():
     wp.synchronize_device(device)
     pipe.poisson._active.fill_(1)
     only = sys.argv[3].split(",") if len(sys.argv) > 3 else None
-    print(f"== {size}x{size}x{K} on {device.name}: one launch inside a graph, us (committed / cap 64 / 48 / 32)")
+    caps = " / ".join("committed" if c is None else f"cap {c}" for c in CAPS)
+    print(f"== {size}x{size}x{K} on {device.name}: one launch inside a graph, us ({caps})")
     for name, (kernel, spec) in cases(pipe.poisson).items():
         if only and not any(name.startswith(o) for o in only):
             continue

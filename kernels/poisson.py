@@ -36,8 +36,13 @@ inside a graph: residual norms 392 -> 296 us (15.9 -> 13.1), row packing 542 -> 
 side 463 -> 381 (10.5 -> 9.2), region statistics 242 -> 188 (17.3 -> 14.4); a cap of 32 was slower everywhere,
 and the restriction (80 registers) slower at 120 x 120 x 18 with the cap (5.7 -> 6.4 us), so it has none. The
 tiled coarse arms (only used from 16 finest cells a coarse side, i.e. on the large grids), H100: its four launches
-at 512 x 512 x 64 1235 -> 1083 us, its three at 256 x 256 x 32 205 -> 181 us; the other coarse-arms kernels gain
-at those sizes too (by 18-38 %) but lose 4-16 % at 120 x 120 x 18, so they have no cap."""
+at 512 x 512 x 64 1235 -> 1083 us, its three at 256 x 256 x 32 205 -> 181 us (now ``ARMS_TILED_REGISTERS``); the
+other coarse-arms kernels gain at those sizes too (by 18-38 %) but lose 4-16 % at 120 x 120 x 18, so they have no
+cap, and capped twins (``coarse_arms_capped``, ``coarse_arms_split_capped``) that the large launches take."""
+ARMS_TILED_REGISTERS = 80
+"""``cuda_max_registers`` of ``coarse_arms_tiled``. H200, 2026-12-22, one launch inside a graph with 64 / 80 registers:
+183.3 / 152.2, 95.7 / 80.1, 33.9 / 30.5, 22.8 / 19.1 us (its four largest launches at 512 x 512 x 64), 34.7 / 32.9,
+21.1 / 19.7, 11.3 / 10.2 us (256 x 256 x 32); 96 registers no faster (154.3 at the first)."""
 
 @wp.func
 def arm(p: float, inside: int, q: float, vq: wp.float64, dirichlet: int):
@@ -1977,7 +1982,17 @@ def coarse_arms_split(
     arms_out[w, k, iy, t] = walked_arm(block, deep, phi0, bits, bits_from, phi_c, w, k, iy, ix, a)
 
 
-@wp.kernel(module="unique", enable_backward=False, cuda_max_registers=CAPPED_REGISTERS)
+coarse_arms_capped = wp.kernel(coarse_arms.func, cuda_max_registers=CAPPED_REGISTERS, module="unique",
+                               enable_backward=False)
+"""``coarse_arms`` built under ``CAPPED_REGISTERS`` (the same code, the same bits): for launches of many threads,
+where more threads an SM hide the walks' loads better than the uncapped form's registers do; the small launches
+keep the uncapped form (``poisson._ARMS_CAPPED_FROM``)."""
+coarse_arms_split_capped = wp.kernel(coarse_arms_split.func, cuda_max_registers=CAPPED_REGISTERS, module="unique",
+                                     enable_backward=False)
+"""``coarse_arms_split`` under ``CAPPED_REGISTERS`` (see ``coarse_arms_capped``)."""
+
+
+@wp.kernel(module="unique", enable_backward=False, cuda_max_registers=ARMS_TILED_REGISTERS)
 def coarse_arms_tiled(
     # In:
     block: int,

@@ -108,15 +108,21 @@ def test_kernels_with_a_rare_heavy_path_keep_to_their_register_cap(tmp_path):
                                       use_ptx=False)
     except Exception as exc:  # no NVRTC in this Warp build
         pytest.skip(f"cannot compile for sm_90 here: {type(exc).__name__}: {exc}")
-    paths += wp.compile_aot_module(kp.coarse_arms_tiled.module, arch=90, module_dir=str(tmp_path), use_ptx=False)
     res = {}
     for p in map(str, paths):
         if p.endswith(".cubin"):
             res.update(cubin_resources(p))
-    for name in ("residual_norms_cells", "pack_block_level", "assemble_rhs", "measure_regions_cells",
-                 "coarse_arms_tiled"):
+    for name in ("residual_norms_cells", "pack_block_level", "assemble_rhs", "measure_regions_cells"):
         regs = [v["registers"] for k, v in res.items() if re.fullmatch(rf"_*{name}_[0-9a-f]+_cuda_kernel_forward", k)]
         assert len(regs) == 1 and 0 < regs[0] <= kp.CAPPED_REGISTERS, (name, regs)
+    # the kernels of modules of their own: the tiled arms (ARMS_TILED_REGISTERS) and the capped twins
+    for kernel, cap in ((kp.coarse_arms_tiled, kp.ARMS_TILED_REGISTERS), (kp.coarse_arms_capped, kp.CAPPED_REGISTERS),
+                        (kp.coarse_arms_split_capped, kp.CAPPED_REGISTERS)):
+        own = tmp_path / kernel.module.name
+        regs = [v["registers"] for p in wp.compile_aot_module(kernel.module, arch=90, module_dir=str(own),
+                                                               use_ptx=False) if str(p).endswith(".cubin")
+                for k, v in cubin_resources(str(p)).items() if k.endswith("_cuda_kernel_forward")]
+        assert len(regs) == 1 and 0 < regs[0] <= cap, (kernel.key, regs)
 
 
 @pytest.mark.parametrize("sweeps", [1, 2])

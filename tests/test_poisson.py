@@ -2000,21 +2000,23 @@ def test_coarse_arms_match_the_reference_walk(device, field):
             level = coarse
         phic_ref, arms_ref = reference_coarse_arms(phi0, block)
         np.testing.assert_allclose(level.numpy()[0, 0], phic_ref, rtol=1e-5, atol=1e-6)
-        forms = [(form, bound, bits_from) for form in ("cells", "rows", "split", "tiled") for bound in (1e30, clamp)
-                 for bits_from in (2, 1 << 30)]
+        forms = [(form, bound, bits_from) for form in ("cells", "rows", "split", "cells_capped", "split_capped", "tiled")
+                 for bound in (1e30, clamp) for bits_from in (2, 1 << 30)]
         for form, bound, bits_from in forms:
             # a thread a coarse cell / a coarse row / an arm (into the float view of the same memory) / a block a
             # coarse cell (its lines shared); without and with the bound on |phi|; the first changes of side found
             # in the sign bits / by walking every sample
             arms = wp.zeros(shape, dtype=wp.vec4, device=device)
             inputs = [block, bound, fine, bits, bits_from, level]
-            if form == "cells":
-                wp.launch(kp.coarse_arms, dim=shape, inputs=inputs, outputs=[arms], device=device)
+            if form in ("cells", "cells_capped"):  # the uncapped kernel and its twin under the register cap
+                kernel = kp.coarse_arms if form == "cells" else kp.coarse_arms_capped
+                wp.launch(kernel, dim=shape, inputs=inputs, outputs=[arms], device=device)
             elif form == "rows":
                 wp.launch(kp.coarse_arms_rows, dim=shape[:3], inputs=inputs, outputs=[arms], device=device)
-            elif form == "split":
+            elif form in ("split", "split_capped"):
                 flat = wp.array(ptr=arms.ptr, dtype=float, shape=(*shape[:3], 4 * shape[3]), device=device)
-                wp.launch(kp.coarse_arms_split, dim=flat.shape, inputs=inputs, outputs=[flat], device=device)
+                kernel = kp.coarse_arms_split if form == "split" else kp.coarse_arms_split_capped
+                wp.launch(kernel, dim=flat.shape, inputs=inputs, outputs=[flat], device=device)
             else:
                 bd = 32 if wp.get_device(device).is_cuda else 3 * block  # the CPU: several lines a thread
                 wp.launch_tiled(kp.coarse_arms_tiled, dim=(1, 1, shape[2] * shape[3]), block_dim=bd,
@@ -2024,7 +2026,7 @@ def test_coarse_arms_match_the_reference_walk(device, field):
             assert np.any((got >= 0) & (got < 1.5)) and np.any(got == -1.0) and np.any(got == 2.0)  # cut, border, link
             if (form, bound, bits_from) == forms[0]:
                 cells = got
-            elif form != "tiled":  # each arm's lines in order (cells, rows, split): the same bits in every form
+            elif form != "tiled":  # each arm's lines in order (cells, rows, split, capped): the same bits in each
                 np.testing.assert_array_equal(got, cells)
             if form == "tiled":  # its block reduction's own order, the same with the bits as with the samples
                 if bits_from == 2:
@@ -2036,14 +2038,16 @@ def test_coarse_arms_match_the_reference_walk(device, field):
 @pytest.mark.parametrize("size", [(24, 24), (40, 24), (64, 128)])
 def test_sign_bits_give_the_sample_walks_solve(device, monkeypatch, size):
     """Whole solves with the coarse arms from the sign bits on every level they serve (``_ARMS_BITS_FROM`` 2 and 4;
-    on the 3-level grids only the coarsest level is from 4 finest cells a side) and from every sample (never):
-    the same arms on every level and the same h, bit for bit, two worlds, two frames."""
+    on the 3-level grids only the coarsest level is from 4 finest cells a side) and from every sample (never), and
+    on CUDA with every arms launch by the twins under the register cap (``_ARMS_CAPPED_FROM`` 0): the same arms on
+    every level and the same h, bit for bit, two worlds, two frames."""
     import layered_safety.poisson as P
 
     mc = ls.MapConfig(size_cells=size, resolution=RES)
     runs = []
-    for bits_from in (1 << 30, 4, 2):
+    for bits_from, capped_from in ((1 << 30, 1 << 62), (4, 1 << 62), (2, 1 << 62), (4, 0)):
         monkeypatch.setattr(P, "_ARMS_BITS_FROM", {"cuda": bits_from, "cpu": bits_from})
+        monkeypatch.setattr(P, "_ARMS_CAPPED_FROM", capped_from)
         monkeypatch.setattr(P, "_ARMS_SPLIT_BLOCK", 2)  # CUDA: the 2-cell level by a kernel that reads the bits
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3),
                                        device=device, nworld=2)

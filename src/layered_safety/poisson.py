@@ -293,6 +293,15 @@ finest phi's sign bits (``kernels.poisson.sign_bits``, ``walk_line``); below it 
 _ARMS_SPLIT_BLOCK = 4
 """On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
 arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
+_ARMS_CAPPED_FROM = 1 << 20
+"""On CUDA, ``coarse_arms`` / ``coarse_arms_split`` launches of at least this many threads take their twins built
+under the register cap (``kernels.poisson.coarse_arms_capped``, ``coarse_arms_split_capped``; the same bits): the
+512 x 512 x 64 grid's levels 1-3. One launch inside a graph, uncapped / capped at 64 registers, us: H200,
+2026-12-22, 512 x 512 x 64, levels 1-3 (4.2 M, 4.2 M, 1 M threads) 314.9 / 222.0, 206.7 / 142.1, 86.9 / 65.1;
+256 x 256 x 32 (524 k, 524 k, 131 k threads) 57.3 / 49.4, 47.2 / 41.8, 31.9 / 30.9, but on an H100 57.3 / 54.0,
+47.2 / 47.6, 31.8 / 31.0, and its frame graph 3.015-3.019 ms uncapped against 3.020-3.027 capped there (five
+alternations, 40 frames each); 120 x 120 x 18 (65 k, 65 k, 16 k threads; H200) 10.8 / 14.0, 11.5 / 15.3,
+16.1 / 18.6. H100 frame graph at 512 x 512 x 64: 14.79-14.80 ms with the capped twins, 14.96 ms without."""
 _NO_LOCK = contextlib.nullcontext()
 _CPU_TILE_LOCK = threading.Lock()
 """Tile kernels (block V-cycle, tile smoother) never run on two CPU threads at once (``cpu_threads``): two at once
@@ -1124,11 +1133,14 @@ class PoissonSafetyFunction:
                                 block_dim=_arms_tiled_threads(block), device=dev, inputs=inputs,
                                 outputs=[coarse.arms])
             elif dev.is_cuda and block >= _ARMS_SPLIT_BLOCK:
-                wp.launch(kpois.coarse_arms_split, dim=(n, K, coarse.ny, 4 * coarse.nx), device=dev, inputs=inputs,
-                          outputs=[coarse.arms_flat])
+                dim = (n, K, coarse.ny, 4 * coarse.nx)
+                capped = math.prod(dim) >= _ARMS_CAPPED_FROM
+                kernel = kpois.coarse_arms_split_capped if capped else kpois.coarse_arms_split
+                wp.launch(kernel, dim=dim, device=dev, inputs=inputs, outputs=[coarse.arms_flat])
             elif dev.is_cuda:
-                wp.launch(kpois.coarse_arms, dim=(n, K, coarse.ny, coarse.nx), device=dev, inputs=inputs,
-                          outputs=[coarse.arms])
+                dim = (n, K, coarse.ny, coarse.nx)
+                kernel = kpois.coarse_arms_capped if math.prod(dim) >= _ARMS_CAPPED_FROM else kpois.coarse_arms
+                wp.launch(kernel, dim=dim, device=dev, inputs=inputs, outputs=[coarse.arms])
             else:
                 wp.launch(kpois.coarse_arms_rows, dim=(n, K, coarse.ny), device=dev, inputs=inputs,
                           outputs=[coarse.arms])
