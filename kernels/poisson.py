@@ -3683,6 +3683,24 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
 _PACKED_TILE_KERNELS = {}
 
 
+@wp.func
+def slice_view(a: wp.array4d(dtype=Any), w: int, k: int):
+    """Slice (w, k) of a [w, k, y, x] grid as a (1, 1, y, x) array (indexed at [0, 0, y, x]): the same memory, its
+    row and column strides those of a row-major slice (the grids' layout, shard views over k included). An access
+    through it costs a row and a column (32-bit, a constant element stride) instead of four 64-bit index products
+    on the array's run-time strides: the kernels that make many accesses a thread are bound by that integer work on
+    CUDA (the finest packed tiles at 512 x 512 x 64, H200, ncu: 29 % of the executed instructions IMAD, 3 % DADD /
+    DFMA). H100, 2026-12-22, frame graph with the packed tiles on slice views / on [w, k, y, x]: 2.890-2.896 /
+    3.020 ms at 256 x 256 x 32, 13.97 / 14.70-14.75 ms at 512 x 512 x 64."""
+    return wp.array(ptr=a[w, k].ptr, shape=(1, 1, a.shape[2], a.shape[3]), dtype=a.dtype)
+
+
+@wp.func
+def rows_view(a: wp.array3d(dtype=Any), w: int, k: int):
+    """Slice (w, k) of a [w, k, i] array of packed rows as a (1, 1, i) array (indexed at [0, 0, i])."""
+    return wp.array(ptr=a[w, k].ptr, shape=(1, 1, a.shape[2]), dtype=a.dtype)
+
+
 def packed_tile_cells(sweeps: int, tile: int) -> int:
     """Cells of a ``packed_tile_kernel(sweeps, tile)`` block's region (its shared memory: 24 B a cell)."""
     return (int(tile) + 2 * (2 * int(sweeps) + 1)) ** 2
@@ -3704,7 +3722,8 @@ def packed_tile_kernel(sweeps: int, tile: int):
     ``restrict_residual_packed`` does). ``tile`` even (coarse cells align with the tiles). Launch with
     ``wp.launch_tiled`` over [w, k, ceil(ny / tile) ceil(nx / tile)] (tiles row-major); ``scratch``: 3
     ``packed_tile_cells`` doubles, the region on the CPU (Warp runs a block as one thread there; CUDA uses shared
-    memory and never reads it). Cached per (sweeps, tile)."""
+    memory and never reads it). The global arrays are addressed through views of the block's (w, k) slice
+    (``slice_view``, ``rows_view``). Cached per (sweeps, tile)."""
     key = (int(sweeps), int(tile))
     if key in _PACKED_TILE_KERNELS:
         return _PACKED_TILE_KERNELS[key]
@@ -3748,7 +3767,7 @@ def packed_tile_kernel(sweeps: int, tile: int):
         rhs_coarse_out: wp.array4d(dtype=wp.float64),
         u_coarse_out: wp.array4d(dtype=wp.float64),
     ):
-        w, k, t, lane = wp.tid()
+        w0, k0, t, lane = wp.tid()
         bd = wp.block_dim()
         ny = u_in.shape[2]
         nx = u_in.shape[3]
@@ -3756,9 +3775,19 @@ def packed_tile_kernel(sweeps: int, tile: int):
         ty = t // ntx
         gx0 = (t - ty * ntx) * TILE - HALO
         gy0 = ty * TILE - HALO
-        act = active[w]
-        d = dirichlet[w, k]
+        act = active[w0]
+        d = dirichlet[w0, k0]
         zero = wp.float64(0.0)
+        # the global arrays through views of the block's slice: indexed at [0, 0, ...] (see slice_view)
+        w = 0
+        k = 0
+        reg_s = slice_view(regular, w0, k0)
+        rows_s = rows_view(rows, w0, k0)
+        diag_s = rows_view(diag, w0, k0)
+        rhs_s = slice_view(rhs, w0, k0)
+        e_s = slice_view(e, w0, k0)
+        uin_s = slice_view(u_in, w0, k0)
+        uout_s = slice_view(u_out, w0, k0)
         U = wp.array(ptr=region_ptr(scratch, 0), shape=(CELLS,), dtype=wp.float64)
         B = wp.array(ptr=region_ptr(scratch, 1), shape=(CELLS,), dtype=wp.float64)
         M = wp.array(ptr=region_ptr(scratch, 2), shape=(CELLS,), dtype=wp.float64)
@@ -3771,25 +3800,29 @@ def packed_tile_kernel(sweeps: int, tile: int):
             b = zero
             mask = zero
             if gx >= 0 and gy >= 0 and gx < nx and gy < ny:
-                v = u_in[w, k, gy, gx]
-                b = rhs[w, k, gy, gx]
-                mask = wp.float64(regular[w, k, gy, gx])
+                v = uin_s[w, k, gy, gx]
+                b = rhs_s[w, k, gy, gx]
+                mask = wp.float64(reg_s[w, k, gy, gx])
                 if prolong == 1 and act == 1:
-                    v = corrected(v, scale, e, d, w, k, gy, gx)
+                    v = corrected(v, scale, e_s, d, w, k, gy, gx)
             U[c] = v
             B[c] = b
             M[c] = mask
         block_barrier(flag)
+        # the relaxed cells: the region's inner cells inside the grid (hx in [x_lo, x_hi], hy in [y_lo, y_hi])
+        x_lo = wp.max(1, -gx0)
+        y_lo = wp.max(1, -gy0)
+        x_hi = wp.min(SIDE - 2, nx - 1 - gx0)
+        y_hi = wp.min(SIDE - 2, ny - 1 - gy0)
         for half in range(2 * SWEEPS * act):
             color = half % 2
             # the colour's cells of each row (the region's outer ring has neighbours outside it: left stale)
             for m in range(lane, SIDE * HALF_SIDE, bd):
                 hy = m // HALF_SIDE
                 hx = 2 * (m - hy * HALF_SIDE) + ((gx0 + gy0 + hy + color) & 1)
-                gx = gx0 + hx
-                gy = gy0 + hy
-                if hx > 0 and hy > 0 and hx < SIDE - 1 and hy < SIDE - 1 and gx >= 0 and gy >= 0 and gx < nx \
-                        and gy < ny:
+                if hx >= x_lo and hy >= y_lo and hx <= x_hi and hy <= y_hi:
+                    gx = gx0 + hx
+                    gy = gy0 + hy
                     c = hy * SIDE + hx
                     jl, jr, jd, ju = clamped_neighbours(gy, gx, ny, nx)
                     old = U[c]
@@ -3797,7 +3830,7 @@ def packed_tile_kernel(sweeps: int, tile: int):
                     ur = U[c + jr - gx]
                     ud = U[c + (jd - gy) * SIDE]
                     uu = U[c + (ju - gy) * SIDE]
-                    U[c] = packed_relaxed(wp.uint8(int(M[c])), rows, diag, w, k, gy * nx + gx, B[c], old, ul, ur,
+                    U[c] = packed_relaxed(wp.uint8(int(M[c])), rows_s, diag_s, w, k, gy * nx + gx, B[c], old, ul, ur,
                                           ud, uu, omega)
             block_barrier(flag)
         for c in range(lane, TILE * TILE, bd):
@@ -3806,10 +3839,12 @@ def packed_tile_kernel(sweeps: int, tile: int):
             gx = gx0 + HALO + ix
             gy = gy0 + HALO + iy
             if gx < nx and gy < ny:
-                u_out[w, k, gy, gx] = U[(iy + HALO) * SIDE + ix + HALO]
+                uout_s[w, k, gy, gx] = U[(iy + HALO) * SIDE + ix + HALO]
         if restrict == 1:
             ncy = rhs_coarse_out.shape[2]
             ncx = rhs_coarse_out.shape[3]
+            rc_s = slice_view(rhs_coarse_out, w0, k0)
+            uc_s = slice_view(u_coarse_out, w0, k0)
             for c in range(lane, HALF * HALF, bd):
                 cy = c // HALF
                 cx = c - cy * HALF
@@ -3822,11 +3857,11 @@ def packed_tile_kernel(sweeps: int, tile: int):
                         qx = fx + q % 2
                         jl, jr, jd, ju = clamped_neighbours(qy, qx, ny, nx)
                         h = (qy - gy0) * SIDE + qx - gx0
-                        r += packed_value_residual(wp.uint8(int(M[h])), rows, diag, w, k, qy * nx + qx,
+                        r += packed_value_residual(wp.uint8(int(M[h])), rows_s, diag_s, w, k, qy * nx + qx,
                                                    B[h], U[h], U[h + jl - qx], U[h + jr - qx],
                                                    U[h + (jd - qy) * SIDE], U[h + (ju - qy) * SIDE])
-                    rhs_coarse_out[w, k, fy // 2, fx // 2] = r
-                    u_coarse_out[w, k, fy // 2, fx // 2] = zero
+                    rc_s[w, k, fy // 2, fx // 2] = r
+                    uc_s[w, k, fy // 2, fx // 2] = zero
 
     _PACKED_TILE_KERNELS[key] = packed_tiles
     return packed_tiles
