@@ -230,6 +230,31 @@ def clamped_neighbours(iy: int, ix: int, ny: int, nx: int):
 
 
 @wp.func
+def slice_view(a: wp.array4d(dtype=Any), w: int, k: int):
+    """Slice (w, k) of a [w, k, y, x] grid as a (1, 1, y, x) array (indexed at [0, 0, y, x]): the same memory, its
+    row and column strides those of a row-major slice (the grids' layout, shard views over k included). An access
+    through it costs a row and a column (32-bit, a constant element stride) instead of four 64-bit index products
+    on the array's run-time strides: the kernels that make many accesses a thread are bound by that integer work on
+    CUDA (the finest packed tiles at 512 x 512 x 64, H200, ncu: 29 % of the executed instructions IMAD, 3 % DADD /
+    DFMA). H100, 2026-12-22, frame graph with the packed tiles on slice views / on [w, k, y, x]: 2.890-2.896 /
+    3.020 ms at 256 x 256 x 32, 13.97 / 14.70-14.75 ms at 512 x 512 x 64."""
+    return wp.array(ptr=a[w, k].ptr, shape=(1, 1, a.shape[2], a.shape[3]), dtype=a.dtype)
+
+
+@wp.func
+def rows_view(a: wp.array3d(dtype=Any), w: int, k: int):
+    """Slice (w, k) of a [w, k, i] array of packed rows as a (1, 1, i) array (indexed at [0, 0, i])."""
+    return wp.array(ptr=a[w, k].ptr, shape=(1, 1, a.shape[2]), dtype=a.dtype)
+
+
+@wp.func
+def world_view(a: wp.array4d(dtype=Any), w: int):
+    """World w of a [w, k, y, x] grid as a flat array over (k, y, x) (its slices contiguous: the solver's own grids,
+    not a shard view over k): an access costs one index (see ``slice_view``)."""
+    return wp.array(ptr=a[w].ptr, shape=(a.shape[1] * a.shape[2] * a.shape[3],), dtype=a.dtype)
+
+
+@wp.func
 def sor_value(old: wp.float64, S: wp.float64, b: wp.float64, W: wp.float64, omega: wp.float64):
     """The SOR update of one unpinned row S - W h = b: old + omega ((S - b) / W - old) (every Warp form of the
     sweeps; the C++ rows spell it out in the same order)."""
@@ -354,31 +379,36 @@ def restrict_packed_at(regular: wp.array4d(dtype=wp.uint8), rows: wp.array3d(dty
     yp = wp.min(fy + 2, ny - 1)
     xm = wp.max(fx - 1, 0)
     xp = wp.min(fx + 2, nx - 1)
+    u_s = slice_view(u, w, k)  # the slice's views, indexed at [0, 0, ...] (see slice_view)
+    reg_s = slice_view(regular, w, k)
+    rhs_s = slice_view(rhs, w, k)
+    rows_s = rows_view(rows, w, k)
+    diag_s = rows_view(diag, w, k)
     # u around the children: a* the row above, b* / c* the children's rows, d* the row below
-    a0 = u[w, k, ym, fx]
-    a1 = u[w, k, ym, fx + 1]
-    bl = u[w, k, fy, xm]
-    b0 = u[w, k, fy, fx]
-    b1 = u[w, k, fy, fx + 1]
-    br = u[w, k, fy, xp]
-    cl = u[w, k, fy + 1, xm]
-    c0 = u[w, k, fy + 1, fx]
-    c1 = u[w, k, fy + 1, fx + 1]
-    cr = u[w, k, fy + 1, xp]
-    d0 = u[w, k, yp, fx]
-    d1 = u[w, k, yp, fx + 1]
+    a0 = u_s[0, 0, ym, fx]
+    a1 = u_s[0, 0, ym, fx + 1]
+    bl = u_s[0, 0, fy, xm]
+    b0 = u_s[0, 0, fy, fx]
+    b1 = u_s[0, 0, fy, fx + 1]
+    br = u_s[0, 0, fy, xp]
+    cl = u_s[0, 0, fy + 1, xm]
+    c0 = u_s[0, 0, fy + 1, fx]
+    c1 = u_s[0, 0, fy + 1, fx + 1]
+    cr = u_s[0, 0, fy + 1, xp]
+    d0 = u_s[0, 0, yp, fx]
+    d1 = u_s[0, 0, yp, fx + 1]
     i0 = fy * nx + fx
     i1 = i0 + nx
     r = wp.float64(0.0)  # + the children in order, from 0 (as the C++ rows: the sum of four -0 is +0)
-    r += packed_value_residual(regular[w, k, fy, fx], rows, diag, w, k, i0, rhs[w, k, fy, fx], b0, bl, b1, a0, c0)
-    r += packed_value_residual(regular[w, k, fy, fx + 1], rows, diag, w, k, i0 + 1, rhs[w, k, fy, fx + 1], b1, b0,
+    r += packed_value_residual(reg_s[0, 0, fy, fx], rows_s, diag_s, 0, 0, i0, rhs_s[0, 0, fy, fx], b0, bl, b1, a0, c0)
+    r += packed_value_residual(reg_s[0, 0, fy, fx + 1], rows_s, diag_s, 0, 0, i0 + 1, rhs_s[0, 0, fy, fx + 1], b1, b0,
                                br, a1, c1)
-    r += packed_value_residual(regular[w, k, fy + 1, fx], rows, diag, w, k, i1, rhs[w, k, fy + 1, fx], c0, cl, c1,
+    r += packed_value_residual(reg_s[0, 0, fy + 1, fx], rows_s, diag_s, 0, 0, i1, rhs_s[0, 0, fy + 1, fx], c0, cl, c1,
                                b0, d0)
-    r += packed_value_residual(regular[w, k, fy + 1, fx + 1], rows, diag, w, k, i1 + 1, rhs[w, k, fy + 1, fx + 1],
+    r += packed_value_residual(reg_s[0, 0, fy + 1, fx + 1], rows_s, diag_s, 0, 0, i1 + 1, rhs_s[0, 0, fy + 1, fx + 1],
                                c1, c0, cr, b1, d1)
-    rhs_coarse_out[w, k, iy, ix] = r
-    u_coarse_out[w, k, iy, ix] = wp.float64(0.0)
+    slice_view(rhs_coarse_out, w, k)[0, 0, iy, ix] = r
+    slice_view(u_coarse_out, w, k)[0, 0, iy, ix] = wp.float64(0.0)
 
 
 @wp.func_native(SLICE_ROWS + """
@@ -484,17 +514,20 @@ def sweep_packed_at(color: int, omega: wp.float64, regular: wp.array4d(dtype=wp.
     # sweep is latency-bound: a load that waits on another costs a round trip to L2). Neighbours at clamped
     # indices (an edge cell is never plain, and its packed row gives an unlinked arm weight 0).
     act = active[w]
-    reg = regular[w, k, iy, ix]
+    reg_s = slice_view(regular, w, k)  # the slice's views, indexed at [0, 0, ...] (see slice_view)
+    u_s = slice_view(u_out, w, k)
+    reg = reg_s[0, 0, iy, ix]
     jl, jr, jd, ju = clamped_neighbours(iy, ix, u_out.shape[2], nx)
-    old = u_out[w, k, iy, ix]
-    ul = u_out[w, k, iy, jl]
-    ur = u_out[w, k, iy, jr]
-    ud = u_out[w, k, jd, ix]
-    uu = u_out[w, k, ju, ix]
-    b = rhs[w, k, iy, ix]
+    old = u_s[0, 0, iy, ix]
+    ul = u_s[0, 0, iy, jl]
+    ur = u_s[0, 0, iy, jr]
+    ud = u_s[0, 0, jd, ix]
+    uu = u_s[0, 0, ju, ix]
+    b = slice_view(rhs, w, k)[0, 0, iy, ix]
     if act == 0:
         return
-    u_out[w, k, iy, ix] = packed_relaxed(reg, rows, diag, w, k, iy * nx + ix, b, old, ul, ur, ud, uu, omega)
+    u_s[0, 0, iy, ix] = packed_relaxed(reg, rows_view(rows, w, k), rows_view(diag, w, k), 0, 0, iy * nx + ix, b, old,
+                                       ul, ur, ud, uu, omega)
 
 
 # The CPU's row loops on packed rows, in C++ (``kernels.native``).
@@ -779,9 +812,11 @@ def mark_regular(
     w, k, iy, lane = wp.tid()
     ny = phi.shape[2]
     nx = phi.shape[3]
+    phi_s = slice_view(phi, w, k)  # the slice's views, indexed at [0, 0, y, x] (see slice_view)
+    out_s = slice_view(regular_out, w, k)
     for ix in range(lane, nx, lanes):
         r = wp.uint8(0)
-        p = phi[w, k, iy, ix]
+        p = phi_s[0, 0, iy, ix]
         if use_arms == 1:
             a = arms[w, k, iy, ix]
             if p != 0.0 and a[0] > 1.5 and a[1] > 1.5 and a[2] > 1.5 and a[3] > 1.5:
@@ -789,15 +824,15 @@ def mark_regular(
         else:
             # The four neighbours loaded before the first branch (clamped: an edge cell is never plain).
             jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
-            ql = phi[w, k, iy, jl]
-            qr = phi[w, k, iy, jr]
-            qd = phi[w, k, jd, ix]
-            qu = phi[w, k, ju, ix]
+            ql = phi_s[0, 0, iy, jl]
+            qr = phi_s[0, 0, iy, jr]
+            qd = phi_s[0, 0, jd, ix]
+            qu = phi_s[0, 0, ju, ix]
             pos = p > 0.0
             if (ix > 0 and iy > 0 and ix < nx - 1 and iy < ny - 1 and p != 0.0 and (ql > 0.0) == pos
                     and (qr > 0.0) == pos and (qd > 0.0) == pos and (qu > 0.0) == pos):
                 r = wp.uint8(1)
-        regular_out[w, k, iy, ix] = r
+        out_s[0, 0, iy, ix] = r
 
 
 @wp.func_native(SLICE_ROWS + """
@@ -1029,12 +1064,11 @@ def add_slice_norms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array
 
 
 @wp.func
-def cell_norm_terms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array4d(dtype=wp.float64),
-                    rhs: wp.array4d(dtype=wp.float64), dirichlet: wp.array2d(dtype=int), w: int, i: int):
+def cell_norm_terms(s_min: wp.float64, phi: wp.array(dtype=float), u: wp.array(dtype=wp.float64),
+                    rhs: wp.array(dtype=wp.float64), dirichlet: wp.array2d(dtype=int), w: int, ny: int, nx: int,
+                    i: int):
     """(residual, right-hand side) of the finest level's cell ``i`` (row-major over [k, iy, ix]) of world w, for
-    the residual norms (``residual_norms_cells``)."""
-    ny = phi.shape[2]
-    nx = phi.shape[3]
+    the residual norms (``residual_norms_cells``), on the world's flat views of phi, u and b (``world_view``)."""
     k = i // (ny * nx)
     rem = i - k * ny * nx
     iy = rem // nx
@@ -1042,18 +1076,22 @@ def cell_norm_terms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array
     # Every value the row may need is loaded before the first branch (as in sweep_packed): neighbours at
     # clamped indices, which the row ignores at the grid's edge.
     jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
+    il = i + jl - ix
+    ir = i + jr - ix
+    id = i + (jd - iy) * nx
+    iu = i + (ju - iy) * nx
     d = dirichlet[w, k]
-    p = phi[w, k, iy, ix]
-    ql = phi[w, k, iy, jl]
-    qr = phi[w, k, iy, jr]
-    qd = phi[w, k, jd, ix]
-    qu = phi[w, k, ju, ix]
-    uc = u[w, k, iy, ix]
-    ul = u[w, k, iy, jl]
-    ur = u[w, k, iy, jr]
-    ud = u[w, k, jd, ix]
-    uu = u[w, k, ju, ix]
-    b = rhs[w, k, iy, ix]
+    p = phi[i]
+    ql = phi[il]
+    qr = phi[ir]
+    qd = phi[id]
+    qu = phi[iu]
+    uc = u[i]
+    ul = u[il]
+    ur = u[ir]
+    ud = u[id]
+    uu = u[iu]
+    b = rhs[i]
     r = fine_residual_of(s_min, p, ql, qr, qd, qu, uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1),
                          int(iy > 0), int(iy < ny - 1), d)
     return r, b
@@ -1084,10 +1122,13 @@ def residual_norms_cells(
     K = phi.shape[1]
     ny = phi.shape[2]
     nx = phi.shape[3]
+    phi_w = world_view(phi, w)
+    u_w = world_view(u, w)
+    rhs_w = world_view(rhs, w)
     r2 = wp.float64(0.0)
     b2 = wp.float64(0.0)
     for i in range(blk * wp.block_dim() + lane, K * ny * nx, parts_out.shape[1] * wp.block_dim()):
-        r, b = cell_norm_terms(s_min, phi, u, rhs, dirichlet, w, i)
+        r, b = cell_norm_terms(s_min, phi_w, u_w, rhs_w, dirichlet, w, ny, nx, i)
         r2 += r * r
         b2 += b * b
     sums = wp.tile_sum(wp.tile(wp.vec2d(r2, b2), preserve_type=True))[0]  # one block reduction of both sums
@@ -1361,10 +1402,11 @@ def prolong_at(scale: wp.float64, e: wp.array4d(dtype=wp.float64), dirichlet: wp
                active: wp.array(dtype=int), u_out: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int, ix: int):
     """``prolong_add``'s thread: fine cell (w, k, iy, ix)."""
     act = active[w]
-    v = corrected(u_out[w, k, iy, ix], scale, e, dirichlet[w, k], w, k, iy, ix)
+    u_s = slice_view(u_out, w, k)  # the slice's views, indexed at [0, 0, ...] (see slice_view)
+    v = corrected(u_s[0, 0, iy, ix], scale, slice_view(e, w, k), dirichlet[w, k], 0, 0, iy, ix)
     if act == 0:
         return
-    u_out[w, k, iy, ix] = v
+    u_s[0, 0, iy, ix] = v
 
 
 @wp.kernel
@@ -1908,9 +1950,12 @@ def coarse_arms(
     w, k, iy, ix = wp.tid()
     deep = no_walk_depth(bound, block)
     out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
+    phi0_s = slice_view(phi0, w, k)  # the slice's views, indexed at [0, 0, ...] (see slice_view)
+    bits_s = slice_view(bits, w, k)
+    phic_s = slice_view(phi_c, w, k)
     arms = int(4)  # a loop, not four inlined walks (a constant range is unrolled: 150 registers a thread)
     for a in range(arms):
-        out[a] = walked_arm(block, deep, phi0, bits, ARMS_SAMPLES_ONLY, phi_c, w, k, iy, ix, a)
+        out[a] = walked_arm(block, deep, phi0_s, bits_s, ARMS_SAMPLES_ONLY, phic_s, 0, 0, iy, ix, a)
     arms_out[w, k, iy, ix] = out
 
 
@@ -1979,7 +2024,8 @@ def coarse_arms_split(
     ix = t // 4
     a = t - 4 * ix
     deep = no_walk_depth(bound, block)
-    arms_out[w, k, iy, t] = walked_arm(block, deep, phi0, bits, bits_from, phi_c, w, k, iy, ix, a)
+    arms_out[w, k, iy, t] = walked_arm(block, deep, slice_view(phi0, w, k), slice_view(bits, w, k), bits_from,
+                                       slice_view(phi_c, w, k), 0, 0, iy, ix, a)
 
 
 coarse_arms_capped = wp.kernel(coarse_arms.func, cuda_max_registers=CAPPED_REGISTERS, module="unique",
@@ -2011,23 +2057,28 @@ def coarse_arms_tiled(
     thread of its block, which then leaves before the reductions: its arms are those of lines that all count and
     none changes side. Its own module: Warp builds a module for each block size a tiled kernel is launched with.
     Launch with ``wp.launch_tiled`` over [w, k, coarse cells]."""
-    w, k, c, lane = wp.tid()
+    w0, k0, c, lane = wp.tid()
     cnx = phi_c.shape[3]
+    w = 0  # the slice's views, indexed at [0, 0, ...] (see slice_view)
+    k = 0
+    phi0_s = slice_view(phi0, w0, k0)
+    bits_s = slice_view(bits, w0, k0)
+    phic_s = slice_view(phi_c, w0, k0)
     iy = c // cnx
     ix = c - iy * cnx
-    p = phi_c[w, k, iy, ix]
+    p = phic_s[w, k, iy, ix]
     deep = no_walk_depth(bound, block)
     walks = wp.vec4i(0)
     if p != 0.0:
         for a in range(4):
-            walks[a] = arm_needs_walk(phi_c, w, k, iy, ix, a, deep)
+            walks[a] = arm_needs_walk(phic_s, w, k, iy, ix, a, deep)
     out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
     if walks[0] + walks[1] + walks[2] + walks[3] == 0:  # the block's cell: every thread takes this branch or none
         if lane == 0:
             if p != 0.0:
                 for a in range(4):
-                    out[a] = coarse_arm_code(phi_c, w, k, iy, ix, a, float(block), float(block), 0.0)
-            arms_out[w, k, iy, ix] = out
+                    out[a] = coarse_arm_code(phic_s, w, k, iy, ix, a, float(block), float(block), 0.0)
+            arms_out[w0, k0, iy, ix] = out
         return
     total = wp.vec4(0.0)
     counted = wp.vec4(0.0)
@@ -2039,7 +2090,8 @@ def coarse_arms_tiled(
         h = int(0)
         if walks[a] == 1:
             axis, step, start, across = arm_walk_frame(iy, ix, block, a)
-            d, n, h = walk_line(phi0, bits, bits_from, w, k, axis, step, start, across + t - a * block, block, p > 0.0)
+            d, n, h = walk_line(phi0_s, bits_s, bits_from, w, k, axis, step, start, across + t - a * block, block,
+                                p > 0.0)
         total[a] = total[a] + d
         counted[a] = counted[a] + float(n)
         found[a] = found[a] + float(h)
@@ -2048,8 +2100,8 @@ def coarse_arms_tiled(
     ff = wp.tile_sum(wp.tile(found, preserve_type=True))[0]
     if lane == 0:
         for a in range(4):
-            out[a] = coarse_arm_code(phi_c, w, k, iy, ix, a, tt[a], cc[a], ff[a])
-        arms_out[w, k, iy, ix] = out
+            out[a] = coarse_arm_code(phic_s, w, k, iy, ix, a, tt[a], cc[a], ff[a])
+        arms_out[w0, k0, iy, ix] = out
 
 
 @wp.func
@@ -2167,9 +2219,10 @@ def measure_regions_cells(
     cross = float(0.0)
     free_faces = float(0.0)
     obs_faces = float(0.0)
+    phi_s = slice_view(phi, w, k)  # indexed at [0, 0, y, x]
     for i in range(blk * wp.block_dim() + lane, ny * nx, blocks * wp.block_dim()):
         iy = i // nx
-        f, fc, p, c = region_terms(phi, w, k, iy, i - iy * nx)
+        f, fc, p, c = region_terms(phi_s, 0, 0, iy, i - iy * nx)
         free += f
         obs += 1.0 - f
         per += p
@@ -2307,23 +2360,26 @@ def assemble_rhs(
     f_occupied = forcing[w, k, 1]
     d = dirichlet[w, k]
     scale = wp.float64(resolution) * wp.float64(resolution)
+    phi_s = slice_view(phi, w, k)  # the slice's views, indexed at [0, 0, ...] (see slice_view)
+    reg_s = slice_view(regular, w, k)
+    rhs_s = slice_view(rhs_out, w, k)
     for ix in range(lane, nx, lanes):
-        p = phi[w, k, iy, ix]
-        plain = regular[w, k, iy, ix]
+        p = phi_s[0, 0, iy, ix]
+        plain = reg_s[0, 0, iy, ix]
         pinned = int(0)
         if plain != wp.uint8(1):
             jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
-            ql = phi[w, k, iy, jl]
-            qr = phi[w, k, iy, jr]
-            qd = phi[w, k, jd, ix]
-            qu = phi[w, k, ju, ix]
+            ql = phi_s[0, 0, iy, jl]
+            qr = phi_s[0, 0, iy, jr]
+            qd = phi_s[0, 0, jd, ix]
+            qu = phi_s[0, 0, ju, ix]
             il = int(ix > 0)
             ir = int(ix < nx - 1)
             id = int(iy > 0)
             iu = int(iy < ny - 1)
             if pack == 1:
-                pinned = pack_fine_row(p, ql, qr, qd, qu, il, ir, id, iu, d, s_min, rows_out, diag_out, w, k,
-                                       iy * nx + ix)
+                pinned = pack_fine_row(p, ql, qr, qd, qu, il, ir, id, iu, d, s_min, rows_view(rows_out, w, k),
+                                       rows_view(diag_out, w, k), 0, 0, iy * nx + ix)
             else:
                 pinned = fine_pinned(p, ql, qr, qd, qu, il, ir, id, iu, d, s_min)
         f = f_occupied
@@ -2331,7 +2387,7 @@ def assemble_rhs(
             f = f_free
         if pinned == 1:
             f = wp.float64(0.0)
-        rhs_out[w, k, iy, ix] = scale * f
+        rhs_s[0, 0, iy, ix] = scale * f
 
 
 @wp.func
@@ -3465,8 +3521,11 @@ def grid_vcycle_kernel(block_nx: int, block_ny: int, block_levels: int, block_di
             for w in range(active.shape[0]):
                 r2 = zero
                 b2 = zero
+                phi_w = world_view(phi, w)
+                u_w = world_view(L0.u, w)
+                rhs_w = world_view(L0.rhs, w)
                 for i in range(start, cells, stride):
-                    r, b = cell_norm_terms(s_min, phi, L0.u, L0.rhs, dirichlet, w, i)
+                    r, b = cell_norm_terms(s_min, phi_w, u_w, rhs_w, dirichlet, w, phi.shape[2], phi.shape[3], i)
                     r2 += r * r
                     b2 += b * b
                 if late != 0:
@@ -3681,24 +3740,6 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
 # those of the per-cell launches. Reads ``u_in``, writes ``u_out``: blocks never see each other's results.
 
 _PACKED_TILE_KERNELS = {}
-
-
-@wp.func
-def slice_view(a: wp.array4d(dtype=Any), w: int, k: int):
-    """Slice (w, k) of a [w, k, y, x] grid as a (1, 1, y, x) array (indexed at [0, 0, y, x]): the same memory, its
-    row and column strides those of a row-major slice (the grids' layout, shard views over k included). An access
-    through it costs a row and a column (32-bit, a constant element stride) instead of four 64-bit index products
-    on the array's run-time strides: the kernels that make many accesses a thread are bound by that integer work on
-    CUDA (the finest packed tiles at 512 x 512 x 64, H200, ncu: 29 % of the executed instructions IMAD, 3 % DADD /
-    DFMA). H100, 2026-12-22, frame graph with the packed tiles on slice views / on [w, k, y, x]: 2.890-2.896 /
-    3.020 ms at 256 x 256 x 32, 13.97 / 14.70-14.75 ms at 512 x 512 x 64."""
-    return wp.array(ptr=a[w, k].ptr, shape=(1, 1, a.shape[2], a.shape[3]), dtype=a.dtype)
-
-
-@wp.func
-def rows_view(a: wp.array3d(dtype=Any), w: int, k: int):
-    """Slice (w, k) of a [w, k, i] array of packed rows as a (1, 1, i) array (indexed at [0, 0, i])."""
-    return wp.array(ptr=a[w, k].ptr, shape=(1, 1, a.shape[2]), dtype=a.dtype)
 
 
 def packed_tile_cells(sweeps: int, tile: int) -> int:
