@@ -1438,22 +1438,25 @@ def sweep_packed_corrected(
         return
     act = active[w]
     d = dirichlet[w, k]
-    reg = regular[w, k, iy, ix]
+    u_s = slice_view(u_out, w, k)  # the slice's views, indexed at [0, 0, ...] (see slice_view)
+    e_s = slice_view(e, w, k)
+    reg = slice_view(regular, w, k)[0, 0, iy, ix]
     jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
-    old = corrected(u_out[w, k, iy, ix], scale, e, d, w, k, iy, ix)
-    ul = u_out[w, k, iy, jl]
-    ur = u_out[w, k, iy, jr]
-    ud = u_out[w, k, jd, ix]
-    uu = u_out[w, k, ju, ix]
+    old = corrected(u_s[0, 0, iy, ix], scale, e_s, d, 0, 0, iy, ix)
+    ul = u_s[0, 0, iy, jl]
+    ur = u_s[0, 0, iy, jr]
+    ud = u_s[0, 0, jd, ix]
+    uu = u_s[0, 0, ju, ix]
     if color == 0:
-        ul = corrected(ul, scale, e, d, w, k, iy, jl)
-        ur = corrected(ur, scale, e, d, w, k, iy, jr)
-        ud = corrected(ud, scale, e, d, w, k, jd, ix)
-        uu = corrected(uu, scale, e, d, w, k, ju, ix)
-    b = rhs[w, k, iy, ix]
+        ul = corrected(ul, scale, e_s, d, 0, 0, iy, jl)
+        ur = corrected(ur, scale, e_s, d, 0, 0, iy, jr)
+        ud = corrected(ud, scale, e_s, d, 0, 0, jd, ix)
+        uu = corrected(uu, scale, e_s, d, 0, 0, ju, ix)
+    b = slice_view(rhs, w, k)[0, 0, iy, ix]
     if act == 0:
         return
-    u_out[w, k, iy, ix] = packed_relaxed(reg, rows, diag, w, k, iy * nx + ix, b, old, ul, ur, ud, uu, omega)
+    u_s[0, 0, iy, ix] = packed_relaxed(reg, rows_view(rows, w, k), rows_view(diag, w, k), 0, 0, iy * nx + ix, b, old,
+                                       ul, ur, ud, uu, omega)
 
 
 @wp.func_native(SLICE_ROWS + """
