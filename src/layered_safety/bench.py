@@ -526,13 +526,14 @@ def plot_latency(records: list[dict], path: str) -> None:
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(9.5, 4.2), dpi=120)
     series = {}
     for r in records:
         if r["stage"] != "pipeline":
             continue
         key = (r["device"], r["solver"], r["num_points"])
         series.setdefault(key, []).append((r["nx"] * r["ny"] * r["num_theta"], r["wall"]["median_ms"]))
+    # tall enough for the legend beside the axes (one line a series)
+    fig, ax = plt.subplots(figsize=(11.0, max(4.2, 0.16 * len(series) + 1.0)), dpi=120)
     for (dev, solver, n), pts in sorted(series.items()):
         pts.sort()
         x, y = zip(*pts)
