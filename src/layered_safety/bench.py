@@ -534,12 +534,14 @@ def plot_latency(records: list[dict], path: str) -> None:
         series.setdefault(key, []).append((r["nx"] * r["ny"] * r["num_theta"], r["wall"]["median_ms"]))
     # tall enough for the legend beside the axes (one line a series)
     fig, ax = plt.subplots(figsize=(11.0, max(4.2, 0.16 * len(series) + 1.0)), dpi=120)
-    for (dev, solver, n), pts in sorted(series.items()):
+    colors = plt.get_cmap("tab20").colors  # one colour a series up to 20, then again with another marker
+    for i, ((dev, solver, n), pts) in enumerate(sorted(series.items())):
         pts.sort()
         x, y = zip(*pts)
         short = dev.split(" (")[0] if dev.startswith("CPU") else dev
-        ax.plot(x, y, marker="o" if n < 100_000 else "s", linestyle="-" if solver == "multigrid" else "--",
-                label=f"{short}, {solver}, {n // 1000} k points")
+        marker = ("o" if n < 100_000 else "s") if i < len(colors) else ("^" if n < 100_000 else "D")
+        ax.plot(x, y, marker=marker, color=colors[i % len(colors)],
+                linestyle="-" if solver == "multigrid" else "--", label=f"{short}, {solver}, {n // 1000} k points")
     for cells, ms, label in ((120 * 120 * 18, 0.3, "target 120x120x18 (H100)"),
                              (256 * 256 * 32, 1.5, "target 256x256x32 (H100)"),
                              (120 * 120 * 18, 50.0, "target CPU 120x120x18")):
