@@ -1977,7 +1977,8 @@ def sparse_field(ny, nx, clamp, seed):
 def test_coarse_arms_match_the_reference_walk(device, field):
     """``coarsen_clearance`` + ``coarse_arms`` = a plain-Python walk along every fine line (np.interp), in the four
     kernel forms: on a field with many crossings, thin walls and gaps (24 x 32, blocks 2, 4, 8), and on a sparse one
-    whose lines span several sign words with their first change of side anywhere (64 x 96, blocks 2 to 32)."""
+    whose lines span several sign words with their first change of side anywhere (64 x 96, blocks 2 to 32); two
+    worlds of two slices, each slice a different field (flipped, shifted), each against its own reference."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kp
@@ -1989,17 +1990,21 @@ def test_coarse_arms_match_the_reference_walk(device, field):
     else:
         ny, nx, blocks = 64, 96, (2, 4, 8, 16, 32)
         phi0 = sparse_field(ny, nx, clamp, 5)
-    fine = wp.array(phi0[None, None], dtype=float, device=device)
+    # two worlds of two slices, each its own field (the kernels address each thread's (w, k) slice)
+    slices = np.stack([phi0, phi0[::-1], phi0[:, ::-1], np.roll(phi0, 5, axis=1)]).reshape(2, 2, ny, nx)
+    fine = wp.array(np.ascontiguousarray(slices), dtype=float, device=device)
     bits = sign_bits_of(fine, device)
     for block in blocks:
-        shape = (1, 1, ny // block, nx // block)
+        shape = (2, 2, ny // block, nx // block)
         level = fine
         for b in range(1, block.bit_length()):
-            coarse = wp.zeros((1, 1, ny >> b, nx >> b), dtype=float, device=device)
+            coarse = wp.zeros((2, 2, ny >> b, nx >> b), dtype=float, device=device)
             wp.launch(kp.coarsen_clearance, dim=coarse.shape, inputs=[level], outputs=[coarse], device=device)
             level = coarse
-        phic_ref, arms_ref = reference_coarse_arms(phi0, block)
-        np.testing.assert_allclose(level.numpy()[0, 0], phic_ref, rtol=1e-5, atol=1e-6)
+        refs = [reference_coarse_arms(slices[w, k], block) for w in range(2) for k in range(2)]
+        np.testing.assert_allclose(level.numpy().reshape(4, *shape[2:]), np.stack([r[0] for r in refs]), rtol=1e-5,
+                                   atol=1e-6)
+        arms_ref = np.stack([r[1] for r in refs]).reshape(*shape, 4)
         forms = [(form, bound, bits_from) for form in ("cells", "rows", "split", "cells_capped", "split_capped", "tiled")
                  for bound in (1e30, clamp) for bits_from in (2, 1 << 30)]
         for form, bound, bits_from in forms:
@@ -2019,9 +2024,9 @@ def test_coarse_arms_match_the_reference_walk(device, field):
                 wp.launch(kernel, dim=flat.shape, inputs=inputs, outputs=[flat], device=device)
             else:
                 bd = 32 if wp.get_device(device).is_cuda else 3 * block  # the CPU: several lines a thread
-                wp.launch_tiled(kp.coarse_arms_tiled, dim=(1, 1, shape[2] * shape[3]), block_dim=bd,
+                wp.launch_tiled(kp.coarse_arms_tiled, dim=(2, 2, shape[2] * shape[3]), block_dim=bd,
                                 inputs=inputs, outputs=[arms], device=device)
-            got = arms.numpy()[0, 0]
+            got = arms.numpy()
             np.testing.assert_allclose(got, arms_ref, rtol=1e-4, atol=1e-5)
             assert np.any((got >= 0) & (got < 1.5)) and np.any(got == -1.0) and np.any(got == 2.0)  # cut, border, link
             if (form, bound, bits_from) == forms[0]:
