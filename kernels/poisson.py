@@ -249,8 +249,9 @@ def rows_view(a: wp.array3d(dtype=Any), w: int, k: int):
 
 @wp.func
 def world_view(a: wp.array4d(dtype=Any), w: int):
-    """World w of a [w, k, y, x] grid as a flat array over (k, y, x) (its slices contiguous: the solver's own grids,
-    not a shard view over k): an access costs one index (see ``slice_view``)."""
+    """World w of a [w, k, y, x] grid as a flat array over (k, y, x): an access costs one index (see ``slice_view``).
+    The world's slices must follow each other in memory: the solver's grids and their shard views over k (a world's
+    slices k0..k1 are contiguous there), never a view that cuts y or x."""
     return wp.array(ptr=a[w].ptr, shape=(a.shape[1] * a.shape[2] * a.shape[3],), dtype=a.dtype)
 
 

@@ -295,8 +295,9 @@ _ARMS_SPLIT_BLOCK = 4
 arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
 _ARMS_CAPPED_FROM = 1 << 20
 """On CUDA, ``coarse_arms`` / ``coarse_arms_split`` launches of at least this many threads take their twins built
-under the register cap (``kernels.poisson.coarse_arms_capped``, ``coarse_arms_split_capped``; the same bits): the
-512 x 512 x 64 grid's levels 1-3. One launch inside a graph, uncapped / capped at 64 registers, us: H200,
+under the register cap (``kernels.poisson.coarse_arms_capped``, ``coarse_arms_split_capped``; the same bits): for
+one world, the 512 x 512 x 64 grid's levels 1-3 (the count is of threads, so several worlds of a smaller grid take
+them too). One launch inside a graph, uncapped / capped at 64 registers, us: H200,
 2026-12-22, 512 x 512 x 64, levels 1-3 (4.2 M, 4.2 M, 1 M threads) 314.9 / 222.0, 206.7 / 142.1, 86.9 / 65.1;
 256 x 256 x 32 (524 k, 524 k, 131 k threads) 57.3 / 49.4, 47.2 / 41.8, 31.9 / 30.9, but on an H100 57.3 / 54.0,
 47.2 / 47.6, 31.8 / 31.0, and its frame graph 3.015-3.019 ms uncapped against 3.020-3.027 capped there (five
