@@ -68,6 +68,21 @@ def shifted_read(grid: wp.array3d(dtype=float), world: int, iy: int, ix: int, sh
     return grid[world, jy, jx]
 
 
+@wp.struct
+class ConfidenceModel:
+    """The confidence ODE's and the hysteresis' parameters (``MapConfig``; ``mapping.confidence_model`` builds it):
+    the method id (``METHOD_*``), sigma (the evidence threshold), beta_plus / beta_minus, Gamma_0, tau_high / tau_low
+    and the standard method's threshold."""
+    method: int
+    sigma: float
+    beta_plus: float
+    beta_minus: float
+    gamma0: float
+    tau_high: float
+    tau_low: float
+    standard_threshold: float
+
+
 @wp.func
 def confidence_step(method: int, sigma: float, beta_plus: float, beta_minus: float, g: float, m0: float, m_bar: float,
                     h: float):
@@ -173,8 +188,7 @@ def convolve_rows_stamped(
 
 
 @wp.func
-def cell_update(method: int, sigma: float, beta_plus: float, beta_minus: float, gamma0: float, tau_high: float,
-                tau_low: float, standard_threshold: float, m0: float, m_bar: float, gamma: wp.array3d(dtype=float),
+def cell_update(model: ConfidenceModel, m0: float, m_bar: float, gamma: wp.array3d(dtype=float),
                 occupancy: wp.array3d(dtype=float), shift: wp.vec2i, reset: int, dt: float,
                 gamma_out: wp.array3d(dtype=float), occupancy_out: wp.array3d(dtype=float), world: int, iy: int,
                 ix: int):
@@ -182,11 +196,11 @@ def cell_update(method: int, sigma: float, beta_plus: float, beta_minus: float, 
     M0 and M_bar; the previous Gamma and M_hat are read through the rolling-window shift (cell [iy, ix] of this
     frame is cell [iy + shift_y, ix + shift_x] of the previous one; cells new to the window start at Gamma_0 and
     free)."""
-    g = gamma0
+    g = model.gamma0
     prev = float(0.0)
     if reset == 0:
-        g = shifted_read(gamma, world, iy, ix, shift, gamma0)
-        if method == METHOD_CUSTOM:
+        g = shifted_read(gamma, world, iy, ix, shift, model.gamma0)
+        if model.method == METHOD_CUSTOM:
             prev = shifted_read(occupancy, world, iy, ix, shift, 0.0)
     if reset == HOLD:
         # A held frame (an empty cloud under empty_cloud="hold") keeps Gamma and M_hat as they were, for every
@@ -194,22 +208,16 @@ def cell_update(method: int, sigma: float, beta_plus: float, beta_minus: float, 
         gamma_out[world, iy, ix] = gamma[world, iy, ix]
         occupancy_out[world, iy, ix] = occupancy[world, iy, ix]
         return
-    g = confidence_step(method, sigma, beta_plus, beta_minus, g, m0, m_bar, dt)
+    g = confidence_step(model.method, model.sigma, model.beta_plus, model.beta_minus, g, m0, m_bar, dt)
     gamma_out[world, iy, ix] = g
-    occupancy_out[world, iy, ix] = occupancy_step(method, tau_high, tau_low, standard_threshold, g, m0, prev)
+    occupancy_out[world, iy, ix] = occupancy_step(model.method, model.tau_high, model.tau_low,
+                                                  model.standard_threshold, g, m0, prev)
 
 
 @wp.kernel
 def update_cells(
     # Model:
-    method: int,
-    sigma: float,
-    beta_plus: float,
-    beta_minus: float,
-    gamma0: float,
-    tau_high: float,
-    tau_low: float,
-    standard_threshold: float,
+    model: ConfidenceModel,
     weights: wp.array(dtype=float),
     # Data in:
     rows: wp.array3d(dtype=float),
@@ -235,22 +243,14 @@ def update_cells(
         if jy >= 0 and jy < ny:
             m_bar += weights[d + radius] * rows[world, jy, ix]
     convolved_out[world, iy, ix] = m_bar
-    cell_update(method, sigma, beta_plus, beta_minus, gamma0, tau_high, tau_low, standard_threshold,
-                point_map[world, iy, ix], m_bar, gamma, occupancy, shift[world], reset[world], dt[world], gamma_out,
-                occupancy_out, world, iy, ix)
+    cell_update(model, point_map[world, iy, ix], m_bar, gamma, occupancy, shift[world], reset[world], dt[world],
+                gamma_out, occupancy_out, world, iy, ix)
 
 
 @wp.kernel
 def update_cells_stamped(
     # Model:
-    method: int,
-    sigma: float,
-    beta_plus: float,
-    beta_minus: float,
-    gamma0: float,
-    tau_high: float,
-    tau_low: float,
-    standard_threshold: float,
+    model: ConfidenceModel,
     weights: wp.array(dtype=float),
     # Data in:
     stamp: wp.array3d(dtype=int),
@@ -281,5 +281,5 @@ def update_cells_stamped(
     m0 = wp.where(stamp[world, iy, ix] == f, 1.0, 0.0)
     point_map_out[world, iy, ix] = m0
     convolved_out[world, iy, ix] = m_bar
-    cell_update(method, sigma, beta_plus, beta_minus, gamma0, tau_high, tau_low, standard_threshold, m0, m_bar,
-                gamma, occupancy, shift[world], reset[world], dt[world], gamma_out, occupancy_out, world, iy, ix)
+    cell_update(model, m0, m_bar, gamma, occupancy, shift[world], reset[world], dt[world], gamma_out, occupancy_out,
+                world, iy, ix)

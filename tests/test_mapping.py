@@ -8,6 +8,7 @@ import warp as wp
 
 from layered_safety import MapConfig, OccupancyMapper, PointCloudError, TimestampError
 from layered_safety.kernels import mapping as kmap
+from layered_safety.mapping import confidence_model
 from layered_safety.synthetic import Cylinder, Scene, ScanPattern, Sphere, occupied_cells_truth, scan
 
 from conftest import TEST_DEVICE
@@ -116,10 +117,11 @@ def _launch_cells(device, method, cfg, gamma, m0, mbar, shift, reset, dt, occupa
     arr = lambda a, dtype=float: wp.array(np.asarray(a), dtype=dtype, device=device)  # noqa: E731
     outs = [wp.zeros((n, ny, nx), dtype=float, device=device) for _ in range(3)]
     occ = np.zeros((n, ny, nx)) if occupancy is None else occupancy
+    model = confidence_model(cfg)
+    model.method = method  # the method under test, whatever cfg names
     wp.launch(kmap.update_cells, dim=(n, ny, nx), device=device,
-              inputs=[method, cfg.evidence_threshold, cfg.beta_plus, cfg.beta_minus, cfg.gamma0, cfg.tau_high,
-                      cfg.tau_low, cfg.standard_threshold, arr([1.0]), arr(mbar), arr(m0), arr(gamma), arr(occ),
-                      arr(shift, wp.vec2i), arr(reset, int), arr(dt)],
+              inputs=[model, arr([1.0]), arr(mbar), arr(m0), arr(gamma), arr(occ), arr(shift, wp.vec2i),
+                      arr(reset, int), arr(dt)],
               outputs=outs)
     convolved, g, o = (a.numpy() for a in outs)
     np.testing.assert_allclose(convolved, mbar, rtol=1e-6)

@@ -37,6 +37,16 @@ each cell sums its rows' x passes from the frame stamps itself, (2r + 1)^2 loads
 launch, the CPU's one thread would pay for the loads."""
 
 
+def confidence_model(cfg: MapConfig) -> kmap.ConfidenceModel:
+    """The confidence update's parameters of ``cfg`` as the kernels take them (``kernels.mapping.ConfidenceModel``)."""
+    m = kmap.ConfidenceModel()
+    m.method = _METHOD_IDS[cfg.method]
+    m.sigma = cfg.evidence_threshold
+    m.beta_plus, m.beta_minus, m.gamma0 = cfg.beta_plus, cfg.beta_minus, cfg.gamma0
+    m.tau_high, m.tau_low, m.standard_threshold = cfg.tau_high, cfg.tau_low, cfg.standard_threshold
+    return m
+
+
 def gaussian_kernel_1d(radius: int, sigma: float) -> np.ndarray:
     """The 1D factor g of the separable, unnormalised kernel K(dx, dy) = g(dx) g(dy), with g(0) = 1."""
     d = np.arange(-radius, radius + 1, dtype=np.float64)
@@ -155,6 +165,7 @@ class OccupancyMapper:
         cfg, dev, n = self.config, self.device, self.nworld
         shape = (n, cfg.ny, cfg.nx)
         self._weights = wp.array(gaussian_kernel_1d(cfg.kernel_radius, cfg.kernel_sigma), dtype=float, device=dev)
+        self._model = confidence_model(cfg)
         self._stamp = wp.full(shape, -1, dtype=int, device=dev)
         self._point_map = wp.zeros(shape, dtype=float, device=dev)
         self._rows = wp.zeros(shape, dtype=float, device=dev)
@@ -426,7 +437,6 @@ class OccupancyMapper:
         """
         cfg, dev, n = self.config, self.device, self.nworld
         grid = (n, cfg.ny, cfg.nx)
-        method = _METHOD_IDS[cfg.method]
         src, dst = self._cur, 1 - self._cur
         if self._launch_points > 0:
             wp.launch(kmap.stamp_points, dim=(n, self._launch_points), device=dev,
@@ -434,8 +444,7 @@ class OccupancyMapper:
                               cfg.max_range, self._points, self._count, self._sensor_to_map, self._robot_pose_map,
                               self._frame_stamp],
                       outputs=[self._stamp, self._kept])
-        model = [method, cfg.evidence_threshold, cfg.beta_plus, cfg.beta_minus, cfg.gamma0, cfg.tau_high, cfg.tau_low,
-                 cfg.standard_threshold, self._weights]
+        model = [self._model, self._weights]
         state = [self._gammas[src], self._occupancies[src], self._shift, self._reset, self._dt]
         if _FUSED_CONVOLUTION["cuda" if dev.is_cuda else "cpu"]:
             wp.launch(kmap.update_cells_stamped, dim=grid, device=dev,
