@@ -32,6 +32,11 @@ Variants of the committed code, switched at run time through module knobs (no fi
              one)
   uncapped   every coarse_arms / coarse_arms_split launch uncapped (poisson._ARMS_CAPPED_FROM; default: the capped
              twins from 2^18 threads a launch)
+  tiles0, tiles1, tiles2  the first 0 / 1 / 2 coarse levels' phi and arms (and the sign bits) by coarse tiles
+             (poisson._COARSE_TILE_LEVELS; default 3: one launch for the 2-, 4- and 8-cell levels); tiles0: a
+             coarsen_clearance and a coarse-arms launch a level and a sign_bits launch; tr64, tr80: their kernel
+             under a cap of 64 / 80 registers (poisson._COARSE_TILE_REGISTERS), tr64b128 / tr64b512: 64 with 128 /
+             512 threads a block (default 256), tiles2r64: two levels under 64
   arms8, arms4  coarse arms by the tiled kernel from coarse cells of 8 / 4 finest cells a side (default 16)
   c2, c3     2 / 3 V-cycles (each with its norms and check) per iteration of the convergence loop
   tol3, tol9 tolerance 1e-3 / 1e-9 instead of 1e-6: fewer / more V-cycles, so the frame's cost per V-cycle is the
@@ -130,6 +135,13 @@ VARIANTS = {"default": {},
             "bits2notiled": {"_ARMS_BITS_FROM": {"cuda": 2, "cpu": 2}, "_ARMS_SPLIT_BLOCK": 2,
                              "_ARMS_TILED_BLOCK": 1 << 30},
             "nosplit": {"_ARMS_SPLIT_BLOCK": 1 << 30},
+            "tiles0": {"_COARSE_TILE_LEVELS": {"cuda": 0, "cpu": 0}},
+            "tiles1": {"_COARSE_TILE_LEVELS": {"cuda": 1, "cpu": 0}},
+            "tiles2": {"_COARSE_TILE_LEVELS": {"cuda": 2, "cpu": 0}},
+            "tr64": {"_COARSE_TILE_REGISTERS": 64}, "tr80": {"_COARSE_TILE_REGISTERS": 80},
+            "tr64b128": {"_COARSE_TILE_REGISTERS": 64, "_COARSE_TILE_BLOCK_DIM": 128},
+            "tr64b512": {"_COARSE_TILE_REGISTERS": 64, "_COARSE_TILE_BLOCK_DIM": 512},
+            "tiles2r64": {"_COARSE_TILE_LEVELS": {"cuda": 2, "cpu": 0}, "_COARSE_TILE_REGISTERS": 64},
             "arms8": {"_ARMS_TILED_BLOCK": 8},
             "arms4": {"_ARMS_TILED_BLOCK": 4},
             "lanes1": {"_CUDA_CELLS_PER_THREAD": 1},

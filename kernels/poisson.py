@@ -1532,6 +1532,15 @@ def coarsen_row(phi: wp.array4d(dtype=float), phi_c: wp.array4d(dtype=float), w:
     ...
 
 
+@wp.func
+def coarse_mean(a: float, b: float, c: float, d: float):
+    """A coarse cell's phi from its four children (``coarsen_clearance``; ``coarsen_row`` is its C++ twin)."""
+    v = 0.25 * (a + b + c + d)
+    if a == 0.0 or b == 0.0 or c == 0.0 or d == 0.0:
+        v = 0.0
+    return v
+
+
 @wp.kernel
 def coarsen_clearance_rows(
     # In:
@@ -1558,14 +1567,8 @@ def coarsen_clearance(
     w, k, iy, ix = wp.tid()
     fy = 2 * iy
     fx = 2 * ix
-    a = phi[w, k, fy, fx]
-    b = phi[w, k, fy, fx + 1]
-    c = phi[w, k, fy + 1, fx]
-    d = phi[w, k, fy + 1, fx + 1]
-    v = 0.25 * (a + b + c + d)
-    if a == 0.0 or b == 0.0 or c == 0.0 or d == 0.0:
-        v = 0.0
-    phi_coarse_out[w, k, iy, ix] = v
+    phi_coarse_out[w, k, iy, ix] = coarse_mean(phi[w, k, fy, fx], phi[w, k, fy, fx + 1], phi[w, k, fy + 1, fx],
+                                               phi[w, k, fy + 1, fx + 1])
 
 
 SIGN_WORD_BITS = 32
@@ -1713,13 +1716,46 @@ def first_other_side(bits: wp.array4d(dtype=wp.uint32), w: int, k: int, line: in
     return found
 
 
+@wp.struct
+class ArmWindow:
+    """Where the coarse arms' functions find a level's window in the arrays they read: the finest window's cells
+    (``ny``, ``nx``) and the window cell at index [.., 0, 0] of the finest phi they are given (``oy``, ``ox``), the
+    same for the coarse level's phi (``cny``, ``cnx``; ``coy``, ``cox``). Cells are named in window coordinates
+    (a walk's clamps and the border tests use the window), arrays indexed at (y - oy, x - ox): the whole grids
+    (``whole_window``) or a block's region of them in shared memory (``coarse_tiles_kernel``)."""
+
+    ny: int
+    nx: int
+    oy: int
+    ox: int
+    cny: int
+    cnx: int
+    coy: int
+    cox: int
+
+
 @wp.func
-def walk_sample(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, lane: int, along: int):
+def whole_window(phi0: wp.array4d(dtype=float), phi_c: wp.array4d(dtype=float)):
+    """The ``ArmWindow`` of arrays that hold the whole window (origins 0)."""
+    win = ArmWindow()
+    win.ny = phi0.shape[2]
+    win.nx = phi0.shape[3]
+    win.oy = 0
+    win.ox = 0
+    win.cny = phi_c.shape[2]
+    win.cnx = phi_c.shape[3]
+    win.coy = 0
+    win.cox = 0
+    return win
+
+
+@wp.func
+def walk_sample(phi0: wp.array4d(dtype=float), win: ArmWindow, w: int, k: int, axis: int, lane: int, along: int):
     """Finest phi at ``along`` on the walk's axis (clamped to the window: the edge cell repeats beyond it, which adds
-    no crossing) and ``lane`` across it."""
+    no crossing) and ``lane`` across it (window coordinates, see ``ArmWindow``)."""
     if axis == 0:
-        return phi0[w, k, lane, wp.clamp(along, 0, phi0.shape[3] - 1)]
-    return phi0[w, k, wp.clamp(along, 0, phi0.shape[2] - 1), lane]
+        return phi0[w, k, lane - win.oy, wp.clamp(along, 0, win.nx - 1) - win.ox]
+    return phi0[w, k, wp.clamp(along, 0, win.ny - 1) - win.oy, lane - win.ox]
 
 
 @wp.func
@@ -1739,8 +1775,8 @@ def walk_step(v: float, t: float, prev: float, t_prev: float, hit: int, d: float
 
 
 @wp.func
-def walk_samples(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step: int, start: int, lane: int,
-              block: int, pos: bool):
+def walk_samples(phi0: wp.array4d(dtype=float), win: ArmWindow, w: int, k: int, axis: int, step: int, start: int,
+                 lane: int, block: int, pos: bool):
     """``walk_line`` through every sample: they are loaded four at a time (a walk is otherwise a chain of
     dependent loads) and taken in order, up to the first change of side."""
     m = start + block // 2 - 1
@@ -1748,10 +1784,10 @@ def walk_samples(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step:
     if step < 0:
         first = m
     last = first + step * (block - 1)
-    c0 = walk_sample(phi0, w, k, axis, lane, m)
-    c1 = walk_sample(phi0, w, k, axis, lane, m + 1)
-    e0 = walk_sample(phi0, w, k, axis, lane, last)
-    e1 = walk_sample(phi0, w, k, axis, lane, last + step)
+    c0 = walk_sample(phi0, win, w, k, axis, lane, m)
+    c1 = walk_sample(phi0, win, w, k, axis, lane, m + 1)
+    e0 = walk_sample(phi0, win, w, k, axis, lane, last)
+    e1 = walk_sample(phi0, win, w, k, axis, lane, last + step)
     prev = 0.5 * (c0 + c1)
     if (prev > 0.0) != pos:
         return float(0.0), 0, 0
@@ -1759,7 +1795,8 @@ def walk_samples(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step:
     d = float(block)
     hit = int(0)
     if block == 2:  # the finest level's children (most coarse cells): two samples, then the end, no loop
-        prev, t_prev, hit, d = walk_step(walk_sample(phi0, w, k, axis, lane, first), 0.5, prev, t_prev, hit, d, pos)
+        s0 = walk_sample(phi0, win, w, k, axis, lane, first)
+        prev, t_prev, hit, d = walk_step(s0, 0.5, prev, t_prev, hit, d, pos)
         prev, t_prev, hit, d = walk_step(e0, 1.5, prev, t_prev, hit, d, pos)
         prev, t_prev, hit, d = walk_step(0.5 * (e0 + e1), 2.0, prev, t_prev, hit, d, pos)
         return wp.min(d / 2.0, 1.0), 1, hit
@@ -1768,10 +1805,10 @@ def walk_samples(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step:
         j1 = wp.min(i + 1, block - 1)
         j2 = wp.min(i + 2, block - 1)
         j3 = wp.min(i + 3, block - 1)
-        s0 = walk_sample(phi0, w, k, axis, lane, first + step * i)
-        s1 = walk_sample(phi0, w, k, axis, lane, first + step * j1)
-        s2 = walk_sample(phi0, w, k, axis, lane, first + step * j2)
-        s3 = walk_sample(phi0, w, k, axis, lane, first + step * j3)
+        s0 = walk_sample(phi0, win, w, k, axis, lane, first + step * i)
+        s1 = walk_sample(phi0, win, w, k, axis, lane, first + step * j1)
+        s2 = walk_sample(phi0, win, w, k, axis, lane, first + step * j2)
+        s3 = walk_sample(phi0, win, w, k, axis, lane, first + step * j3)
         prev, t_prev, hit, d = walk_step(s0, float(i) + 0.5, prev, t_prev, hit, d, pos)
         if i + 1 < block:
             prev, t_prev, hit, d = walk_step(s1, float(i + 1) + 0.5, prev, t_prev, hit, d, pos)
@@ -1785,8 +1822,8 @@ def walk_samples(phi0: wp.array4d(dtype=float), w: int, k: int, axis: int, step:
 
 
 @wp.func
-def walk_line(phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32), bits_from: int, w: int, k: int,
-              axis: int, step: int, start: int, lane: int, block: int, pos: bool):
+def walk_line(phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32), bits_from: int, win: ArmWindow,
+              w: int, k: int, axis: int, step: int, start: int, lane: int, block: int, pos: bool):
     """One fine line (``lane`` across the axis) of an arm of a coarse cell of ``block`` x ``block`` finest cells:
     the piecewise-linear finest phi walked from the cell's centre (between fine cells ``start`` + block/2 - 1 and
     ``start`` + block/2 on the axis) one coarse cell in direction ``step`` (+1/-1), to the neighbour's centre:
@@ -1798,12 +1835,12 @@ def walk_line(phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32), 
     the same crossing, the same bits, as a walk through every sample (``walk_samples``, which blocks below
     ``bits_from`` take)."""
     if bits_from >= ARMS_SAMPLES_ONLY or block < bits_from:  # (a constant ARMS_SAMPLES_ONLY: no bits code)
-        return walk_samples(phi0, w, k, axis, step, start, lane, block, pos)
-    n_along = phi0.shape[3]
+        return walk_samples(phi0, win, w, k, axis, step, start, lane, block, pos)
+    n_along = win.nx  # the bits are of the whole window (a region's walks take the samples)
     line = lane
     if axis == 1:
-        n_along = phi0.shape[2]
-        line = phi0.shape[2] + lane
+        n_along = win.ny
+        line = win.ny + lane
     m = start + block // 2 - 1
     first = m + 1
     if step < 0:
@@ -1816,7 +1853,7 @@ def walk_line(phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32), 
         if (side > 0) == pos:
             return float(1.0), 1, 0
         return float(0.0), 0, 0
-    prev = 0.5 * (walk_sample(phi0, w, k, axis, lane, m) + walk_sample(phi0, w, k, axis, lane, m + 1))
+    prev = 0.5 * (walk_sample(phi0, win, w, k, axis, lane, m) + walk_sample(phi0, win, w, k, axis, lane, m + 1))
     if (prev > 0.0) != pos:
         return float(0.0), 0, 0
     up = int(1)
@@ -1831,12 +1868,12 @@ def walk_line(phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32), 
         i = (j - first) * step
         t_prev = float(0.0)
         if i > 0:
-            prev = walk_sample(phi0, w, k, axis, lane, j - step)
+            prev = walk_sample(phi0, win, w, k, axis, lane, j - step)
             t_prev = float(i - 1) + 0.5
-        d = crossing(t_prev, prev, float(i) + 0.5, walk_sample(phi0, w, k, axis, lane, j))
+        d = crossing(t_prev, prev, float(i) + 0.5, walk_sample(phi0, win, w, k, axis, lane, j))
         return wp.min(d / float(block), 1.0), 1, 1
-    e0 = walk_sample(phi0, w, k, axis, lane, last)
-    v = 0.5 * (e0 + walk_sample(phi0, w, k, axis, lane, last + step))
+    e0 = walk_sample(phi0, win, w, k, axis, lane, last)
+    v = 0.5 * (e0 + walk_sample(phi0, win, w, k, axis, lane, last + step))
     if (v > 0.0) != pos:
         d = crossing(float(block - 1) + 0.5, e0, float(block), v)
         return wp.min(d / float(block), 1.0), 1, 1
@@ -1867,7 +1904,7 @@ def no_walk_depth(bound: float, block: int):
 
 
 @wp.func
-def arm_neighbour(phi_c: wp.array4d(dtype=float), iy: int, ix: int, a: int):
+def arm_neighbour(win: ArmWindow, iy: int, ix: int, a: int):
     """(jy, jx, inside) of the coarse cell arm ``a`` (-x, +x, -y, +y) of cell (iy, ix) points to; ``inside`` 0: the
     window border."""
     jy = iy
@@ -1878,48 +1915,49 @@ def arm_neighbour(phi_c: wp.array4d(dtype=float), iy: int, ix: int, a: int):
     else:
         jy = iy + step
     inside = 1
-    if jx < 0 or jy < 0 or jx >= phi_c.shape[3] or jy >= phi_c.shape[2]:
+    if jx < 0 or jy < 0 or jx >= win.cnx or jy >= win.cny:
         inside = 0
     return jy, jx, inside
 
 
 @wp.func
-def arm_needs_walk(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int, deep: float):
+def arm_needs_walk(phi_c: wp.array4d(dtype=float), win: ArmWindow, w: int, k: int, iy: int, ix: int, a: int,
+                   deep: float):
     """0 where arm ``a`` of coarse cell (iy, ix) cannot cross a boundary: the cell and the neighbour (or the window
     border) it points to are wholly on one side, which their mean phi shows when it is within a fraction of a
     cell's share of the bound on |phi| (``deep``, see ``coarse_arms``); else 1."""
-    p = phi_c[w, k, iy, ix]
+    p = phi_c[w, k, iy - win.coy, ix - win.cox]
     if wp.abs(p) < deep:
         return 1
-    jy, jx, inside = arm_neighbour(phi_c, iy, ix, a)
+    jy, jx, inside = arm_neighbour(win, iy, ix, a)
     if inside == 0:
         return 0
-    q = phi_c[w, k, jy, jx]
+    q = phi_c[w, k, jy - win.coy, jx - win.cox]
     if wp.abs(q) >= deep and (q > 0.0) == (p > 0.0):
         return 0
     return 1
 
 
 @wp.func
-def coarse_arm_code(phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int, total: float,
-                    counted: float, found: float):
+def coarse_arm_code(phi_c: wp.array4d(dtype=float), win: ArmWindow, w: int, k: int, iy: int, ix: int, a: int,
+                    total: float, counted: float, found: float):
     """The stored arm (see ``ARM_LINK``) ``a`` (-x, +x, -y, +y) of coarse cell (iy, ix) from its fine lines'
     walks (``walk_line``: the sum of the distances of the lines that count, their number, how many changed
     side): a cut at the mean distance if a line changes side on the way (so regions apart on the finest level
     stay apart), else a plain link to a neighbour on the same side, else the linear zero crossing of the two
     coarse phi (``arm``); outside the window the border's arm unless a line changes side within half a cell."""
-    p = phi_c[w, k, iy, ix]
+    p = phi_c[w, k, iy - win.coy, ix - win.cox]
     s = float(1.0)
     if counted > 0.0:
         s = total / counted
-    jy, jx, inside = arm_neighbour(phi_c, iy, ix, a)
+    jy, jx, inside = arm_neighbour(win, iy, ix, a)
     if inside == 0:
         if found > 0.0 and s < 0.5:
             return s
         return ARM_BORDER
     if found > 0.0:
         return s
-    q = phi_c[w, k, jy, jx]
+    q = phi_c[w, k, jy - win.coy, jx - win.cox]
     if (q > 0.0) == (p > 0.0):
         return ARM_LINK
     return p / (p - q)
@@ -1957,9 +1995,10 @@ def coarse_arms(
     phi0_s = slice_view(phi0, w, k)  # the slice's views, indexed at [0, 0, ...] (see slice_view)
     bits_s = slice_view(bits, w, k)
     phic_s = slice_view(phi_c, w, k)
+    win = whole_window(phi0, phi_c)
     arms = int(4)  # a loop, not four inlined walks (a constant range is unrolled: 150 registers a thread)
     for a in range(arms):
-        out[a] = walked_arm(block, deep, phi0_s, bits_s, ARMS_SAMPLES_ONLY, phic_s, 0, 0, iy, ix, a)
+        out[a] = walked_arm(block, deep, phi0_s, bits_s, ARMS_SAMPLES_ONLY, phic_s, win, 0, 0, iy, ix, a)
     arms_out[w, k, iy, ix] = out
 
 
@@ -1979,34 +2018,36 @@ def coarse_arms_rows(
     Launch over [w, k, coarse ny]."""
     w, k, iy = wp.tid()
     deep = no_walk_depth(bound, block)
+    win = whole_window(phi0, phi_c)
     for ix in range(phi_c.shape[3]):
         out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
         for a in range(4):
-            out[a] = walked_arm(block, deep, phi0, bits, bits_from, phi_c, w, k, iy, ix, a)
+            out[a] = walked_arm(block, deep, phi0, bits, bits_from, phi_c, win, w, k, iy, ix, a)
         arms_out[w, k, iy, ix] = out
 
 
 @wp.func
 def walked_arm(block: int, deep: float, phi0: wp.array4d(dtype=float), bits: wp.array4d(dtype=wp.uint32),
-               bits_from: int, phi_c: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, a: int):
+               bits_from: int, phi_c: wp.array4d(dtype=float), win: ArmWindow, w: int, k: int, iy: int, ix: int,
+               a: int):
     """Arm ``a`` of coarse cell (iy, ix) (``coarse_arms``): its ``block`` fine lines walked, unless it needs no
     walk; a pinned cell's arms are plain links."""
-    p = phi_c[w, k, iy, ix]
+    p = phi_c[w, k, iy - win.coy, ix - win.cox]
     if p == 0.0:
         return ARM_LINK
     total = float(block)  # no walk: every line counts, none changes side
     counted = float(block)
     found = float(0.0)
-    if arm_needs_walk(phi_c, w, k, iy, ix, a, deep) == 1:
+    if arm_needs_walk(phi_c, win, w, k, iy, ix, a, deep) == 1:
         axis, step, start, across = arm_walk_frame(iy, ix, block, a)
         total = float(0.0)
         counted = float(0.0)
         for j in range(block):
-            d, c, h = walk_line(phi0, bits, bits_from, w, k, axis, step, start, across + j, block, p > 0.0)
+            d, c, h = walk_line(phi0, bits, bits_from, win, w, k, axis, step, start, across + j, block, p > 0.0)
             total += d
             counted += float(c)
             found += float(h)
-    return coarse_arm_code(phi_c, w, k, iy, ix, a, total, counted, found)
+    return coarse_arm_code(phi_c, win, w, k, iy, ix, a, total, counted, found)
 
 
 @wp.kernel
@@ -2029,7 +2070,7 @@ def coarse_arms_split(
     a = t - 4 * ix
     deep = no_walk_depth(bound, block)
     arms_out[w, k, iy, t] = walked_arm(block, deep, slice_view(phi0, w, k), slice_view(bits, w, k), bits_from,
-                                       slice_view(phi_c, w, k), 0, 0, iy, ix, a)
+                                       slice_view(phi_c, w, k), whole_window(phi0, phi_c), 0, 0, iy, ix, a)
 
 
 coarse_arms_capped = wp.kernel(coarse_arms.func, cuda_max_registers=CAPPED_REGISTERS, module="unique",
@@ -2068,6 +2109,7 @@ def coarse_arms_tiled(
     phi0_s = slice_view(phi0, w0, k0)
     bits_s = slice_view(bits, w0, k0)
     phic_s = slice_view(phi_c, w0, k0)
+    win = whole_window(phi0, phi_c)
     iy = c // cnx
     ix = c - iy * cnx
     p = phic_s[w, k, iy, ix]
@@ -2075,13 +2117,13 @@ def coarse_arms_tiled(
     walks = wp.vec4i(0)
     if p != 0.0:
         for a in range(4):
-            walks[a] = arm_needs_walk(phic_s, w, k, iy, ix, a, deep)
+            walks[a] = arm_needs_walk(phic_s, win, w, k, iy, ix, a, deep)
     out = wp.vec4(ARM_LINK, ARM_LINK, ARM_LINK, ARM_LINK)
     if walks[0] + walks[1] + walks[2] + walks[3] == 0:  # the block's cell: every thread takes this branch or none
         if lane == 0:
             if p != 0.0:
                 for a in range(4):
-                    out[a] = coarse_arm_code(phic_s, w, k, iy, ix, a, float(block), float(block), 0.0)
+                    out[a] = coarse_arm_code(phic_s, win, w, k, iy, ix, a, float(block), float(block), 0.0)
             arms_out[w0, k0, iy, ix] = out
         return
     total = wp.vec4(0.0)
@@ -2094,7 +2136,7 @@ def coarse_arms_tiled(
         h = int(0)
         if walks[a] == 1:
             axis, step, start, across = arm_walk_frame(iy, ix, block, a)
-            d, n, h = walk_line(phi0_s, bits_s, bits_from, w, k, axis, step, start, across + t - a * block, block,
+            d, n, h = walk_line(phi0_s, bits_s, bits_from, win, w, k, axis, step, start, across + t - a * block, block,
                                 p > 0.0)
         total[a] = total[a] + d
         counted[a] = counted[a] + float(n)
@@ -2104,8 +2146,287 @@ def coarse_arms_tiled(
     ff = wp.tile_sum(wp.tile(found, preserve_type=True))[0]
     if lane == 0:
         for a in range(4):
-            out[a] = coarse_arm_code(phic_s, w, k, iy, ix, a, tt[a], cc[a], ff[a])
+            out[a] = coarse_arm_code(phic_s, win, w, k, iy, ix, a, tt[a], cc[a], ff[a])
         arms_out[w0, k0, iy, ix] = out
+
+
+# Coarse tiles: the first coarse levels' phi and arms (and the finest phi's sign bits) from one tile of the finest
+# phi in shared memory. Each block copies a SIGN_WORD_BITS x SIGN_WORD_BITS tile of the finest phi with a halo of
+# one cell of its coarsest level (2^levels finest cells) into shared memory, builds the coarse phi of every level
+# there (the region's cells inside the window) and walks its coarse cells' arms on the region: the walks' samples
+# and the coarse phi that the per-level kernels (``coarsen_clearance``, ``coarse_arms``) read from global memory,
+# one latency-bound chain a line, each come from shared memory here, and the finest phi is read once for all
+# the levels instead of once a level. The same functions (``coarse_mean``, ``walked_arm`` on an ``ArmWindow`` of
+# the region): the same values bit for bit.
+
+_COARSE_TILES_KERNELS = {}
+COARSE_TILE_ARMS = 4 * (SIGN_WORD_BITS // 2) ** 2
+"""Arms of a coarse tile's cells on its 2-cell level (4 x 16 x 16), the most of any of its levels."""
+COARSE_TILE_LINES = 2 * COARSE_TILE_ARMS
+"""Fine lines of a coarse tile's arms on each of its levels: 4 arms x (32 / B)^2 cells x B lines."""
+
+
+def coarse_tiles_cells(levels: int) -> int:
+    """4-byte words of a ``coarse_tiles_kernel(levels)`` block's region (its shared memory): the finest tile and its
+    halo, each level's coarse cells under them, a distance and flags a fine line of a level's arms, a flag an arm
+    and the tile's three side flags."""
+    side = SIGN_WORD_BITS + 2 * (1 << int(levels))
+    return sum((side >> lev) ** 2 for lev in range(int(levels) + 1)) + 2 * COARSE_TILE_LINES + COARSE_TILE_ARMS + 4
+
+
+@wp.func
+def tile_arm(iy0: int, ix0: int, n: int, arm: int):
+    """(coarse iy, ix, a) of arm ``arm`` (4 cell + a) of a tile's n x n coarse cells from (iy0, ix0)."""
+    cell = arm // 4
+    ty = cell // n
+    return iy0 + ty, ix0 + cell - ty * n, arm - 4 * cell
+
+
+@wp.func
+def lines_arm(block: int, phi_c: wp.array4d(dtype=float), win: ArmWindow, iy: int, ix: int, a: int,
+              dist: wp.array(dtype=float), code: wp.array(dtype=int), first: int):
+    """``walked_arm`` of an arm that walks (on slice views, [0, 0, ...]) from its lines' walks made already: line j's
+    distance at ``dist[first + j]`` and its ``walk_line`` flags at ``code[first + j]`` (counts + 2 x changed
+    side), added in the walk's order (the same bits)."""
+    total = float(0.0)
+    counted = float(0.0)
+    found = float(0.0)
+    for j in range(block):
+        c = code[first + j]
+        total += dist[first + j]
+        counted += float(c % 2)
+        found += float(c // 2)
+    return coarse_arm_code(phi_c, win, 0, 0, iy, ix, a, total, counted, found)
+
+
+def coarse_tiles_kernel(levels: int, registers: int | None = None):
+    """The kernel of the coarse phi and arms of levels 1..``levels`` (coarse cells of 2, .., 2^levels finest cells a
+    side; ``levels`` 1 to 3) and, with ``write_bits`` 1, the finest phi's sign bits (``sign_bits``' words: a tile
+    is a word of each of its rows and columns), from one SIGN_WORD_BITS-cell tile of the finest phi a block (see the
+    comment above). On each level the block's threads take an arm each (those that walk no line are written
+    there, ``arm_needs_walk``), then a fine line each of the arms that walk (``walk_line``, into shared memory),
+    then add each such arm's lines in order (``lines_arm``). A region whose cells inside the window are all at
+    +``bound`` or all at -``bound`` (deep free space or obstacle, the common tile) walks no arm on any level: its
+    arms are plain links (the border's inside it), without the per-arm tests. ``phi_out`` / ``arms_out``: level
+    l's coarse phi and arms (as ``coarsen_clearance`` and ``coarse_arms``: the same bits); the arrays of levels
+    past ``levels`` are not read (any arrays). ``bound`` as in ``coarse_arms``. Launch with ``wp.launch_tiled``
+    over [w, k, ceil(ny / 32) ceil(nx / 32)] (tiles row-major); ``scratch``: ``coarse_tiles_cells(levels)``
+    floats, the region on the CPU (Warp runs a block as one thread there; CUDA uses shared memory and never reads
+    it). ``registers``: its ``cuda_max_registers``. Cached per argument."""
+    LEVELS = int(levels)
+    key = (LEVELS, registers)
+    if key in _COARSE_TILES_KERNELS:
+        return _COARSE_TILES_KERNELS[key]
+    if not 1 <= LEVELS <= 3:
+        raise ValueError(f"coarse_tiles_kernel: levels must be 1 to 3, got {levels}")
+    TILE = SIGN_WORD_BITS
+    HALO = 1 << LEVELS
+    SIDE = TILE + 2 * HALO
+    PHI = sum((SIDE >> lev) ** 2 for lev in range(LEVELS + 1))
+    LINES = COARSE_TILE_LINES
+    ARMS = COARSE_TILE_ARMS
+    # which: 0 a level's phi (at ``offset``), 1 the lines' distances, 2 their flags, 3 the arms' flags, 4 side flags
+    snippet = (f"#if defined(__CUDA_ARCH__)\n    __shared__ float region[{PHI}];\n"
+               f"    __shared__ float dist[{LINES}];\n    __shared__ int code[{LINES}];\n"
+               f"    __shared__ int need[{ARMS}];\n    __shared__ int sides[4];\n"
+               f"    void* p = which == 0 ? (void*)(region + offset) : which == 1 ? (void*)dist : which == 2 ?"
+               f" (void*)code : which == 3 ? (void*)need : (void*)sides;\n    return (uint64_t)p;\n#else\n"
+               f"    const int at[5] = {{offset, {PHI}, {PHI + LINES}, {PHI + 2 * LINES}, {PHI + 2 * LINES + ARMS}}};\n"
+               f"    return (uint64_t)(fallback.data + at[which]);\n#endif\n")
+
+    @wp.func_native(snippet)
+    def region_ptr(fallback: wp.array(dtype=float), which: int, offset: int) -> wp.uint64:
+        """The block's region of the level whose phi is at ``offset`` (``which`` 0), its lines' distances (1) or
+        flags (2), its arms' flags (3) or the tile's side flags (4; ints from 2): shared memory on CUDA,
+        ``fallback`` on the CPU."""
+        ...
+
+    @wp.func
+    def region_of(scratch: wp.array(dtype=float), lev: int):
+        """Level ``lev``'s region as a (1, 1, side, side) array."""
+        side = SIDE >> lev
+        off = int(0)
+        for j in range(lev):
+            off += (SIDE >> j) * (SIDE >> j)
+        return wp.array(ptr=region_ptr(scratch, 0, off), shape=(1, 1, side, side), dtype=float)
+
+    @wp.func
+    def ints_of(scratch: wp.array(dtype=float), which: int, n: int):
+        return wp.array(ptr=region_ptr(scratch, which, 0), shape=(n,), dtype=int)
+
+    @wp.func
+    def coarse_level(lev: int, bound: float, uniform: int, scratch: wp.array(dtype=float),
+                     bits_s: wp.array4d(dtype=wp.uint32), ny: int, nx: int, oy: int, ox: int, y0: int, x0: int,
+                     lane: int, bd: int, phi_s: wp.array4d(dtype=float), arms_s: wp.array4d(dtype=float), flag: Any):
+        """Level ``lev``: its region's coarse phi from the level below's region, then the tile's coarse cells' phi and
+        arms (see ``coarse_tiles_kernel``) into the slice views ``phi_s`` and ``arms_s`` (the arms as floats,
+        [.., iy, 4 ix + a])."""
+        fine = region_of(scratch, lev - 1)
+        here = region_of(scratch, lev)
+        side = SIDE >> lev
+        cny = ny >> lev
+        cnx = nx >> lev
+        coy = oy >> lev  # exact: oy and ox are multiples of 2^levels
+        cox = ox >> lev
+        for c in range(lane, side * side, bd):
+            ry = c // side
+            rx = c - ry * side
+            if coy + ry >= 0 and cox + rx >= 0 and coy + ry < cny and cox + rx < cnx:  # its children lie in the window
+                here[0, 0, ry, rx] = coarse_mean(fine[0, 0, 2 * ry, 2 * rx], fine[0, 0, 2 * ry, 2 * rx + 1],
+                                                 fine[0, 0, 2 * ry + 1, 2 * rx], fine[0, 0, 2 * ry + 1, 2 * rx + 1])
+        block_barrier(flag)
+        win = ArmWindow()
+        win.ny = ny
+        win.nx = nx
+        win.oy = oy
+        win.ox = ox
+        win.cny = cny
+        win.cnx = cnx
+        win.coy = coy
+        win.cox = cox
+        block = 1 << lev
+        n = TILE >> lev  # the tile's coarse cells a side
+        iy0 = y0 >> lev
+        ix0 = x0 >> lev
+        if uniform == 1:  # every arm a plain link, or the border's
+            for arm in range(lane, 4 * n * n, bd):
+                iy, ix, a = tile_arm(iy0, ix0, n, arm)
+                if iy < cny and ix < cnx:
+                    v = ARM_LINK
+                    jy, jx, inside = arm_neighbour(win, iy, ix, a)
+                    if inside == 0:
+                        v = ARM_BORDER
+                    arms_s[0, 0, iy, 4 * ix + a] = v
+                    if a == 0:
+                        phi_s[0, 0, iy, ix] = here[0, 0, iy - coy, ix - cox]
+            return
+        deep = no_walk_depth(bound, block)
+        finest = region_of(scratch, 0)
+        dist = wp.array(ptr=region_ptr(scratch, 1, 0), shape=(LINES,), dtype=float)
+        code = ints_of(scratch, 2, LINES)
+        need = ints_of(scratch, 3, ARMS)
+        for arm in range(lane, 4 * n * n, bd):  # the arms that walk no line, and which do
+            iy, ix, a = tile_arm(iy0, ix0, n, arm)
+            walks = int(0)
+            if iy < cny and ix < cnx:
+                p = here[0, 0, iy - coy, ix - cox]
+                if p == 0.0:
+                    arms_s[0, 0, iy, 4 * ix + a] = ARM_LINK
+                elif arm_needs_walk(here, win, 0, 0, iy, ix, a, deep) == 1:
+                    walks = 1
+                else:
+                    arms_s[0, 0, iy, 4 * ix + a] = coarse_arm_code(here, win, 0, 0, iy, ix, a, float(block),
+                                                                   float(block), 0.0)
+                if a == 0:
+                    phi_s[0, 0, iy, ix] = p
+            need[arm] = walks
+        block_barrier(flag)
+        for t in range(lane, 4 * n * n * block, bd):  # line j of arm ``arm``: t = arm block + j
+            arm = t // block
+            if need[arm] == 1:
+                iy, ix, a = tile_arm(iy0, ix0, n, arm)
+                axis, step, start, across = arm_walk_frame(iy, ix, block, a)
+                d, counts, changed = walk_line(finest, bits_s, ARMS_SAMPLES_ONLY, win, 0, 0, axis, step, start,
+                                               across + t - arm * block, block, here[0, 0, iy - coy, ix - cox] > 0.0)
+                dist[t] = d
+                code[t] = counts + 2 * changed
+        block_barrier(flag)
+        for arm in range(lane, 4 * n * n, bd):
+            if need[arm] == 1:
+                iy, ix, a = tile_arm(iy0, ix0, n, arm)
+                arms_s[0, 0, iy, 4 * ix + a] = lines_arm(block, here, win, iy, ix, a, dist, code, arm * block)
+
+    @wp.func
+    def arms_floats(arms: wp.array4d(dtype=wp.vec4), w: int, k: int):
+        """Slice (w, k) of a level's arms as floats (1, 1, iy, 4 ix + a): the same memory."""
+        return wp.array(ptr=arms[w, k].ptr, shape=(1, 1, arms.shape[2], 4 * arms.shape[3]), dtype=float)
+
+    @wp.kernel(module="unique", enable_backward=False, cuda_max_registers=registers)
+    def coarse_tiles(
+        # In:
+        bound: float,
+        phi0: wp.array4d(dtype=float),
+        write_bits: int,
+        scratch: wp.array(dtype=float),
+        # Out:
+        bits_out: wp.array4d(dtype=wp.uint32),
+        phi1_out: wp.array4d(dtype=float),
+        arms1_out: wp.array4d(dtype=wp.vec4),
+        phi2_out: wp.array4d(dtype=float),
+        arms2_out: wp.array4d(dtype=wp.vec4),
+        phi3_out: wp.array4d(dtype=float),
+        arms3_out: wp.array4d(dtype=wp.vec4),
+    ):
+        w, k, t, lane = wp.tid()
+        bd = wp.block_dim()
+        ny = phi0.shape[2]
+        nx = phi0.shape[3]
+        ty, tx = tile_of(t, nx, TILE)
+        y0 = ty * TILE
+        x0 = tx * TILE
+        oy = y0 - HALO  # the region's window cell at its [0, 0]
+        ox = x0 - HALO
+        phi0_s = slice_view(phi0, w, k)
+        bits_s = slice_view(bits_out, w, k)
+        finest = region_of(scratch, 0)
+        sides = ints_of(scratch, 4, 4)  # 1 where some cell in the window is: not at +-bound, at +bound, at -bound
+        flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
+        for c in range(lane, 3, bd):
+            sides[c] = 0
+        block_barrier(flag)
+        other = int(0)
+        pos = int(0)
+        neg = int(0)
+        for c in range(lane, SIDE * SIDE, bd):  # slots outside the window are never read
+            ry = c // SIDE
+            gy = oy + ry
+            gx = ox + c - ry * SIDE
+            if gx >= 0 and gy >= 0 and gx < nx and gy < ny:
+                v = phi0_s[0, 0, gy, gx]
+                finest[0, 0, ry, c - ry * SIDE] = v
+                if v == bound:
+                    pos = 1
+                elif v == -bound:
+                    neg = 1
+                else:
+                    other = 1
+        if other == 1:  # (every thread that writes writes 1)
+            sides[0] = 1
+        if pos == 1:
+            sides[1] = 1
+        if neg == 1:
+            sides[2] = 1
+        block_barrier(flag)
+        uniform = int(0)
+        if sides[0] == 0 and sides[1] + sides[2] == 1:
+            uniform = 1
+        if write_bits == 1:  # word tx of the tile's rows, word ty of its columns (sign_bits)
+            for c in range(lane, 2 * TILE, bd):
+                word = wp.uint32(0)
+                if c < TILE:
+                    if y0 + c < ny:
+                        for j in range(wp.min(TILE, nx - x0)):
+                            if finest[0, 0, HALO + c, HALO + j] > 0.0:
+                                word = word | (wp.uint32(1) << wp.uint32(j))
+                        bits_s[0, 0, tx, y0 + c] = word
+                elif x0 + c - TILE < nx:
+                    for j in range(wp.min(TILE, ny - y0)):
+                        if finest[0, 0, HALO + j, HALO + c - TILE] > 0.0:
+                            word = word | (wp.uint32(1) << wp.uint32(j))
+                    bits_s[0, 0, ty, ny + x0 + c - TILE] = word
+        coarse_level(1, bound, uniform, scratch, bits_s, ny, nx, oy, ox, y0, x0, lane, bd,
+                     slice_view(phi1_out, w, k), arms_floats(arms1_out, w, k), flag)
+        if wp.static(LEVELS >= 2):
+            block_barrier(flag)
+            coarse_level(2, bound, uniform, scratch, bits_s, ny, nx, oy, ox, y0, x0, lane, bd,
+                         slice_view(phi2_out, w, k), arms_floats(arms2_out, w, k), flag)
+        if wp.static(LEVELS >= 3):
+            block_barrier(flag)
+            coarse_level(3, bound, uniform, scratch, bits_s, ny, nx, oy, ox, y0, x0, lane, bd,
+                         slice_view(phi3_out, w, k), arms_floats(arms3_out, w, k), flag)
+
+    _COARSE_TILES_KERNELS[key] = coarse_tiles
+    return coarse_tiles
 
 
 @wp.func
@@ -2873,6 +3194,14 @@ def tile_prolonged(u: Any, offset: int, nx: int, ny: int, iy: int, ix: int, ghos
 
 
 @wp.func
+def tile_of(t: int, nx: int, tile: int):
+    """(row, column) of tile ``t`` of a slice's ``tile`` x ``tile`` tiles, row-major over ``nx`` cells a row."""
+    ntx = (nx + tile - 1) // tile
+    ty = t // ntx
+    return ty, t - ty * ntx
+
+
+@wp.func
 def block_barrier(flag: Any):
     """Wait for every thread of the block (writing an element of a shared tile syncs the block, see
     ``tile_element_assign``); global memory written before it is visible to the whole block after it."""
@@ -3598,9 +3927,8 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
         w, k, t, lane = wp.tid()
         ny = phi.shape[2]
         nx = phi.shape[3]
-        ntx = (nx + TILE - 1) // TILE
-        ty = t // ntx
-        gx0 = (t - ty * ntx) * TILE - HALO
+        ty, tx = tile_of(t, nx, TILE)
+        gx0 = tx * TILE - HALO
         gy0 = ty * TILE - HALO
         bd = wp.block_dim()
         act = active[w]
@@ -3728,7 +4056,7 @@ def tile_smoother_kernel(sweeps: int, tile: int = 16):
                         rhs_coarse_out[w, k, cgy // 2, cgx // 2] = R[f] + R[f + 1] + R[f + TILE] + R[f + TILE + 1]
                         u_coarse_out[w, k, cgy // 2, cgx // 2] = zero
         if residual_mode == 2:
-            slot = k * ntx * ((ny + TILE - 1) // TILE) + t
+            slot = k * ((nx + TILE - 1) // TILE) * ((ny + TILE - 1) // TILE) + t
             wp.tile_store(norm_parts_out[w, slot], wp.tile_sum(wp.tile(r2)), offset=0)
             wp.tile_store(norm_parts_out[w, slot], wp.tile_sum(wp.tile(b2)), offset=1)
 
@@ -3816,9 +4144,8 @@ def packed_tile_kernel(sweeps: int, tile: int):
         bd = wp.block_dim()
         ny = u_in.shape[2]
         nx = u_in.shape[3]
-        ntx = (nx + TILE - 1) // TILE
-        ty = t // ntx
-        gx0 = (t - ty * ntx) * TILE - HALO
+        ty, tx = tile_of(t, nx, TILE)
+        gx0 = tx * TILE - HALO
         gy0 = ty * TILE - HALO
         act = active[w0]
         d = dirichlet[w0, k0]

@@ -2040,6 +2040,92 @@ def test_coarse_arms_match_the_reference_walk(device, field):
                     np.testing.assert_array_equal(got, tiled)
 
 
+@pytest.mark.parametrize("levels", [1, 2, 3])
+def test_coarse_tiles_give_the_per_level_kernels_bits(device, levels):
+    """``coarse_tiles_kernel``: levels 1..``levels`` of coarse phi and arms and the finest phi's sign bits from one
+    launch of 32 x 32 tiles in shared memory = ``coarsen_clearance``, ``coarse_arms`` and ``sign_bits``, bit for
+    bit: windows whose sides are not multiples of 32 (partial tiles at the edge), taller than wide and wider than
+    tall, the crowded and the sparse field, with and without the bound on |phi|, two worlds of two slices (each its
+    own field), blocks of 64 threads (several passes a thread) and of 256 (more threads than the 2-cell level's
+    arms of a partial tile); tiles whose region is all at +bound or all at -bound (no arm walks: their links and
+    border arms without the per-arm tests) beside tiles that walk."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    clamp = 0.8
+    kernel = kp.coarse_tiles_kernel(levels)
+    for ny, nx, field in ((64, 96, sparse_field), (40, 24, crossing_field), (120, 72, sparse_field)):
+        phi0 = field(ny, nx, clamp, 5)
+        if ny == 120:  # the first tile's region all free (on the window's corner), the 3rd row's 2nd all obstacle
+            phi0[:40, :40] = clamp
+            phi0[56:104, 24:72] = -clamp
+        slices = np.stack([phi0, phi0[::-1], phi0[:, ::-1], np.roll(phi0, 5, axis=1)]).reshape(2, 2, ny, nx)
+        fine = wp.array(np.ascontiguousarray(slices), dtype=float, device=device)
+        want_bits = sign_bits_of(fine, device)
+        for bound, block_dim in ((clamp, 64), (1e30, 256)):
+            want, level = [], fine
+            for lev in range(1, levels + 1):
+                coarse = wp.zeros((2, 2, ny >> lev, nx >> lev), dtype=float, device=device)
+                wp.launch(kp.coarsen_clearance, dim=coarse.shape, inputs=[level], outputs=[coarse], device=device)
+                arms = wp.zeros(coarse.shape, dtype=wp.vec4, device=device)
+                wp.launch(kp.coarse_arms, dim=coarse.shape, inputs=[1 << lev, bound, fine, want_bits, 2, coarse],
+                          outputs=[arms], device=device)
+                want.append((coarse.numpy(), arms.numpy()))
+                level = coarse
+            outs = []  # levels past ``levels`` get the last level's shapes (not read)
+            for lev in (min(j, levels) for j in (1, 2, 3)):
+                outs += [wp.full((2, 2, ny >> lev, nx >> lev), 7.0, dtype=float, device=device),
+                         wp.full((2, 2, ny >> lev, nx >> lev), wp.vec4(7.0), dtype=wp.vec4, device=device)]
+            bits = wp.zeros(want_bits.shape, dtype=wp.uint32, device=device)
+            scratch = wp.zeros(kp.coarse_tiles_cells(levels), dtype=float, device=device)
+            wp.launch_tiled(kernel, dim=(2, 2, -(-ny // 32) * -(-nx // 32)), block_dim=block_dim,
+                            inputs=[bound, fine, 1, scratch], outputs=[bits, *outs], device=device)
+            np.testing.assert_array_equal(bits.numpy(), want_bits.numpy())
+            for lev, (phi_c, arms) in enumerate(want):
+                np.testing.assert_array_equal(outs[2 * lev].numpy(), phi_c)
+                np.testing.assert_array_equal(outs[2 * lev + 1].numpy(), arms)
+            got = outs[2 * levels - 1].numpy()
+            assert np.any((got >= 0) & (got < 1.5)) and np.any(got == -1.0) and np.any(got == 2.0)
+
+
+def two_random_frames(psf, size):
+    """Two frames of random occupancy (8 %) in both worlds of ``psf``: per frame, each world's h, then every coarse
+    level's arms."""
+    out = []
+    rng = np.random.default_rng(8)
+    for t in (0.0, 0.1):
+        occ = (rng.random((2, size[1], size[0])) < 0.08).astype(np.float32)
+        fields = psf.update_batch(occ, [(0, 0)] * 2, t)
+        out.append([f.values.numpy().copy() for f in fields] + [lev.arms.numpy().copy() for lev in psf._levels[1:]])
+    return out
+
+
+def test_coarse_tiles_of_a_whole_solve(device, monkeypatch):
+    """Whole solves with the first 0 to 3 coarse levels (and the sign bits) from the coarse tiles
+    (``_COARSE_TILE_LEVELS``): the same arms on every level and the same h, bit for bit, two worlds, two frames, a
+    grid of 4 coarse levels (the levels past the tiles walk the tiles' bits) and one of 2 (the tiles capped at
+    the levels there are); on the CPU also with two ``cpu_threads`` shards, which leave them to the per-level
+    launches (Warp's CPU tile kernels are not for concurrent threads)."""
+    import layered_safety.poisson as P
+
+    cpu = not wp.get_device(device).is_cuda
+    for size in ((128, 96), (24, 40)):
+        mc = ls.MapConfig(size_cells=size, resolution=RES)
+        runs = []
+        for tiles, threads in ((0, 1), (1, 1), (2, 1), (3, 1)) + (((3, 2),) if cpu else ()):
+            monkeypatch.setattr(P, "_COARSE_TILE_LEVELS", {"cuda": tiles, "cpu": tiles})
+            psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3),
+                                           device=device, nworld=2, cpu_threads=threads)
+            assert psf._coarse_tiles == (min(tiles, len(psf._levels) - 1) if threads == 1 else 0)
+            runs.append(two_random_frames(psf, size))
+        assert len(psf._levels) == (5 if size == (128, 96) else 3)
+        for run in runs[1:]:
+            for fa, fb in zip(runs[0], run):
+                for a, b in zip(fa, fb):
+                    np.testing.assert_array_equal(a, b)
+
+
 @pytest.mark.parametrize("size", [(24, 24), (40, 24), (64, 128)])
 def test_sign_bits_give_the_sample_walks_solve(device, monkeypatch, size):
     """Whole solves with the coarse arms from the sign bits on every level they serve (``_ARMS_BITS_FROM`` 2 and 4;
@@ -2056,14 +2142,7 @@ def test_sign_bits_give_the_sample_walks_solve(device, monkeypatch, size):
         monkeypatch.setattr(P, "_ARMS_SPLIT_BLOCK", 2)  # CUDA: the 2-cell level by a kernel that reads the bits
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3),
                                        device=device, nworld=2)
-        out = []
-        rng = np.random.default_rng(8)
-        for t in (0.0, 0.1):
-            occ = (rng.random((2, size[1], size[0])) < 0.08).astype(np.float32)
-            fields = psf.update_batch(occ, [(0, 0)] * 2, t)
-            out.append([f.values.numpy().copy() for f in fields]
-                       + [lev.arms.numpy().copy() for lev in psf._levels[1:]])
-        runs.append(out)
+        runs.append(two_random_frames(psf, size))
     assert len(psf._levels) >= 3
     for run in runs[1:]:
         for fa, fb in zip(runs[0], run):

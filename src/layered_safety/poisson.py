@@ -290,6 +290,20 @@ _ARMS_BITS_FROM = {"cuda": 4, "cpu": 4}
 finest phi's sign bits (``kernels.poisson.sign_bits``, ``walk_line``); below it their walks load every sample
 (``walk_samples``). Both give the same bits."""
 
+_COARSE_TILE_LEVELS = {"cuda": 3, "cpu": 0}
+"""By device kind: the first this many coarse levels (at most 3: cells of 2, 4 and 8 finest cells a side) get their
+phi and arms, and the finest phi its sign bits, from one launch of coarse tiles
+(``kernels.poisson.coarse_tiles_kernel``: a block a 32 x 32 tile of the finest phi in shared memory) instead of a
+``coarsen_clearance`` and a coarse-arms launch a level and a ``sign_bits`` launch; the same values bit for bit
+(tested). 0: the per-level launches. H100, 2026-12-22, frame graph against 0 in one run: 0.899 / 0.899 against
+0.913 / 0.909 ms at 120 x 120 x 18, 2.752 / 2.750 against 2.811 / 2.817 ms at 256 x 256 x 32, 13.40 against
+13.48 / 13.49 ms at 512 x 512 x 64 (its launch 494 us there, the nine it replaces ~540). Off on the CPU (not
+measured there): its levels are C++ row loops, and Warp runs a tile kernel's block as one thread."""
+_COARSE_TILE_BLOCK_DIM = 256
+"""Threads a block of the coarse tiles (``_COARSE_TILE_LEVELS``)."""
+_COARSE_TILE_REGISTERS = None
+"""``cuda_max_registers`` of the coarse tiles' kernel (None: the compiler's choice)."""
+
 _ARMS_SPLIT_BLOCK = 4
 """On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
 arms from ``coarse_arms_split`` (a thread an arm) instead of ``coarse_arms`` (a thread a cell)."""
@@ -522,6 +536,15 @@ class PoissonSafetyFunction:
         # The finest phi's sides as bits along rows and columns, for the coarse arms' walks (kernels.poisson.sign_bits).
         words = -(-max(nx, ny) // kpois.SIGN_WORD_BITS)
         self._sign_bits = wp.zeros((n, K, words, ny + nx), dtype=wp.uint32, device=dev)
+        # The first coarse levels' phi and arms, and the sign bits, by coarse tiles (see _COARSE_TILE_LEVELS). Their
+        # bits are of the tiles' words (a word past a line's end stays 0 from here).
+        self._coarse_tiles = min(_COARSE_TILE_LEVELS["cuda" if dev.is_cuda else "cpu"], len(self._levels) - 1)
+        self._coarse_tiles_scratch = None
+        if self._coarse_tiles:
+            kpois.coarse_tiles_kernel(self._coarse_tiles, _COARSE_TILE_REGISTERS)  # the kernel exists from here on
+            # the CPU's region (CUDA's is in shared memory)
+            cells = 1 if dev.is_cuda else kpois.coarse_tiles_cells(self._coarse_tiles)
+            self._coarse_tiles_scratch = wp.zeros(cells, dtype=float, device=dev)
         top = self._levels[0]
         self._phi, self._u = top.phi, top.u
         self._coarsest_sweeps = _COARSEST_SWEEPS_PER_CELL * max(self._levels[-1].nx, self._levels[-1].ny)
@@ -717,6 +740,9 @@ class PoissonSafetyFunction:
         # Each shard's norms go to its own accumulators, which _on_shards_norms adds: in the shards' V-cycles where the
         # CPU's V-cycle a slice at a time computes them, else by _norms after the V-cycle.
         self._fused_norms = self._slice_norms
+        # No shard runs the coarse tiles: Warp's CPU tile kernels keep their shared storage behind one static pointer
+        # (not thread-local), so two threads in tile kernels at once corrupt each other's.
+        self._coarse_tiles, self._coarse_tiles_scratch = 0, None
         bounds = np.linspace(0, K, threads + 1).round().astype(int)
         shards = []
         for k0, k1 in zip(bounds[:-1], bounds[1:]):
@@ -1115,12 +1141,23 @@ class PoissonSafetyFunction:
                 self._scatter(count)
         bound = self.clamp_value if source == "occupancy" else math.inf  # |phi| <= the clamp from the lifting only
         bits, bits_from = self._sign_bits, _ARMS_BITS_FROM["cuda" if dev.is_cuda else "cpu"]
-        if len(self._levels) > 1 and bits_from <= 2 << (len(self._levels) - 2):  # a coarse level walks the bits
+        tiles = self._coarse_tiles
+        walks_bits = len(self._levels) > 1 and bits_from <= 2 << (len(self._levels) - 2)  # a coarse level walks them
+        if tiles:  # levels 1..tiles (and the bits) by coarse tiles; a level past them is given for none (not read)
+            outs = [a for lev in (self._levels[min(li, tiles)] for li in (1, 2, 3)) for a in (lev.phi, lev.arms)]
+            side = kpois.SIGN_WORD_BITS
+            wp.launch_tiled(kpois.coarse_tiles_kernel(tiles, _COARSE_TILE_REGISTERS),
+                            dim=(n, K, -(-ny // side) * -(-nx // side)),
+                            block_dim=_COARSE_TILE_BLOCK_DIM, device=dev,
+                            inputs=[bound, phi, int(walks_bits), self._coarse_tiles_scratch], outputs=[bits, *outs])
+        elif walks_bits:
             if self._cpu_rows:  # C++ slices
                 wp.launch(kpois.sign_bits_slices, dim=(n, K), device=dev, inputs=[phi], outputs=[bits])
             else:
                 wp.launch(kpois.sign_bits, dim=bits.shape, device=dev, inputs=[phi], outputs=[bits])
         for li, (fine, coarse) in enumerate(zip(self._levels[:-1], self._levels[1:])):
+            if li < tiles:
+                continue
             if self._cpu_rows:  # C++ rows
                 wp.launch(kpois.coarsen_clearance_rows, dim=(n, K, coarse.ny), device=dev, inputs=[fine.phi],
                           outputs=[coarse.phi])
