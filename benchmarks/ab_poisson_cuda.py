@@ -9,14 +9,16 @@ Variants of the committed code, switched at run time through module knobs (no fi
              512 / 1024 threads (1024 is the default block size)
   t256, t512 the block V-cycle with 256 / 512 threads a block (its launch bound: 255 / 128 registers a thread
              instead of 64)
-  coarse8    at most 8 coarsest-level sweeps (the default before 2026-12-13 12:50 UTC; now 4)
+  coarse4    the coarsest level's former fixed 4 SOR sweeps (2026-12-13 12:50 UTC to 2026-12-22; the default since:
+             about half its side, poisson.coarsest_sweeps: 8 at 120^2, whose coarsest level is 15^2; 4 at 256^2
+             and 512^2); coarse8: at least 8
   gcr        PoissonConfig(acceleration="gcr"): each cycle one GCR(4) iteration preconditioned by the V-cycle
   s11, s12, s21  1 + 1 / 1 + 2 / 2 + 1 smoothing sweeps
   cs1, cs2, cs3  1 + 1 / 2 + 2 / 3 + 3 smoothing sweeps on the levels below the finest (cs12 / cs21: 1 + 2 /
              2 + 1; PoissonConfig.coarse_pre_smooth/coarse_post_smooth; default: the finest level's); s11cs2 /
              s11cs12: 1 + 1 on the finest, 2 + 2 / 1 + 2 below; cs2t: cs2 with packed tiles on the coarse levels
              from 50^2 cells a slice (poisson._PACKED_TILE_MIN_COARSE_CELLS: 120^2's 60^2 level), t1: those tiles
-             alone; cs2c8, cs2tc8: with at most 8 coarsest sweeps
+             alone; cs2c8, cs2tc8: with at least 8 coarsest sweeps
   s22, s3    2 + 2 / 3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default: the device's, 1 + 1 on
              CUDA since 2026-12-13 22:40 UTC, 2 + 2 before)
   unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
@@ -101,7 +103,8 @@ VARIANTS = {"default": {},
             "t512": {"_SLICE_BLOCK_DIM": 512},
             "gall512": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 512},
             "gall1024": {"_BLOCK_CELLS": {"cuda": 1 << 30, "cpu": 1 << 30}, "_SLICE_BLOCK_DIM": 1024},
-            "coarse8": {"_COARSEST_SWEEPS_MAX": 8},
+            "coarse4": {"_COARSEST_SWEEPS_FRACTION": 0.0},
+            "coarse8": {"_COARSEST_SWEEPS_MIN": 8},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},
@@ -117,9 +120,9 @@ VARIANTS = {"default": {},
             "s11cs2": {"config": {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 2, "coarse_post_smooth": 2}},
             "cs2t": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2},
                      "_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50},
-            "cs2c8": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2}, "_COARSEST_SWEEPS_MAX": 8},
+            "cs2c8": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2}, "_COARSEST_SWEEPS_MIN": 8},
             "cs2tc8": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2},
-                       "_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50, "_COARSEST_SWEEPS_MAX": 8},
+                       "_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50, "_COARSEST_SWEEPS_MIN": 8},
             "t1": {"_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50},
             "cs12t": {"config": {"coarse_pre_smooth": 1, "coarse_post_smooth": 2},
                       "_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50},

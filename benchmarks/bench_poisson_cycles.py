@@ -2,11 +2,15 @@
 time: on CUDA every cycle is a fixed number of launches, so the count is what the frame time is made of).
 
     python benchmarks/bench_poisson_cycles.py --device cpu --json cycles.json
+    python benchmarks/bench_poisson_cycles.py --scenes open --accel none --coarsest both
 
 Scenes: the pipeline bench sequence (PerceptionPipeline, Go2 footprint, 20 k-point clouds of
 ``layered_safety.bench``; frame 0 cold, the rest warm) at 120 x 120 x 18 and 256 x 256 x 32, the
 ``benchmarks/bench_poisson.py`` box scene (cold, then one box moved by a cell: warm) and nine crowded 128 x 128
-random maps of ``tests/test_poisson.py`` (cold; plain V-cycles need 11-29 there). Counts are the diagnostics'
+random maps of ``tests/test_poisson.py`` (cold; plain V-cycles need 11-29 there), and open maps (cold): an empty
+window and one of three small boxes at sides whose coarsest level is large (100 -> 25, 120 -> 15, 200 -> 25 cells)
+or small (160 -> 5), where the coarsest level's SOR sweeps decide the convergence (``--coarsest both`` runs them
+with ``poisson.coarsest_sweeps``'s rule and with the former fixed 4). Counts are the diagnostics'
 ``cycles`` (a cold solve's full-multigrid start counts as one). Launches per cycle on CUDA are printed from the
 level sizes (tile smoother above the block level, one block V-cycle below).
 """
@@ -82,30 +86,65 @@ def crowded(cfg, device):
     return {"cold": cycles, "warm": [], "ok": ok, "launches_per_cycle": cuda_launches_per_cycle(psf)}
 
 
+def open_map(n, boxes, K, cfg, device):
+    """A cold solve of an n x n window (resolution 0.05 m) that is empty or holds three small boxes."""
+    occ = np.zeros((n, n), np.float32)
+    if boxes:
+        for fy, fx, half in ((0.4, 0.3, 3), (0.6, 0.7, 4), (0.85, 0.5, 2)):
+            cy, cx = int(fy * n), int(fx * n)
+            occ[cy - half:cy + half, cx - half:cx + half] = 1.0
+    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(n, n)), ls.Footprint.go2(), cfg.replace(num_theta=K),
+                                   device=device)
+    d = psf.solve(occ, (0.0, 0.0)).diagnostics
+    return {"cold": d.cycles, "warm": [], "ok": d.converged and not d.fallback,
+            "launches_per_cycle": cuda_launches_per_cycle(psf), "coarsest_sweeps": psf._coarsest_sweeps,
+            "coarsest_side": max(psf._levels[-1].nx, psf._levels[-1].ny)}
+
+
+SCENES = {
+    "pipeline": [("pipeline 120x120x18", 18, lambda c, a, d: pipeline(120, 18, a.frames, c, d)),
+                 ("pipeline 256x256x32", 32, lambda c, a, d: pipeline(256, 32, a.frames, c, d))],
+    "box": [("box scene 120x120x18", 18, lambda c, a, d: box_scene(120, 18, c, d)),
+            ("box scene 256x256x32", 32, lambda c, a, d: box_scene(256, 32, c, d))],
+    "crowded": [("crowded 128x128x4 (9 maps)", 4, lambda c, a, d: crowded(c, d))],
+    "open": [(f"{'3 boxes' if b else 'empty'} {n}x{n}x4", 4, lambda c, a, d, n=n, b=b: open_map(n, b, 4, c, d))
+             for n in (100, 120, 160, 200) for b in (False, True)],
+}
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu", help='Warp device (default "cpu")')
     parser.add_argument("--frames", type=int, default=12, help="pipeline frames per size (first one cold)")
     parser.add_argument("--json", default=None, help="write the results to this JSON file")
+    parser.add_argument("--scenes", default=",".join(SCENES), help=f"comma list of {', '.join(SCENES)} (default all)")
+    parser.add_argument("--accel", default="none,gcr", help="comma list of accelerations (default none,gcr)")
+    parser.add_argument("--coarsest", choices=("rule", "fixed4", "both"), default="rule",
+                        help="the coarsest level's SOR sweeps: poisson.coarsest_sweeps (rule), the former fixed 4, both")
     args = parser.parse_args(argv)
     wp.config.quiet = True
     device = wp.get_device(args.device)
     rows = []
+    fraction = P._COARSEST_SWEEPS_FRACTION
+    coarsest = ("rule", "fixed4") if args.coarsest == "both" else (args.coarsest,)
     print(f"V-cycles to tolerance 1e-6 on {device}")
-    print(f"{'scene':>28} {'accel':>5} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} {'ok':>4}")
-    for acc in ("none", "gcr"):
-        for name, run in (("pipeline 120x120x18", lambda c: pipeline(120, 18, args.frames, c, device)),
-                          ("pipeline 256x256x32", lambda c: pipeline(256, 32, args.frames, c, device)),
-                          ("box scene 120x120x18", lambda c: box_scene(120, 18, c, device)),
-                          ("box scene 256x256x32", lambda c: box_scene(256, 32, c, device)),
-                          ("crowded 128x128x4 (9 maps)", lambda c: crowded(c, device))):
-            num_theta = 4 if name.startswith("crowded") else int(name.split("x")[-1].split()[0])
-            r = run(ls.PoissonConfig(num_theta=num_theta, acceleration=acc))
-            r.update(scene=name, acceleration=acc)
-            rows.append(r)
-            cold = r["cold"] if isinstance(r["cold"], int) else f"{min(r['cold'])}-{max(r['cold'])}"
-            warm = f"{np.median(r['warm']):.0f} ({min(r['warm'])}-{max(r['warm'])})" if r["warm"] else "-"
-            print(f"{name:>28} {acc:>5} {cold:>12} {warm:>20} {r['launches_per_cycle']:>15} {str(r['ok']):>4}", flush=True)
+    print(f"{'scene':>28} {'accel':>5} {'coarsest':>8} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} "
+          f"{'ok':>5}")
+    for acc in args.accel.split(","):
+        for group in args.scenes.split(","):
+            for name, num_theta, run in SCENES[group]:
+                for rule in coarsest:
+                    P._COARSEST_SWEEPS_FRACTION = fraction if rule == "rule" else 0.0  # 0: max(4, 0) sweeps
+                    try:
+                        r = run(ls.PoissonConfig(num_theta=num_theta, acceleration=acc), args, device)
+                    finally:
+                        P._COARSEST_SWEEPS_FRACTION = fraction
+                    r.update(scene=name, acceleration=acc, coarsest=rule)
+                    rows.append(r)
+                    cold = r["cold"] if isinstance(r["cold"], int) else f"{min(r['cold'])}-{max(r['cold'])}"
+                    warm = f"{np.median(r['warm']):.0f} ({min(r['warm'])}-{max(r['warm'])})" if r["warm"] else "-"
+                    print(f"{name:>28} {acc:>5} {rule:>8} {cold:>12} {warm:>20} {r['launches_per_cycle']:>15} "
+                          f"{str(r['ok']):>5}", flush=True)
     if args.json:
         with open(args.json, "w") as fh:
             json.dump({"device": str(device), "runs": rows}, fh, indent=1)

@@ -2162,6 +2162,27 @@ def test_crowded_map_converges_in_few_v_cycles(device):
         assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-5
 
 
+@pytest.mark.parametrize("n", [100, 120])
+@pytest.mark.parametrize("boxes", [False, True])
+def test_open_maps_converge_in_few_v_cycles(device, n, boxes):
+    """Open maps, whose smooth error only the coarsest level removes: with coarsening stopped at an odd side
+    (100 -> 25, 120 -> 15 cells) a fixed 4 coarsest sweeps left 17 V-cycles on the empty 120 x 120 window and the
+    SOR fallback on the 100 x 100 one (``poisson.coarsest_sweeps``); now at most 10 from cold (5-8 when written:
+    the CPU's default smoothing and CUDA's differ), to spsolve's h."""
+    occ = np.zeros((n, n), np.float32)
+    if boxes:
+        for cy, cx, half in ((40, 30, 3), (60, 70, 4), (85, 50, 2)):
+            occ[cy - half:cy + half, cx - half:cx + half] = 1.0
+    f = make(n, 2, ls.Footprint.circle(0.0), device, forcing="constant").solve(occ, (0.0, 0.0))
+    assert f.converged and not f.diagnostics.fallback and f.diagnostics.cycles <= 10, f.diagnostics
+    phi, h = f.clearance.numpy().copy(), f.values.numpy().copy()
+    fv = ls.PoissonConfig().forcing_value
+    A, b = reference_system(phi[0], fv, -fv)
+    ref = spla.spsolve(A.tocsc(), b).reshape(phi[0].shape)
+    assert np.linalg.norm(h[0] - ref) / np.linalg.norm(ref) <= 1e-5
+    np.testing.assert_array_equal(h[1], h[0])  # a round footprint: every slice the same
+
+
 def test_a_zero_length_coarse_cut_pins_the_cell_not_a_border_arm(device):
     """A coarse cell whose lines all start on the boundary itself (mean of two opposite fine cells = 0, then the
     other side at once) gets a cut of length 0, which pins it (below s_min), distinct from the border code."""

@@ -75,8 +75,8 @@ whose children have mixed signs, which shrinks the coarse domains and leaves the
 between obstacles to the smoother: ~0.3 residual reduction a cycle), 5 instead of 29 on the crowded
 128 x 128 test map (CPU, 2026-12-13). The residual is restricted by summing the four children (the coarse rows are scaled by
 (2 res)^2), the correction is prolonged bilinearly (cell-centred 9/16, 3/16, 3/16, 1/16, mirrored
-across the window border); the coarsest level gets 2 max(nx, ny) SOR sweeps, at most 4 when there are coarser
-levels than the grid itself (see ``_COARSEST_SWEEPS_MAX``). If two V-cycles in a row shrink the residual by less than x0.7, the solve
+across the window border); the coarsest level gets 2 max(nx, ny) SOR sweeps when it is the only one, else about
+half its side (``coarsest_sweeps``). If two V-cycles in a row shrink the residual by less than x0.7, the solve
 continues with SOR and the diagnostics say ``fallback``. With ``acceleration="gcr"`` each "cycle" is one
 iteration of restarted GCR(4) with that V-cycle (from a zero guess) as right preconditioner: the update
 minimises ||b - A h|| over the last four preconditioned directions, per world (the mildly non-symmetric
@@ -359,12 +359,34 @@ _TILE_SMOOTHER = "never"
 ``cut_cell_row`` removed most of the tile kernel's divisions and before it served only the finest level; not
 re-measured since."""
 _COARSEST_SWEEPS_PER_CELL = 2
-"""SOR sweeps on the coarsest level per cell of its larger side."""
-_COARSEST_SWEEPS_MAX = 4
-"""... but at most this many in a V-cycle of two or more levels (on CUDA the coarsest level's sweeps are passes of
-the block V-cycle one after another). Bench sequence on the CPU, 2026-12-13, coarse arms: 120 x 120 x 18 (coarsest
-15 x 15) needs 6-7 V-cycles a frame with 4, 6 with 8 or 16; 256 x 256 x 32 (coarsest 4 x 4) 6-7 with 4 or 8.
-(With the former coarse rule 4, 8 and 30 all needed 10-11.)"""
+"""SOR sweeps of a single-level solve's only level per cell of its larger side."""
+_COARSEST_SWEEPS_MIN = 4
+_COARSEST_SWEEPS_FRACTION = 0.5
+"""In a V-cycle of two or more levels the coarsest level (side n cells, the larger) gets
+max(``_COARSEST_SWEEPS_MIN``, ceil(``_COARSEST_SWEEPS_FRACTION`` n)) SOR sweeps, at most 2 n (on CUDA they are
+passes of the block V-cycle one after another). Optimal SOR shrinks the smooth error by about 1 - 2 pi / n a
+sweep, so n / 2 sweeps cut it ~20x, enough for the coarse-grid correction; a fixed count does not scale with
+the coarsest level, which stays large where the grid's side has an odd factor (120 -> 15, 100 -> 25, 200 -> 25:
+coarsening stops at odd counts). Measured 2026-12-22, cold solves to 1e-6 (``benchmarks/bench_poisson_cycles.py
+--scenes open --coarsest both``), V-cycles with this rule against the former fixed 4: on the CPU an empty window
+5 against 17 at 120 x 120, 6 and 5 against the SOR fallback at 100 x 100 and 200 x 200, three small boxes 7
+against 9 / 7 / 13 at 100 / 120 / 200; on an H100 the same (6 against 18 empty at 120 x 120; boxes 7 / 8 / 8
+against 10 / 8 / 13); 160 x 160 (coarsest 5 x 5, 4 sweeps either way) 5 and 7-8. Crowded maps and the bench
+sequence are unchanged (warm 8, crowded 8-10 on the H100), the bench's cold frames need 8 instead of 9; the H100
+frame graph at 120 x 120 x 18 costs 4.5 % more warm (0.939-0.941 against 0.897-0.901 ms: four more sweeps a
+V-cycle inside the block V-cycle) and 3 % less cold (1.013 against 1.043 ms). (2026-12-13, the bench sequence at
+120 x 120 x 18 under V(2,2): 6-7 V-cycles with 4 sweeps, 6 with 8 or 16.)"""
+
+
+def coarsest_sweeps(n: int, levels: int) -> int:
+    """SOR sweeps of the coarsest level, side ``n`` cells (the larger), in a hierarchy of ``levels`` levels (see
+    ``_COARSEST_SWEEPS_MIN``)."""
+    full = _COARSEST_SWEEPS_PER_CELL * n
+    if levels == 1:
+        return full
+    return min(full, max(_COARSEST_SWEEPS_MIN, math.ceil(_COARSEST_SWEEPS_FRACTION * n)))
+
+
 _SKIP_MIN_RATE = 2.0
 """Skipped checks (``PoissonConfig.max_skipped_checks``) only after an interval whose V-cycles shrank every active
 world's residual at least this much each (a slower solve checks every cycle: the SOR fallback watches it)."""
@@ -547,9 +569,7 @@ class PoissonSafetyFunction:
             self._coarse_tiles_scratch = wp.zeros(cells, dtype=float, device=dev)
         top = self._levels[0]
         self._phi, self._u = top.phi, top.u
-        self._coarsest_sweeps = _COARSEST_SWEEPS_PER_CELL * max(self._levels[-1].nx, self._levels[-1].ny)
-        if len(self._levels) > 1:
-            self._coarsest_sweeps = min(self._coarsest_sweeps, _COARSEST_SWEEPS_MAX)
+        self._coarsest_sweeps = coarsest_sweeps(max(self._levels[-1].nx, self._levels[-1].ny), len(self._levels))
         # The block V-cycle serves the levels from the first one of at most _BLOCK_CELLS cells down (None: the
         # coarsest level is larger and is relaxed by the per-level kernels).
         limit = _BLOCK_CELLS["cuda" if dev.is_cuda else "cpu"]
