@@ -3209,15 +3209,29 @@ def block_barrier(flag: Any):
 
 
 @wp.func
-def packed_relax(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
-                 B: wp.array(dtype=wp.float64), slot: int, nx: int, om: wp.float64):
-    """SOR update of the packed row at ``slot`` in place (``relax_cell``'s arithmetic on ``packed_row_values``;
-    W = 0: pinned, u = 0)."""
-    W, c, old, ul, ur, ud, uu, b = packed_row_values(R, D, U, B, slot, nx)
+def held_relax(W: wp.float64, c: wp.vec4d, b: wp.float64, U: wp.array(dtype=wp.float64), slot: int, nx: int,
+               om: wp.float64):
+    """SOR update of the packed row at ``slot`` in place from its W, weights ``c`` and ``b`` (``packed_relax``, and
+    ``slice_smooth_held`` with them in registers): the u of ``packed_row_values`` (neighbours at clamped indices),
+    then ``sor_value`` (W = 0: pinned, u = 0)."""
+    last = U.shape[0] - 1
+    old = U[slot]
+    ul = U[wp.max(slot - 1, 0)]
+    ur = U[wp.min(slot + 1, last)]
+    ud = U[wp.max(slot - nx, 0)]
+    uu = U[wp.min(slot + nx, last)]
     if W == wp.float64(0.0):
         U[slot] = W
     else:
         U[slot] = sor_value(old, packed_sum_of(c, ul, ur, ud, uu), b, W, om)
+
+
+@wp.func
+def packed_relax(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
+                 B: wp.array(dtype=wp.float64), slot: int, nx: int, om: wp.float64):
+    """SOR update of the packed row at ``slot`` in place (``relax_cell``'s arithmetic on the row's W, weights, b
+    and the u of ``packed_row_values``, every load before the branch; W = 0: pinned, u = 0)."""
+    held_relax(D[slot], R[slot], B[slot], U, slot, nx, om)
 
 
 @wp.func
@@ -3235,6 +3249,42 @@ def slice_smooth(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: 
             ix = 2 * (h - iy * hx) + (iy + color) % 2
             if ix < lnx:
                 packed_relax(R, D, U, B, loff + iy * lnx + ix, lnx, om)
+        block_barrier(flag)
+
+
+@wp.func
+def slice_smooth_held(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
+                      B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, sweeps: int, om: wp.float64,
+                      lane: int, bd: int, flag: Any):
+    """``slice_smooth`` of a level whose cells of one colour fit the block (ceil(lnx / 2) lny <= ``bd``; the
+    coarsest level's many sweeps): each thread loads the W, weights and b of its cell of each colour once and
+    keeps them in registers across the sweeps, so a pass reads only u. The same cells, colours and values."""
+    hx = (lnx + 1) // 2
+    half = hx * lny
+    iy = lane // hx
+    jx = lane - iy * hx
+    ix0 = 2 * jx + iy % 2  # this thread's cell of colour 0, then of colour 1 (slice_smooth's h = lane)
+    ix1 = 2 * jx + (iy + 1) % 2
+    has0 = lane < half and ix0 < lnx
+    has1 = lane < half and ix1 < lnx
+    s0 = loff
+    s1 = loff
+    if has0:
+        s0 = loff + iy * lnx + ix0
+    if has1:
+        s1 = loff + iy * lnx + ix1
+    W0 = D[s0]
+    c0 = R[s0]
+    b0 = B[s0]
+    W1 = D[s1]
+    c1 = R[s1]
+    b1 = B[s1]
+    for _s in range(sweeps):
+        if has0:
+            held_relax(W0, c0, b0, U, s0, lnx, om)
+        block_barrier(flag)
+        if has1:
+            held_relax(W1, c1, b1, U, s1, lnx, om)
         block_barrier(flag)
 
 
@@ -3276,13 +3326,18 @@ def slice_prolong(U: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, 
 @wp.func
 def slice_level_step(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64), U: wp.array(dtype=wp.float64),
                      B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, prolong: int, sweeps: int,
-                     om: wp.float64, restrict: int, scale: wp.float64, gs: wp.float64, lane: int, bd: int, flag: Any):
+                     om: wp.float64, restrict: int, scale: wp.float64, gs: wp.float64, lane: int, bd: int, flag: Any,
+                     held: int):
     """One step of a V-cycle on the level at ``loff``: with ``prolong`` u += the prolonged correction of the next
-    level first, then ``sweeps`` sweeps, then with ``restrict`` the residual restricted to the next level (one
-    place for all the block V-cycle's passes, so the kernel inlines each once)."""
+    level first, then ``sweeps`` sweeps (``held`` = 1: several sweeps of a level whose colours fit the block by
+    ``slice_smooth_held``), then with ``restrict`` the residual restricted to the next level (one place for all
+    the block V-cycle's passes, so the kernel inlines each once)."""
     if prolong == 1:
         slice_prolong(U, loff, lnx, lny, scale, gs, lane, bd, flag)
-    slice_smooth(R, D, U, B, loff, lnx, lny, sweeps, om, lane, bd, flag)
+    if held == 1 and sweeps > 1 and ((lnx + 1) // 2) * lny <= bd:
+        slice_smooth_held(R, D, U, B, loff, lnx, lny, sweeps, om, lane, bd, flag)
+    else:
+        slice_smooth(R, D, U, B, loff, lnx, lny, sweeps, om, lane, bd, flag)
     if restrict == 1:
         slice_restrict(R, D, U, B, loff, lnx, lny, lane, bd, flag)
 
@@ -3385,7 +3440,7 @@ def pack_level_rows(
 _SLICE_VCYCLE_KERNELS = {}
 
 
-def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool = False):
+def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool = False, held: bool = False):
     """The kernel running ``cycles`` V-cycles (the solver launches one a time) over ``levels`` levels whose finest is
     ``nx0`` x ``ny0`` (each coarser one half as large on both axes): the same smoothing, restriction and
     prolongation as the per-level kernels, every level in global scratch arrays (``r_s``/``d_s``/``u_s``/``b_s``:
@@ -3401,8 +3456,10 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int, shared:
     coarser solution improved by one V-cycle). With ``norms`` = 1 the launch also writes ||b - A u||^2 and
     ||b||^2 of its finest level, per slice, to ``norm_parts_out[w, k]`` (``reduce_norms`` adds them). Launch with
     ``wp.launch_tiled`` over [w, k] and ``block_dim`` threads a block (CUDA: the kernel's launch bound, so the
-    compiler keeps to 65536 / block_dim registers a thread). Cached per (shape, block_dim)."""
-    return _slice_vcycle(nx0, ny0, levels, block_dim, shared)[1]
+    compiler keeps to 65536 / block_dim registers a thread). ``held``: a level's several sweeps (the coarsest
+    level's) with each thread's rows in registers where its colours fit the block (``slice_smooth_held``; the same
+    values). Cached per (shape, block_dim, shared, held)."""
+    return _slice_vcycle(nx0, ny0, levels, block_dim, shared, held)[1]
 
 
 BLOCK_SHARED_BYTES = 48 * 1024
@@ -3424,16 +3481,17 @@ def block_shared_fits(nx0: int, ny0: int, levels: int, block_dim: int) -> bool:
     return 16 * cells + warp_shared_bytes(block_dim) <= BLOCK_SHARED_BYTES
 
 
-def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool = False):
+def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool = False, held: bool = False):
     """(``slice_vcycle_body``, ``slice_vcycle``) of ``slice_vcycle_kernel``: the function one thread block runs for one
     (world, slice), which the grid V-cycle (``grid_vcycle_kernel``) calls too, and the kernel. ``shared`` (where
     ``block_shared_fits``): u and b of the levels in the block's shared memory on CUDA instead of the global scratch
     ``u_s`` / ``b_s`` (which the CPU keeps using)."""
     shared = bool(shared) and block_shared_fits(nx0, ny0, levels, block_dim)
-    key = (int(nx0), int(ny0), int(levels), int(block_dim), shared)
+    key = (int(nx0), int(ny0), int(levels), int(block_dim), shared, bool(held))
     if key in _SLICE_VCYCLE_KERNELS:
         return _SLICE_VCYCLE_KERNELS[key]
-    NX0, NY0, LEVELS, _, _ = key
+    NX0, NY0, LEVELS, _, _, _ = key
+    HELD = int(held)
     CELLS = sum((NX0 >> lev) * (NY0 >> lev) for lev in range(LEVELS))
 
     on_cuda = (f"__shared__ double scratch[2 * {CELLS}];\n    return (uint64_t)(scratch + which * {CELLS});" if shared
@@ -3499,7 +3557,7 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
             off = int(0)
             for lev in range(LEVELS - 1):
                 slice_level_step(R, D, U, B, off, NX0 >> lev, NY0 >> lev, 0, 0, smooth_omega, 1, correction_scale,
-                                 gs, lane, bd, flag)
+                                 gs, lane, bd, flag, HELD)
                 off += (NX0 >> lev) * (NY0 >> lev)
         for p in range(passes):
             top = int(0)
@@ -3537,7 +3595,7 @@ def _slice_vcycle(nx0: int, ny0: int, levels: int, block_dim: int, shared: bool 
                     if step == 0 and fmg == 1 and top < LEVELS - 1:
                         prolong = 1
                 slice_level_step(R, D, U, B, loff, lnx, lny, prolong, sweeps, om, restrict, correction_scale, gs,
-                                 lane, bd, flag)
+                                 lane, bd, flag, HELD)
                 if restrict == 1:
                     loff += lnx * lny
         r2 = zero

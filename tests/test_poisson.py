@@ -2163,6 +2163,32 @@ def test_crowded_map_converges_in_few_v_cycles(device):
 
 
 @pytest.mark.parametrize("n", [100, 120])
+def test_held_coarsest_sweeps_give_the_same_bits(device, monkeypatch, n):
+    """The block V-cycle's coarsest sweeps with each thread's rows held in registers (``_BLOCK_HELD_SWEEPS``,
+    ``kernels.poisson.slice_smooth_held``: CUDA, where a colour's cells fit the block; Warp's CPU runs a block as one
+    thread, so there both forms are ``slice_smooth``) = the sweeps that read the rows every pass: the same h bit for
+    bit, cold and warm, on an open map (whose solve the coarsest level decides: 13 sweeps of 25 x 25 at 100, 8 of
+    15 x 15 at 120) and a crowded one."""
+    import layered_safety.poisson as P
+
+    if not wp.get_device(device).is_cuda:
+        pytest.skip("the CPU has no block level (its V-cycles run the row loops), and Warp runs a block as one thread")
+    occ = np.zeros((n, n), np.float32)
+    occ[40:46, 30:36] = 1.0
+    runs = []
+    for held in (False, True):
+        monkeypatch.setattr(P, "_BLOCK_HELD_SWEEPS", held)
+        psf = make(n, 2, ls.Footprint.circle(0.0), device)
+        assert psf._block_level is not None and psf._coarsest_sweeps > 1
+        fields = [psf.solve(m, (0.0, 0.0), t=0.1 * i)
+                  for i, m in enumerate((occ, crowded_map(n), np.roll(occ, 3, axis=1)))]
+        runs.append([(f.values.numpy().copy(), f.diagnostics.cycles) for f in fields])
+    for (h0, c0), (h1, c1) in zip(*runs):
+        assert c0 == c1
+        np.testing.assert_array_equal(h0, h1)
+
+
+@pytest.mark.parametrize("n", [100, 120])
 @pytest.mark.parametrize("boxes", [False, True])
 def test_open_maps_converge_in_few_v_cycles(device, n, boxes):
     """Open maps, whose smooth error only the coarsest level removes: with coarsening stopped at an odd side

@@ -206,6 +206,15 @@ _BLOCK_SHARED = True
 ``kernels.poisson.BLOCK_SHARED_BYTES``) instead of global scratch (the packed rows stay there). H100, frame graph
 against global scratch in one run: 0.976 vs 0.996 ms at 120 x 120 x 18 (2026-12-14 02:20 UTC; 0.973 vs 0.992 in the
 tenth session), 3.306 vs 3.320 ms at 256 x 256 x 32, 17.37 vs 17.39 ms at 512 x 512 x 64; the same bits (tested)."""
+_BLOCK_HELD_SWEEPS = False
+"""Opt-in, not yet run on a GPU: the block V-cycle's levels of several sweeps in a row (the coarsest level's,
+``coarsest_sweeps``) whose cells of one colour fit the block, with each thread's two rows (W, weights, b) loaded
+once into registers for all the sweeps (``kernels.poisson.slice_smooth_held``), so a pass reads only u (the
+coarsest level's 8 sweeps at 120 x 120 x 18 cost ~5 us a V-cycle more than the former 4 on an H100, 2026-12-22).
+Meant to give the same bits (``tests/test_poisson.py::test_held_coarsest_sweeps_give_the_same_bits``, CUDA only:
+Warp runs a block as one thread on the CPU); ``benchmarks/ab_poisson_cuda.py`` variant ``held``. Built when the
+session's device time had run out: compiled for sm_90 here it takes the whole 64-register bound (59 without; spills
+not checked). Turn it on by default only once that test passes on CUDA and the A/B shows a gain."""
 _GRID_BLOCKS_PER_SM = 1
 """Blocks of ``_SLICE_BLOCK_DIM`` threads an SM of the grid V-cycle's launch: 1, the most an SM holds at the kernel's
 64 registers a thread (more: blocks that wait for others to finish, so its barriers time out; a test does that)."""
@@ -600,7 +609,8 @@ class PoissonSafetyFunction:
             nlev = len(self._levels) - self._block_level
             cells = sum(lev.nx * lev.ny for lev in self._levels[self._block_level:])
             self._slice_block_dim = _SLICE_BLOCK_DIM  # the kernel's launch bound: launches use this one
-            self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, self._slice_block_dim, _BLOCK_SHARED)
+            self._block_kernel = kpois.slice_vcycle_kernel(b.nx, b.ny, nlev, self._slice_block_dim, _BLOCK_SHARED,
+                                                             _BLOCK_HELD_SWEEPS)
             self._block_scratch = (wp.zeros((n, K, cells), dtype=wp.vec4d, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
                                    wp.zeros((n, K, cells), dtype=wp.float64, device=dev),
