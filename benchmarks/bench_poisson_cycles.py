@@ -10,7 +10,9 @@ Scenes: the pipeline bench sequence (PerceptionPipeline, Go2 footprint, 20 k-poi
 random maps of ``tests/test_poisson.py`` (cold; plain V-cycles need 11-29 there), and open maps (cold): an empty
 window and one of three small boxes at sides whose coarsest level is large (100 -> 25, 120 -> 15, 200 -> 25 cells)
 or small (160 -> 5), where the coarsest level's SOR sweeps decide the convergence (``--coarsest both`` runs them
-with ``poisson.coarsest_sweeps``'s rule and with the former fixed 4). Counts are the diagnostics'
+with ``poisson.coarsest_sweeps``'s rule and with the former fixed 4), and windows with a Neumann border
+(``PoissonConfig.border="neumann"``, cold) holding one central disc, one small off-centre disc or two discs, which
+are nearly singular (the same ``--coarsest`` choice; "fixed4" also drops the Neumann border's own rule). Counts are the diagnostics'
 ``cycles`` (a cold solve's full-multigrid start counts as one). Launches per cycle on CUDA are printed from the
 level sizes (tile smoother above the block level, one block V-cycle below).
 """
@@ -101,6 +103,25 @@ def open_map(n, boxes, K, cfg, device):
             "coarsest_side": max(psf._levels[-1].nx, psf._levels[-1].ny)}
 
 
+def neumann_map(n, discs, cfg, device):
+    """A cold solve of an n x n window (resolution 0.05 m) with a Neumann border around ``discs`` (x, y, r as
+    fractions of the side and metres; a round point robot, so every slice is the same)."""
+    mc = ls.MapConfig(size_cells=(n, n))
+    xs = (np.arange(n) + 0.5) * mc.resolution
+    X, Y = np.meshgrid(xs, xs)
+    side = n * mc.resolution
+    phi = np.min([np.hypot(X - fx * side, Y - fy * side) - r for fx, fy, r in discs], axis=0).astype(np.float32)
+    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.0), cfg.replace(num_theta=2, border="neumann"),
+                                   device=device)
+    d = psf.solve_clearance(phi, (0.0, 0.0)).diagnostics
+    return {"cold": d.cycles, "warm": [], "ok": d.converged and not d.fallback,
+            "launches_per_cycle": cuda_launches_per_cycle(psf), "coarsest_sweeps": psf._coarsest_sweeps,
+            "coarsest_side": max(psf._levels[-1].nx, psf._levels[-1].ny)}
+
+
+NEUMANN_DISCS = {"central disc": [(0.5, 0.5, 0.4)], "off-centre disc": [(0.25, 1 / 3, 0.2)],
+                 "two discs": [(0.25, 1 / 3, 0.2), (0.8, 0.7, 0.3)]}
+
 SCENES = {
     "pipeline": [("pipeline 120x120x18", 18, lambda c, a, d: pipeline(120, 18, a.frames, c, d)),
                  ("pipeline 256x256x32", 32, lambda c, a, d: pipeline(256, 32, a.frames, c, d))],
@@ -109,6 +130,8 @@ SCENES = {
     "crowded": [("crowded 128x128x4 (9 maps)", 4, lambda c, a, d: crowded(c, d))],
     "open": [(f"{'3 boxes' if b else 'empty'} {n}x{n}x4", 4, lambda c, a, d, n=n, b=b: open_map(n, b, 4, c, d))
              for n in (100, 120, 160, 200) for b in (False, True)],
+    "neumann": [(f"neumann {name} {n}x{n}x2", 2, lambda c, a, d, n=n, discs=discs: neumann_map(n, discs, c, d))
+                for n in (100, 120, 128, 160) for name, discs in NEUMANN_DISCS.items()],
 }
 
 
@@ -125,7 +148,7 @@ def main(argv=None) -> int:
     wp.config.quiet = True
     device = wp.get_device(args.device)
     rows = []
-    fraction = P._COARSEST_SWEEPS_FRACTION
+    fraction, neumann = P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL
     coarsest = ("rule", "fixed4") if args.coarsest == "both" else (args.coarsest,)
     print(f"V-cycles to tolerance 1e-6 on {device}")
     print(f"{'scene':>28} {'accel':>5} {'coarsest':>8} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} "
@@ -134,11 +157,12 @@ def main(argv=None) -> int:
         for group in args.scenes.split(","):
             for name, num_theta, run in SCENES[group]:
                 for rule in coarsest:
-                    P._COARSEST_SWEEPS_FRACTION = fraction if rule == "rule" else 0.0  # 0: max(4, 0) sweeps
+                    if rule == "fixed4":  # max(4, 0) sweeps, the Neumann border's too
+                        P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL = 0.0, 0
                     try:
                         r = run(ls.PoissonConfig(num_theta=num_theta, acceleration=acc), args, device)
                     finally:
-                        P._COARSEST_SWEEPS_FRACTION = fraction
+                        P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL = fraction, neumann
                     r.update(scene=name, acceleration=acc, coarsest=rule)
                     rows.append(r)
                     cold = r["cold"] if isinstance(r["cold"], int) else f"{min(r['cold'])}-{max(r['cold'])}"

@@ -2162,6 +2162,25 @@ def test_crowded_map_converges_in_few_v_cycles(device):
         assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-5
 
 
+@pytest.mark.parametrize("n", [100, 128])
+def test_a_neumann_window_with_one_small_disc_converges_in_few_v_cycles(device, n):
+    """A Neumann border around one small off-centre disc: a nearly singular system, which took the SOR fallback at
+    100 x 100 (coarsest level 25 x 25) and 24 V-cycles at 128 x 128 (4 x 4) with the Dirichlet border's coarsest
+    sweeps; with the Neumann rule (``poisson._COARSEST_SWEEPS_NEUMANN_PER_CELL``) at most 16 (9 and 12 on the CPU
+    when written; CUDA smooths the coarse levels less), to spsolve's h."""
+    xs = (np.arange(n) + 0.5) * RES
+    X, Y = np.meshgrid(xs, xs)
+    phi = (np.hypot(X - 0.25 * n * RES, Y - n * RES / 3) - 0.2).astype(np.float32)
+    psf = make(n, 2, ls.Footprint.circle(0.0), device, forcing="constant", border="neumann")
+    f = psf.solve_clearance(phi, (0.0, 0.0))
+    assert f.converged and not f.diagnostics.fallback and f.diagnostics.cycles <= 16, f.diagnostics
+    fv = ls.PoissonConfig().forcing_value
+    A, b = reference_system(phi.astype(np.float64), fv, -fv, dirichlet=False)
+    ref = spla.spsolve(A.tocsc(), b).reshape(phi.shape)
+    h = f.values.numpy()[0]
+    assert np.linalg.norm(h - ref) / np.linalg.norm(ref) <= 1e-5
+
+
 @pytest.mark.parametrize("n", [100, 120])
 def test_held_coarsest_sweeps_give_the_same_bits(device, monkeypatch, n):
     """The block V-cycle's coarsest sweeps with each thread's rows held in registers (``_BLOCK_HELD_SWEEPS``,

@@ -387,12 +387,25 @@ V-cycle inside the block V-cycle) and 3 % less cold (1.013 against 1.043 ms). (2
 120 x 120 x 18 under V(2,2): 6-7 V-cycles with 4 sweeps, 6 with 8 or 16.)"""
 
 
-def coarsest_sweeps(n: int, levels: int) -> int:
+_COARSEST_SWEEPS_NEUMANN_PER_CELL = 4
+"""A Neumann window border's coarsest level (``PoissonConfig.border="neumann"``) gets this many SOR sweeps per cell
+of its side: with only a few obstacles' Dirichlet boundaries in a box of zero normal derivative the system is
+nearly singular, and its smoothest mode is the coarsest level's to solve. Measured 2026-12-22 on the CPU (cold
+solves to 1e-6, one disc in the window, off-centre or central, or two; 100-160 cells a side,
+``benchmarks/bench_poisson_cycles.py --scenes neumann``): 6-12 V-cycles with 4 n sweeps, 6-17 with 2 n, 7-35
+with n, 7-34 or the SOR fallback with the Dirichlet rule (the fallback at 100 and 120, whose coarsest levels are
+25 and 15 a side) and the fallback or up to 27 with the former fixed 4. Not yet measured on a GPU, where each of
+them is a pass of the block V-cycle (~0.6 us on an H100)."""
+
+
+def coarsest_sweeps(n: int, levels: int, neumann: bool = False) -> int:
     """SOR sweeps of the coarsest level, side ``n`` cells (the larger), in a hierarchy of ``levels`` levels (see
-    ``_COARSEST_SWEEPS_MIN``)."""
+    ``_COARSEST_SWEEPS_MIN``); ``neumann``: the window border is Neumann (``_COARSEST_SWEEPS_NEUMANN_PER_CELL``)."""
     full = _COARSEST_SWEEPS_PER_CELL * n
     if levels == 1:
         return full
+    if neumann and _COARSEST_SWEEPS_NEUMANN_PER_CELL:  # (0: the Dirichlet rule, for comparisons)
+        return _COARSEST_SWEEPS_NEUMANN_PER_CELL * n
     return min(full, max(_COARSEST_SWEEPS_MIN, math.ceil(_COARSEST_SWEEPS_FRACTION * n)))
 
 
@@ -578,7 +591,8 @@ class PoissonSafetyFunction:
             self._coarse_tiles_scratch = wp.zeros(cells, dtype=float, device=dev)
         top = self._levels[0]
         self._phi, self._u = top.phi, top.u
-        self._coarsest_sweeps = coarsest_sweeps(max(self._levels[-1].nx, self._levels[-1].ny), len(self._levels))
+        self._coarsest_sweeps = coarsest_sweeps(max(self._levels[-1].nx, self._levels[-1].ny), len(self._levels),
+                                                cfg.border == "neumann")
         # The block V-cycle serves the levels from the first one of at most _BLOCK_CELLS cells down (None: the
         # coarsest level is larger and is relaxed by the per-level kernels).
         limit = _BLOCK_CELLS["cuda" if dev.is_cuda else "cpu"]
