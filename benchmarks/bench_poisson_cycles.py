@@ -46,10 +46,12 @@ def cuda_launches_per_cycle(psf) -> int:
     post-smoothing with the tile smoother and no GCR), check_convergence 1; GCR 4 more."""
     cfg, n = psf.config, 0
     tiles = P._TILE_SMOOTHER in ("cuda", "always")
-    bottom = len(psf._levels) - 1 if psf._block_level is None else psf._block_level
+    # CUDA's block level (the first of at most _BLOCK_CELLS["cuda"] cells a slice), whatever device ran the solve
+    block = next((i for i, lev in enumerate(psf._levels) if lev.nx * lev.ny <= P._BLOCK_CELLS["cuda"]), None)
+    bottom = len(psf._levels) - 1 if block is None else block
     for _ in psf._levels[:bottom]:
         n += 2 if tiles else 2 * (cfg.pre_smooth + cfg.post_smooth) + 2
-    n += 1 if psf._block_level is not None else 2 * psf._coarsest_sweeps
+    n += 1 if block is not None else 2 * psf._coarsest_sweeps
     n += (0 if tiles and bottom > 0 and psf._gcr is None else 1) + 1
     return n + (4 if psf._gcr is not None else 0)
 
@@ -142,14 +144,15 @@ def main(argv=None) -> int:
     parser.add_argument("--json", default=None, help="write the results to this JSON file")
     parser.add_argument("--scenes", default=",".join(SCENES), help=f"comma list of {', '.join(SCENES)} (default all)")
     parser.add_argument("--accel", default="none,gcr", help="comma list of accelerations (default none,gcr)")
-    parser.add_argument("--coarsest", choices=("rule", "fixed4", "both"), default="rule",
-                        help="the coarsest level's SOR sweeps: poisson.coarsest_sweeps (rule), the former fixed 4, both")
+    parser.add_argument("--coarsest", choices=("rule", "fixed4", "dirichlet", "both", "all"), default="rule",
+                        help="the coarsest level's SOR sweeps: poisson.coarsest_sweeps (rule), the former fixed 4, "
+                             "the Dirichlet rule on a Neumann border too (dirichlet), rule and fixed4 (both), all three")
     args = parser.parse_args(argv)
     wp.config.quiet = True
     device = wp.get_device(args.device)
     rows = []
     fraction, neumann = P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL
-    coarsest = ("rule", "fixed4") if args.coarsest == "both" else (args.coarsest,)
+    coarsest = {"both": ("rule", "fixed4"), "all": ("rule", "dirichlet", "fixed4")}.get(args.coarsest, (args.coarsest,))
     print(f"V-cycles to tolerance 1e-6 on {device}")
     print(f"{'scene':>28} {'accel':>5} {'coarsest':>8} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} "
           f"{'ok':>5}")
@@ -159,6 +162,8 @@ def main(argv=None) -> int:
                 for rule in coarsest:
                     if rule == "fixed4":  # max(4, 0) sweeps, the Neumann border's too
                         P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL = 0.0, 0
+                    elif rule == "dirichlet":  # (0: the Dirichlet rule)
+                        P._COARSEST_SWEEPS_NEUMANN_PER_CELL = 0
                     try:
                         r = run(ls.PoissonConfig(num_theta=num_theta, acceleration=acc), args, device)
                     finally:

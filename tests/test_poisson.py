@@ -2198,7 +2198,9 @@ def test_held_coarsest_sweeps_give_the_same_bits(device, monkeypatch, n):
     for held in (False, True):
         monkeypatch.setattr(P, "_BLOCK_HELD_SWEEPS", held)
         psf = make(n, 2, ls.Footprint.circle(0.0), device)
+        last = psf._levels[-1]
         assert psf._block_level is not None and psf._coarsest_sweeps > 1
+        assert (last.nx + 1) // 2 * last.ny <= psf._slice_block_dim  # the held form's condition: it is taken
         fields = [psf.solve(m, (0.0, 0.0), t=0.1 * i)
                   for i, m in enumerate((occ, crowded_map(n), np.roll(occ, 3, axis=1)))]
         runs.append([(f.values.numpy().copy(), f.diagnostics.cycles) for f in fields])
@@ -2207,13 +2209,13 @@ def test_held_coarsest_sweeps_give_the_same_bits(device, monkeypatch, n):
         np.testing.assert_array_equal(h0, h1)
 
 
-@pytest.mark.parametrize("n", [100, 120])
-@pytest.mark.parametrize("boxes", [False, True])
+@pytest.mark.parametrize("n,boxes", [(100, False), (120, False), (100, True), (200, True)])
 def test_open_maps_converge_in_few_v_cycles(device, n, boxes):
     """Open maps, whose smooth error only the coarsest level removes: with coarsening stopped at an odd side
-    (100 -> 25, 120 -> 15 cells) a fixed 4 coarsest sweeps left 17 V-cycles on the empty 120 x 120 window and the
-    SOR fallback on the 100 x 100 one (``poisson.coarsest_sweeps``); now at most 10 from cold (5-8 when written:
-    the CPU's default smoothing and CUDA's differ), to spsolve's h."""
+    (100 -> 25, 120 -> 15, 200 -> 25 cells) a fixed 4 coarsest sweeps left the SOR fallback on the empty 100 x 100
+    window, 17 V-cycles on the empty 120 x 120 one and 18 / 13 with three small boxes at 100 / 200
+    (``poisson.coarsest_sweeps``); now at most 10 from cold (5-8 when written: the CPU's default smoothing and
+    CUDA's differ), to spsolve's h."""
     occ = np.zeros((n, n), np.float32)
     if boxes:
         for cy, cx, half in ((40, 30, 3), (60, 70, 4), (85, 50, 2)):
