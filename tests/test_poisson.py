@@ -2162,6 +2162,51 @@ def test_crowded_map_converges_in_few_v_cycles(device):
         assert np.linalg.norm(h[k] - ref) / np.linalg.norm(ref) <= 1e-5
 
 
+def structured_maps(n, seed=0):
+    """Occupancy maps of an n x n window (cells): a corridor, a closed room with a door, a maze of staggered walls,
+    1 % and 5 % of the cells occupied at random (sensor clutter), the left half occupied, and a free 20 x 20 pocket
+    in an occupied window."""
+    rng = np.random.default_rng(seed)
+    maps = {}
+    o = np.zeros((n, n), np.float32)
+    o[n // 3:n // 3 + 3, 5:n - 5] = 1
+    o[2 * n // 3:2 * n // 3 + 3, 5:n - 5] = 1
+    maps["corridor"] = o
+    o = np.zeros((n, n), np.float32)
+    o[10:13, 10:n - 10] = o[n - 13:n - 10, 10:n - 10] = 1
+    o[10:n - 10, 10:13] = o[10:n - 10, n - 13:n - 10] = 1
+    o[n // 2 - 4:n // 2 + 4, n - 13:n - 10] = 0
+    maps["room"] = o
+    o = np.zeros((n, n), np.float32)
+    for i in range(8, n - 8, 12):
+        o[i:i + 2, i % 24:n - i % 24 - 6] = 1
+    maps["maze"] = o
+    maps["clutter 1 %"] = (rng.random((n, n)) < 0.01).astype(np.float32)
+    maps["clutter 5 %"] = (rng.random((n, n)) < 0.05).astype(np.float32)
+    o = np.zeros((n, n), np.float32)
+    o[:, :n // 2] = 1
+    maps["half"] = o
+    o = np.ones((n, n), np.float32)
+    o[n // 2 - 10:n // 2 + 10, n // 2 - 10:n // 2 + 10] = 0
+    maps["pocket"] = o
+    return maps
+
+
+@pytest.mark.parametrize("n", [100, 120])
+def test_structured_maps_converge_without_the_sor_fallback(device, n):
+    """Corridors, rooms, a maze, clutter, half a window and a pocket, with the Go2 footprint and a point robot, at
+    sides whose coarsening stops at 25 and 15 cells: every cold solve converges by V-cycles alone in at most 18
+    (5-14 on the CPU when written). With the former 4 coarsest sweeps (``poisson.coarsest_sweeps``) the 100 x 100
+    maze took 28, the room 19 and the clutter and the pocket fell back to SOR."""
+    mc = ls.MapConfig(size_cells=(n, n), resolution=0.05)
+    for foot in (ls.Footprint.go2(), ls.Footprint.circle(0.0)):
+        psf = ls.PoissonSafetyFunction(mc, foot, ls.PoissonConfig(num_theta=4), device=device)
+        for name, occ in structured_maps(n).items():
+            d = psf.solve(occ, (0.0, 0.0)).diagnostics
+            psf.reset()
+            assert d.converged and not d.fallback and d.cycles <= 18, (name, foot.radius, d)
+
+
 @pytest.mark.parametrize("n", [100, 128])
 def test_a_neumann_window_with_one_small_disc_converges_in_few_v_cycles(device, n):
     """A Neumann border around one small off-centre disc: a nearly singular system, which took the SOR fallback at
