@@ -12,9 +12,10 @@ window and one of three small boxes at sides whose coarsest level is large (100 
 or small (160 -> 5), where the coarsest level's SOR sweeps decide the convergence (``--coarsest both`` runs them
 with ``poisson.coarsest_sweeps``'s rule and with the former fixed 4), and windows with a Neumann border
 (``PoissonConfig.border="neumann"``, cold) holding one central disc, one small off-centre disc or two discs, which
-are nearly singular (the same ``--coarsest`` choice; "fixed4" also drops the Neumann border's own rule). Counts are the diagnostics'
-``cycles`` (a cold solve's full-multigrid start counts as one). Launches per cycle on CUDA are printed from the
-level sizes (tile smoother above the block level, one block V-cycle below).
+are nearly singular (the same ``--coarsest`` choice; "fixed4" also drops the Neumann border's own rule, "dirichlet"
+only that, "all" runs the three). Counts are the diagnostics' ``cycles`` (a cold solve's full-multigrid start
+counts as one). Launches per cycle on CUDA are printed from the level sizes (tile smoother above the block level,
+one block V-cycle below).
 """
 
 from __future__ import annotations
@@ -90,6 +91,13 @@ def crowded(cfg, device):
     return {"cold": cycles, "warm": [], "ok": ok, "launches_per_cycle": cuda_launches_per_cycle(psf)}
 
 
+def cold_result(psf, d) -> dict:
+    """The row of one cold solve (``psf``'s diagnostics ``d``), with its coarsest level's side and sweeps."""
+    return {"cold": d.cycles, "warm": [], "ok": d.converged and not d.fallback,
+            "launches_per_cycle": cuda_launches_per_cycle(psf), "coarsest_sweeps": psf._coarsest_sweeps,
+            "coarsest_side": max(psf._levels[-1].nx, psf._levels[-1].ny)}
+
+
 def open_map(n, boxes, K, cfg, device):
     """A cold solve of an n x n window (resolution 0.05 m) that is empty or holds three small boxes."""
     occ = np.zeros((n, n), np.float32)
@@ -99,10 +107,7 @@ def open_map(n, boxes, K, cfg, device):
             occ[cy - half:cy + half, cx - half:cx + half] = 1.0
     psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(n, n)), ls.Footprint.go2(), cfg.replace(num_theta=K),
                                    device=device)
-    d = psf.solve(occ, (0.0, 0.0)).diagnostics
-    return {"cold": d.cycles, "warm": [], "ok": d.converged and not d.fallback,
-            "launches_per_cycle": cuda_launches_per_cycle(psf), "coarsest_sweeps": psf._coarsest_sweeps,
-            "coarsest_side": max(psf._levels[-1].nx, psf._levels[-1].ny)}
+    return cold_result(psf, psf.solve(occ, (0.0, 0.0)).diagnostics)
 
 
 def neumann_map(n, discs, cfg, device):
@@ -115,10 +120,7 @@ def neumann_map(n, discs, cfg, device):
     phi = np.min([np.hypot(X - fx * side, Y - fy * side) - r for fx, fy, r in discs], axis=0).astype(np.float32)
     psf = ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.0), cfg.replace(num_theta=2, border="neumann"),
                                    device=device)
-    d = psf.solve_clearance(phi, (0.0, 0.0)).diagnostics
-    return {"cold": d.cycles, "warm": [], "ok": d.converged and not d.fallback,
-            "launches_per_cycle": cuda_launches_per_cycle(psf), "coarsest_sweeps": psf._coarsest_sweeps,
-            "coarsest_side": max(psf._levels[-1].nx, psf._levels[-1].ny)}
+    return cold_result(psf, psf.solve_clearance(phi, (0.0, 0.0)).diagnostics)
 
 
 NEUMANN_DISCS = {"central disc": [(0.5, 0.5, 0.4)], "off-centre disc": [(0.25, 1 / 3, 0.2)],
@@ -146,7 +148,8 @@ def main(argv=None) -> int:
     parser.add_argument("--accel", default="none,gcr", help="comma list of accelerations (default none,gcr)")
     parser.add_argument("--coarsest", choices=("rule", "fixed4", "dirichlet", "both", "all"), default="rule",
                         help="the coarsest level's SOR sweeps: poisson.coarsest_sweeps (rule), the former fixed 4, "
-                             "the Dirichlet rule on a Neumann border too (dirichlet), rule and fixed4 (both), all three")
+                             "the Dirichlet rule on a Neumann border too (dirichlet), rule and fixed4 (both), "
+                             "all three")
     args = parser.parse_args(argv)
     wp.config.quiet = True
     device = wp.get_device(args.device)

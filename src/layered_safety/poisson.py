@@ -76,8 +76,8 @@ between obstacles to the smoother: ~0.3 residual reduction a cycle), 5 instead o
 128 x 128 test map (CPU, 2026-12-13). The residual is restricted by summing the four children (the coarse rows are scaled by
 (2 res)^2), the correction is prolonged bilinearly (cell-centred 9/16, 3/16, 3/16, 1/16, mirrored
 across the window border); the coarsest level gets 2 max(nx, ny) SOR sweeps when it is the only one, else about
-half its side, 4 max(nx, ny) with a Neumann border (``coarsest_sweeps``). If two V-cycles in a row shrink the residual by less than x0.7, the solve
-continues with SOR and the diagnostics say ``fallback``. With ``acceleration="gcr"`` each "cycle" is one
+half its side, 4 max(nx, ny) with a Neumann border (``coarsest_sweeps``). If two V-cycles in a row shrink the
+residual by less than x0.7, the solve continues with SOR and the diagnostics say ``fallback``. With ``acceleration="gcr"`` each "cycle" is one
 iteration of restarted GCR(4) with that V-cycle (from a zero guess) as right preconditioner: the update
 minimises ||b - A h|| over the last four preconditioned directions, per world (the mildly non-symmetric
 Shortley-Weller rows need no symmetry). It costs the V-cycle plus four launches; with the coarse arms it
@@ -209,9 +209,10 @@ tenth session), 3.306 vs 3.320 ms at 256 x 256 x 32, 17.37 vs 17.39 ms at 512 x 
 _BLOCK_HELD_SWEEPS = False
 """Opt-in, not yet run on a GPU: the block V-cycle's levels of several sweeps in a row (the coarsest level's,
 ``coarsest_sweeps``, or any block level's with ``pre_smooth`` / ``post_smooth`` >= 2) whose cells of one colour fit
-the block (not the grid V-cycle, ``_GRID_VCYCLE``, whose kernel keeps ``slice_smooth``), with each thread's two rows (W, weights, b) loaded
-once into registers for all the sweeps (``kernels.poisson.slice_smooth_held``), so a pass reads only u (the
-coarsest level's 8 sweeps at 120 x 120 x 18 cost ~5 us a V-cycle more than the former 4 on an H100, 2026-12-22).
+the block (not the grid V-cycle, ``_GRID_VCYCLE``, whose kernel keeps ``slice_smooth``), with each thread's two
+rows (W, weights, b) loaded once into registers for all the sweeps (``kernels.poisson.slice_smooth_held``), so a
+pass reads only u (the coarsest level's 8 sweeps at 120 x 120 x 18 cost ~5 us a V-cycle more than the former 4 on
+an H100, 2026-12-22).
 Meant to give the same bits (``tests/test_poisson.py::test_held_coarsest_sweeps_give_the_same_bits``, CUDA only:
 Warp runs a block as one thread on the CPU); ``benchmarks/ab_poisson_cuda.py`` variant ``held``. Built when the
 session's device time had run out: compiled for sm_90 here it takes the whole 64-register bound (59 without; spills
@@ -379,9 +380,9 @@ after another, or two launches each where the coarsest level is above the block 
 cells). The count grows with the coarsest side: a grid side with a large odd factor (150 = 2 x 75, 250 = 2 x 125)
 keeps a coarsest level of 75^2 or 125^2 cells and 38 or 63 sweeps a V-cycle (76-126 launches on CUDA; 300-500
 with a Neumann border), still fewer than the SOR fallback the former 4 sweeps led to, but the solve's largest
-cost; sides of the form m 2^k with a small m (120, 128, 160, 256, 512) keep it small. Optimal SOR shrinks the smooth error by about 1 - 2 pi / n a
-sweep, so n / 2 sweeps cut it ~20x, enough for the coarse-grid correction; a fixed count does not scale with
-the coarsest level, which stays large where the grid's side has an odd factor (120 -> 15, 100 -> 25, 200 -> 25:
+cost; sides of the form m 2^k with a small m (120, 128, 160, 256, 512) keep it small. Optimal SOR shrinks the
+smooth error by about 1 - 2 pi / n a sweep, so n / 2 sweeps cut it ~20x, enough for the coarse-grid correction;
+a fixed count does not scale with the coarsest level, which stays large where the grid's side has an odd factor (120 -> 15, 100 -> 25, 200 -> 25:
 coarsening stops at odd counts). Measured 2026-12-22, cold solves to 1e-6 (``benchmarks/bench_poisson_cycles.py
 --scenes open --coarsest both``), V-cycles with this rule against the former fixed 4: on the CPU an empty window
 5 against 17 at 120 x 120, 6 and 5 against the SOR fallback at 100 x 100 and 200 x 200, three small boxes 7
@@ -396,13 +397,13 @@ V-cycle inside the block V-cycle) and 3 % less cold (1.013 against 1.043 ms). (2
 _COARSEST_SWEEPS_NEUMANN_PER_CELL = 4
 """A Neumann window border's coarsest level (``PoissonConfig.border="neumann"``) in a hierarchy of two or more
 levels gets this many SOR sweeps per cell of its side (every slice: also those that fall back to Dirichlet for want
-of an obstacle boundary; a single-level solve keeps 2 n): with only a few obstacles' Dirichlet boundaries in a box of zero normal derivative the system is
-nearly singular, and its smoothest mode is the coarsest level's to solve. Measured 2026-12-22 on the CPU (cold
-solves to 1e-6, one disc in the window, off-centre or central, or two; 100-160 cells a side,
-``benchmarks/bench_poisson_cycles.py --scenes neumann --coarsest all``): 6-10 V-cycles with 4 n sweeps, with the
-Dirichlet rule 7-27 or the SOR fallback, with the former fixed 4 up to 27 or the fallback (a throwaway run with 2 n
-and n sweeps: 6-17 and 7-35). Not yet measured on a GPU, where each of
-them is a pass of the block V-cycle (~0.6 us on an H100)."""
+of an obstacle boundary; a single-level solve keeps 2 n): with only a few obstacles' Dirichlet boundaries in a box
+of zero normal derivative the system is nearly singular, and its smoothest mode is the coarsest level's to solve.
+Measured 2026-12-22 on the CPU (cold solves to 1e-6, one disc in the window, off-centre or central, or two; 100-160
+cells a side, ``benchmarks/bench_poisson_cycles.py --scenes neumann --coarsest all``): 6-10 V-cycles with 4 n
+sweeps, with the Dirichlet rule 7-27 or the SOR fallback, with the former fixed 4 up to 27 or the fallback (a
+throwaway run with 2 n and n sweeps: 6-17 and 7-35). Not yet measured on a GPU, where each sweep is two passes of
+the block V-cycle (~0.6 us each on an H100)."""
 
 
 def coarsest_sweeps(n: int, levels: int, neumann: bool = False) -> int:
