@@ -193,6 +193,19 @@ def test_stage_profile_puts_every_launch_of_a_frame_in_a_stage(device):
     assert rec["cycles"] >= 1
 
 
+def test_stage_profile_charges_the_coarse_levels_phi_and_arms_to_the_lifting():
+    """The kernels that build the coarse levels' phi and arms are the lifting's work (its floor counts their bytes),
+    whichever form builds them: the per-level kernels (CPU and CUDA) or CUDA's coarse tiles (which only CUDA
+    launches, so the frame profile on the CPU never sees its key)."""
+    from layered_safety.bench import _stage_of
+    from layered_safety.kernels import poisson as kp
+
+    keys = [kp.coarse_tiles_kernel(levels).key for levels in (1, 2, 3)]
+    keys += [kp.coarsen_clearance.key, kp.sign_bits.key]
+    assert [_stage_of(k) for k in keys] == ["lifting"] * len(keys)
+    assert _stage_of(kp.check_convergence.key) == "solve"
+
+
 def test_bench_pipeline_times_the_graphs_of_its_own_frames(device, monkeypatch):
     """On CUDA ``graph`` / ``cold_graph`` are the device times of the timed frames themselves (one per frame,
     each inside that frame's wall time), not replays of one captured frame, which would solve a converged field

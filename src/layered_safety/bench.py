@@ -563,7 +563,7 @@ def plot_latency(records: list[dict], path: str) -> None:
 _STAGE_OF_KERNEL = (
     ("mapping", ("stamp_points", "convolve_rows_stamped", "update_cells")),
     ("lifting", ("init_clearance", "compact_boundary", "scatter_boundary", "lift_discs", "coarsen_clearance",
-                 "sign_bits", "coarse_arms", "mark_regular", "list_off_mask")),
+                 "coarse_tiles", "sign_bits", "coarse_arms", "mark_regular", "list_off_mask")),
     ("forcing", ("measure_regions", "compute_forcing", "assemble_rhs", "pack_block_level", "pack_level_rows")),
     ("derivatives", ("time_derivative", "derivatives")),
 )
