@@ -11,10 +11,6 @@ Variants of the committed code, switched at run time through module knobs (no fi
              instead of 64)
   held       the block V-cycle's coarsest sweeps with each thread's rows held in registers
              (poisson._BLOCK_HELD_SWEEPS; default: read every pass)
-  regions4   the region statistics by measure_regions_cells4 (each thread's cells four at a time, loads first;
-             poisson._REGIONS_FOUR_A_THREAD)
-  norms2     the residual norms by residual_norms_cells2 (two cells a thread at a time, loads first;
-             poisson._NORMS_TWO_A_THREAD); loads2: norms2 and regions4
   coarse4    the coarsest level's former fixed 4 SOR sweeps (2026-12-13 12:50 UTC to 2026-12-22; the default since:
              about half its side, poisson.coarsest_sweeps: 8 at 120^2, whose coarsest level is 15^2; 4 at 256^2
              and 512^2); coarse8: at least 8
@@ -112,9 +108,6 @@ VARIANTS = {"default": {},
             "coarse4": {"_COARSEST_SWEEPS_FRACTION": 0.0},
             "coarse8": {"_COARSEST_SWEEPS_MIN": 8},
             "held": {"_BLOCK_HELD_SWEEPS": True},
-            "regions4": {"_REGIONS_FOUR_A_THREAD": True},
-            "norms2": {"_NORMS_TWO_A_THREAD": True},
-            "loads2": {"_REGIONS_FOUR_A_THREAD": True, "_NORMS_TWO_A_THREAD": True},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},

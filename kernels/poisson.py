@@ -1065,35 +1065,36 @@ def add_slice_norms(s_min: wp.float64, phi: wp.array4d(dtype=float), u: wp.array
 
 
 @wp.func
-def cell_norm_loads(phi: wp.array(dtype=float), u: wp.array(dtype=wp.float64), rhs: wp.array(dtype=wp.float64),
-                    ny: int, nx: int, i: int):
-    """Every value ``cell_norm_terms`` needs of the finest level's cell ``i`` (row-major over [k, iy, ix]; a cell
-    past the world loads cell 0, which the caller drops): (k, iy, ix, phi of the cell and its left, right, down, up
-    neighbours, u of the same five, b), the neighbours at clamped indices, which the row ignores at the grid's
-    edge."""
-    j = wp.where(i < phi.shape[0], i, 0)
-    k = j // (ny * nx)
-    rem = j - k * ny * nx
-    iy = rem // nx
-    ix = rem - iy * nx
-    jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
-    il = j + jl - ix
-    ir = j + jr - ix
-    id = j + (jd - iy) * nx
-    iu = j + (ju - iy) * nx
-    return (k, iy, ix, phi[j], phi[il], phi[ir], phi[id], phi[iu], u[j], u[il], u[ir], u[id], u[iu], rhs[j])
-
-
-@wp.func
 def cell_norm_terms(s_min: wp.float64, phi: wp.array(dtype=float), u: wp.array(dtype=wp.float64),
                     rhs: wp.array(dtype=wp.float64), dirichlet: wp.array2d(dtype=int), w: int, ny: int, nx: int,
                     i: int):
     """(residual, right-hand side) of the finest level's cell ``i`` (row-major over [k, iy, ix]) of world w, for
     the residual norms (``residual_norms_cells``), on the world's flat views of phi, u and b (``world_view``)."""
-    # Every value the row may need is loaded before the first branch (as in sweep_packed).
-    k, iy, ix, p, ql, qr, qd, qu, uc, ul, ur, ud, uu, b = cell_norm_loads(phi, u, rhs, ny, nx, i)
+    k = i // (ny * nx)
+    rem = i - k * ny * nx
+    iy = rem // nx
+    ix = rem - iy * nx
+    # Every value the row may need is loaded before the first branch (as in sweep_packed): neighbours at
+    # clamped indices, which the row ignores at the grid's edge.
+    jl, jr, jd, ju = clamped_neighbours(iy, ix, ny, nx)
+    il = i + jl - ix
+    ir = i + jr - ix
+    id = i + (jd - iy) * nx
+    iu = i + (ju - iy) * nx
+    d = dirichlet[w, k]
+    p = phi[i]
+    ql = phi[il]
+    qr = phi[ir]
+    qd = phi[id]
+    qu = phi[iu]
+    uc = u[i]
+    ul = u[il]
+    ur = u[ir]
+    ud = u[id]
+    uu = u[iu]
+    b = rhs[i]
     r = fine_residual_of(s_min, p, ql, qr, qd, qu, uc, ul, ur, ud, uu, b, int(ix > 0), int(ix < nx - 1),
-                         int(iy > 0), int(iy < ny - 1), dirichlet[w, k])
+                         int(iy > 0), int(iy < ny - 1), d)
     return r, b
 
 
@@ -1131,53 +1132,6 @@ def residual_norms_cells(
         r, b = cell_norm_terms(s_min, phi_w, u_w, rhs_w, dirichlet, w, ny, nx, i)
         r2 += r * r
         b2 += b * b
-    sums = wp.tile_sum(wp.tile(wp.vec2d(r2, b2), preserve_type=True))[0]  # one block reduction of both sums
-    if lane == 0:
-        parts_out[w, blk, 0] = sums[0]
-        parts_out[w, blk, 1] = sums[1]
-
-
-@wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
-def residual_norms_cells2(
-    # In:
-    s_min: wp.float64,
-    phi: wp.array4d(dtype=float),
-    u: wp.array4d(dtype=wp.float64),
-    rhs: wp.array4d(dtype=wp.float64),
-    dirichlet: wp.array2d(dtype=int),
-    skip: wp.array(dtype=int),
-    # Out:
-    parts_out: wp.array3d(dtype=wp.float64),
-):
-    """``residual_norms_cells`` with each thread's cells two at a time, both cells' values loaded before the first
-    branch (a thread's walk over its cells is otherwise one dependent round of loads after another), added in the
-    same order: the same sums bit for bit. Launch as ``residual_norms_cells``."""
-    w, blk, lane = wp.tid()
-    if skip[0] > 0:  # the same for every thread of the block: none reaches the tile stores
-        return
-    K = phi.shape[1]
-    ny = phi.shape[2]
-    nx = phi.shape[3]
-    phi_w = world_view(phi, w)
-    u_w = world_view(u, w)
-    rhs_w = world_view(rhs, w)
-    r2 = wp.float64(0.0)
-    b2 = wp.float64(0.0)
-    stride = parts_out.shape[1] * wp.block_dim()
-    n = K * ny * nx
-    for i in range(blk * wp.block_dim() + lane, n, 2 * stride):
-        k0, y0, x0, p0, ql0, qr0, qd0, qu0, uc0, ul0, ur0, ud0, uu0, b0 = cell_norm_loads(phi_w, u_w, rhs_w, ny, nx, i)
-        k1, y1, x1, p1, ql1, qr1, qd1, qu1, uc1, ul1, ur1, ud1, uu1, b1 = cell_norm_loads(phi_w, u_w, rhs_w, ny, nx,
-                                                                                         i + stride)
-        r0 = fine_residual_of(s_min, p0, ql0, qr0, qd0, qu0, uc0, ul0, ur0, ud0, uu0, b0, int(x0 > 0),
-                              int(x0 < nx - 1), int(y0 > 0), int(y0 < ny - 1), dirichlet[w, k0])
-        r2 += r0 * r0
-        b2 += b0 * b0
-        if i + stride < n:
-            r1 = fine_residual_of(s_min, p1, ql1, qr1, qd1, qu1, uc1, ul1, ur1, ud1, uu1, b1, int(x1 > 0),
-                                  int(x1 < nx - 1), int(y1 > 0), int(y1 < ny - 1), dirichlet[w, k1])
-            r2 += r1 * r1
-            b2 += b1 * b1
     sums = wp.tile_sum(wp.tile(wp.vec2d(r2, b2), preserve_type=True))[0]  # one block reduction of both sums
     if lane == 0:
         parts_out[w, blk, 0] = sums[0]
@@ -2505,18 +2459,7 @@ def region_terms(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int)
     over its +x and +y faces."""
     ny = phi.shape[2]
     nx = phi.shape[3]
-    return region_terms_of(phi, w, k, iy, ix, phi[w, k, iy, ix], phi[w, k, iy, wp.min(ix + 1, nx - 1)],
-                           phi[w, k, wp.min(iy + 1, ny - 1), ix])
-
-
-@wp.func
-def region_terms_of(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, p: float, pr: float,
-                    pu: float):
-    """``region_terms`` from the cell's phi ``p`` and its +x / +y neighbours' ``pr`` / ``pu`` already loaded (any
-    value where that neighbour is outside the window); only a crossing's normal reads phi again."""
-    ny = phi.shape[2]
-    nx = phi.shape[3]
-    free = p > 0.0
+    free = phi[w, k, iy, ix] > 0.0
     f = float(0.0)
     if free:
         f = 1.0
@@ -2532,25 +2475,14 @@ def region_terms_of(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: i
     per = float(0.0)
     cross = float(0.0)
     if ix + 1 < nx:
-        if (pr > 0.0) != free:
+        if (phi[w, k, iy, ix + 1] > 0.0) != free:
             per += normal_share(phi, w, k, iy, ix, iy, ix + 1, 0)
             cross += 1.0
     if iy + 1 < ny:
-        if (pu > 0.0) != free:
+        if (phi[w, k, iy + 1, ix] > 0.0) != free:
             per += normal_share(phi, w, k, iy, ix, iy + 1, ix, 1)
             cross += 1.0
     return f, faces, per, cross
-
-
-@wp.func
-def region_loads(phi: wp.array4d(dtype=float), i: int, ny: int, nx: int):
-    """Cell ``i`` (row-major in slice [0, 0]) of ``measure_regions_cells4``: its (iy, ix) and its own and its +x /
-    +y neighbours' phi (clamped to the window: ``region_terms_of`` ignores them at its edge); a cell past the slice
-    loads cell 0 (``i`` >= ny nx: the caller drops it)."""
-    j = wp.where(i < ny * nx, i, 0)
-    iy = j // nx
-    ix = j - iy * nx
-    return iy, ix, phi[0, 0, iy, ix], phi[0, 0, iy, wp.min(ix + 1, nx - 1)], phi[0, 0, wp.min(iy + 1, ny - 1), ix]
 
 
 @wp.kernel
@@ -2625,77 +2557,6 @@ def measure_regions_cells(
     r2 = resolution * resolution
     # One block reduction of the six sums (a vector's components add in the scalar reduction's order).
     sums = wp.tile_sum(wp.tile(wp.spatial_vector(free * r2, obs * r2, per * resolution, free_faces * resolution,
-                                                 obs_faces * resolution, cross), preserve_type=True))[0]
-    if lane == 0:
-        base = ((w * phi.shape[1] + k) * blocks + blk) * 6
-        for j in range(6):
-            parts_out[base + j] = sums[j]
-
-
-@wp.kernel(cuda_max_registers=CAPPED_REGISTERS)
-def measure_regions_cells4(
-    # In:
-    resolution: float,
-    blocks: int,
-    phi: wp.array4d(dtype=float),
-    # Out:
-    parts_out: wp.array(dtype=float),
-):
-    """``measure_regions_cells`` with each thread's cells four at a time, their phi loaded before the first branch
-    (a thread's walk over its cells is otherwise one dependent load after another), added in the same order: the
-    same cells a thread, the same sums bit for bit. Launch as ``measure_regions_cells``."""
-    w, k, blk, lane = wp.tid()
-    ny = phi.shape[2]
-    nx = phi.shape[3]
-    free = float(0.0)
-    obs = float(0.0)
-    per = float(0.0)
-    cross = float(0.0)
-    free_faces = float(0.0)
-    obs_faces = float(0.0)
-    phi_s = slice_view(phi, w, k)  # indexed at [0, 0, y, x]
-    stride = blocks * wp.block_dim()
-    n = ny * nx
-    for i in range(blk * wp.block_dim() + lane, n, 4 * stride):
-        y0, x0, p0, r0, u0 = region_loads(phi_s, i, ny, nx)
-        y1, x1, p1, r1, u1 = region_loads(phi_s, i + stride, ny, nx)
-        y2, x2, p2, r2, u2 = region_loads(phi_s, i + 2 * stride, ny, nx)
-        y3, x3, p3, r3, u3 = region_loads(phi_s, i + 3 * stride, ny, nx)
-        for j in range(4):
-            c = i + j * stride
-            if c < n:
-                iy = y0
-                ix = x0
-                p = p0
-                pr = r0
-                pu = u0
-                if j == 1:
-                    iy = y1
-                    ix = x1
-                    p = p1
-                    pr = r1
-                    pu = u1
-                elif j == 2:
-                    iy = y2
-                    ix = x2
-                    p = p2
-                    pr = r2
-                    pu = u2
-                elif j == 3:
-                    iy = y3
-                    ix = x3
-                    p = p3
-                    pr = r3
-                    pu = u3
-                f, fc, pp, cc = region_terms_of(phi_s, 0, 0, iy, ix, p, pr, pu)
-                free += f
-                obs += 1.0 - f
-                per += pp
-                cross += cc
-                free_faces += f * fc
-                obs_faces += (1.0 - f) * fc
-    r2s = resolution * resolution
-    sums = wp.tile_sum(wp.tile(wp.spatial_vector(free * r2s, obs * r2s, per * resolution, free_faces * resolution,
                                                  obs_faces * resolution, cross), preserve_type=True))[0]
     if lane == 0:
         base = ((w * phi.shape[1] + k) * blocks + blk) * 6

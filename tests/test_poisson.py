@@ -1561,23 +1561,12 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
             wp.launch_tiled(kp.residual_norms_cells, dim=(n, parts.shape[1]), block_dim=bd,
                             device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, psf._no_skip],
                             outputs=[parts])
-            # ... its two-at-a-time form: the same cells a thread in the same order, the same partials bit for bit
-            parts2 = wp.full(parts.shape, 7.0, dtype=wp.float64, device=device)
-            wp.launch_tiled(kp.residual_norms_cells2, dim=(n, parts.shape[1]), block_dim=bd,
-                            device=device, inputs=[s_min, top.phi, top.u, top.rhs, psf._dirichlet, psf._no_skip],
-                            outputs=[parts2])
-            np.testing.assert_array_equal(parts2.numpy(), parts.numpy())
             wp.launch_tiled(kp.reduce_norms, dim=(n,), block_dim=bd, device=device, inputs=[parts, psf._no_skip],
                             outputs=[r2, b2])
             blocks = 2 if few_blocks else -(-top.ny * top.nx // bd)
             parts = wp.full(n * K * blocks * 6, 7.0, dtype=float, device=device)  # every slot is written
             wp.launch_tiled(kp.measure_regions_cells, dim=(n, K, blocks), block_dim=bd,
                             device=device, inputs=[RES, blocks, top.phi], outputs=[parts])
-            # ... its four-at-a-time form: the same cells a thread in the same order, the same partials bit for bit
-            parts4 = wp.full(n * K * blocks * 6, 7.0, dtype=float, device=device)
-            wp.launch_tiled(kp.measure_regions_cells4, dim=(n, K, blocks), block_dim=bd,
-                            device=device, inputs=[RES, blocks, top.phi], outputs=[parts4])
-            np.testing.assert_array_equal(parts4.numpy(), parts.numpy())
             wp.launch_tiled(kp.reduce_region_stats, dim=(n, K), block_dim=bd, device=device,
                             inputs=[K, blocks, parts], outputs=[stats.flatten()])
         out[form] = (r2.numpy(), b2.numpy(), stats.numpy())

@@ -245,12 +245,6 @@ model; their last bits depend on the count of SMs (the cells each thread adds). 
 the kernels' register cap (4 x 256 threads x 64 registers = 65536). H100, 2026-12-13, frame graph with 4 / 8 / 16 / one cell a
 thread: 1.102 / 1.123 / 1.122 / 1.123 ms at 120 x 120 x 18, 3.868 / 3.894 / 3.951 / 4.287 ms at 256 x 256 x 32,
 21.32 / 21.28 / 21.29 / 24.77 ms at 512 x 512 x 64 (before the register cap)."""
-_NORMS_TWO_A_THREAD = False
-"""CUDA's residual norms by ``residual_norms_cells2`` (each thread's cells two at a time, loads first; the same bits)
-instead of ``residual_norms_cells``."""
-_REGIONS_FOUR_A_THREAD = False
-"""CUDA's region statistics by ``measure_regions_cells4`` (each thread's cells four at a time, loads first; the same
-bits) instead of ``measure_regions_cells``."""
 _SCATTER_LANES = 2048
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
 cells (their count is known on the device only)."""
@@ -1253,8 +1247,7 @@ class PoissonSafetyFunction:
                       outputs=[self._off_cells, self._off_count])
         if dev.is_cuda:
             blocks = self._region_blocks
-            kernel = kpois.measure_regions_cells4 if _REGIONS_FOUR_A_THREAD else kpois.measure_regions_cells
-            wp.launch_tiled(kernel, dim=(n, K, blocks), block_dim=_BLOCK_DIM,
+            wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, blocks), block_dim=_BLOCK_DIM,
                             device=dev, inputs=[res, blocks, phi], outputs=[self._region_parts])
             wp.launch_tiled(kpois.reduce_region_stats, dim=(n, K), block_dim=_BLOCK_DIM, device=dev,
                             inputs=[K, blocks, self._region_parts], outputs=[self._stats.flatten()])
@@ -1479,8 +1472,7 @@ class PoissonSafetyFunction:
         top, n, K, dev = self._levels[0], self.nworld, self.config.num_theta, self.device
         s_min = wp.float64(self.config.min_fraction)
         if dev.is_cuda:
-            kernel = kpois.residual_norms_cells2 if _NORMS_TWO_A_THREAD else kpois.residual_norms_cells
-            wp.launch_tiled(kernel, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM,
+            wp.launch_tiled(kpois.residual_norms_cells, dim=(n, self._norm_parts.shape[1]), block_dim=_BLOCK_DIM,
                             device=dev, inputs=[s_min, top.phi, top.u, top.rhs, self._dirichlet, skip],
                             outputs=[self._norm_parts])
             if not reduce:
