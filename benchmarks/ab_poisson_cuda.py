@@ -9,8 +9,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
              512 / 1024 threads (1024 is the default block size)
   t256, t512 the block V-cycle with 256 / 512 threads a block (its launch bound: 255 / 128 registers a thread
              instead of 64)
-  held       the block V-cycle's coarsest sweeps with each thread's rows held in registers
-             (poisson._BLOCK_HELD_SWEEPS; default: read every pass)
+  held, unheld  the block V-cycle's coarsest sweeps with each thread's rows held in registers / read every pass
+             (poisson._BLOCK_HELD_SWEEPS; default: held since 2026-12-22)
   coarse4    the coarsest level's former fixed 4 SOR sweeps (2026-12-13 12:50 UTC to 2026-12-22; the default since:
              about half its side, poisson.coarsest_sweeps: 8 at 120^2, whose coarsest level is 15^2; 4 at 256^2
              and 512^2); coarse8: at least 8
@@ -108,6 +108,7 @@ VARIANTS = {"default": {},
             "coarse4": {"_COARSEST_SWEEPS_FRACTION": 0.0},
             "coarse8": {"_COARSEST_SWEEPS_MIN": 8},
             "held": {"_BLOCK_HELD_SWEEPS": True},
+            "unheld": {"_BLOCK_HELD_SWEEPS": False},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},

@@ -13,7 +13,10 @@ or small (160 -> 5), where the coarsest level's SOR sweeps decide the convergenc
 with ``poisson.coarsest_sweeps``'s rule and with the former fixed 4), and windows with a Neumann border
 (``PoissonConfig.border="neumann"``, cold) holding one central disc, one small off-centre disc or two discs, which
 are nearly singular (the same ``--coarsest`` choice; "fixed4" also drops the Neumann border's own rule, "dirichlet"
-only that, "all" runs the three). Counts are the diagnostics' ``cycles`` (a cold solve's full-multigrid start
+only that, "all" runs the three), and the structured maps of ``tests/test_poisson.py`` (a corridor, a room, a
+maze, clutter, half a window, a pocket; Go2 and a point robot; cold) at 100 x 100 and 120 x 120. ``--coarse-smooth``
+runs each scene with the device's smoothing below the finest level and / or given counts (``1+2``: one pre- and
+two post-smoothing sweeps; ``PoissonConfig.coarse_pre_smooth`` / ``coarse_post_smooth``). Counts are the diagnostics' ``cycles`` (a cold solve's full-multigrid start
 counts as one). Launches per cycle on CUDA are printed from the level sizes (tile smoother above the block level,
 one block V-cycle below).
 """
@@ -36,7 +39,7 @@ from layered_safety.pipeline import PerceptionPipeline
 sys.path.insert(0, os.path.join(os.path.dirname(__file__), "..", "tests"))
 sys.path.insert(0, os.path.dirname(__file__))
 from bench_poisson import scene  # noqa: E402
-from test_poisson import RES, random_map  # noqa: E402
+from test_poisson import RES, random_map, structured_maps  # noqa: E402
 
 
 def cuda_launches_per_cycle(psf) -> int:
@@ -123,6 +126,21 @@ def neumann_map(n, discs, cfg, device):
     return cold_result(psf, psf.solve_clearance(phi, (0.0, 0.0)).diagnostics)
 
 
+def structured(n, cfg, device):
+    """Cold solves of ``tests/test_poisson.py``'s structured maps of an n x n window (a corridor, a room, a maze,
+    1 % and 5 % clutter, half a window, a pocket), with the Go2 footprint and a point robot (14 solves)."""
+    mc = ls.MapConfig(size_cells=(n, n), resolution=0.05)
+    cold, ok, psf = [], True, None
+    for foot in (ls.Footprint.go2(), ls.Footprint.circle(0.0)):
+        psf = ls.PoissonSafetyFunction(mc, foot, cfg.replace(num_theta=4), device=device)
+        for occ in structured_maps(n).values():
+            d = psf.solve(occ, (0.0, 0.0)).diagnostics
+            psf.reset()
+            cold.append(d.cycles)
+            ok = ok and d.converged and not d.fallback
+    return {"cold": cold, "warm": [], "ok": ok, "launches_per_cycle": cuda_launches_per_cycle(psf)}
+
+
 NEUMANN_DISCS = {"central disc": [(0.5, 0.5, 0.4)], "off-centre disc": [(0.25, 1 / 3, 0.2)],
                  "two discs": [(0.25, 1 / 3, 0.2), (0.8, 0.7, 0.3)]}
 
@@ -134,6 +152,7 @@ SCENES = {
     "crowded": [("crowded 128x128x4 (9 maps)", 4, lambda c, a, d: crowded(c, d))],
     "open": [(f"{'3 boxes' if b else 'empty'} {n}x{n}x4", 4, lambda c, a, d, n=n, b=b: open_map(n, b, 4, c, d))
              for n in (100, 120, 160, 200) for b in (False, True)],
+    "structured": [(f"structured {n}x{n}x4 (14 maps)", 4, lambda c, a, d, n=n: structured(n, c, d)) for n in (100, 120)],
     "neumann": [(f"neumann {name} {n}x{n}x2", 2, lambda c, a, d, n=n, discs=discs: neumann_map(n, discs, c, d))
                 for n in (100, 120, 128, 160) for name, discs in NEUMANN_DISCS.items()],
 }
@@ -150,6 +169,9 @@ def main(argv=None) -> int:
                         help="the coarsest level's SOR sweeps: poisson.coarsest_sweeps (rule), the former fixed 4, "
                              "the Dirichlet rule on a Neumann border too (dirichlet), rule and fixed4 (both), "
                              "all three")
+    parser.add_argument("--coarse-smooth", default="device",
+                        help='comma list of the smoothing sweeps below the finest level, "device" (the device\'s '
+                             'default) or PRE+POST, e.g. "device,1+1,1+2,2+2"')
     args = parser.parse_args(argv)
     wp.config.quiet = True
     device = wp.get_device(args.device)
@@ -157,25 +179,27 @@ def main(argv=None) -> int:
     fraction, neumann = P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL
     coarsest = {"both": ("rule", "fixed4"), "all": ("rule", "dirichlet", "fixed4")}.get(args.coarsest, (args.coarsest,))
     print(f"V-cycles to tolerance 1e-6 on {device}")
-    print(f"{'scene':>28} {'accel':>5} {'coarsest':>8} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} "
+    print(f"{'scene':>28} {'accel':>5} {'coarsest':>8} {'coarse':>6} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} "
           f"{'ok':>5}")
     for acc in args.accel.split(","):
         for group in args.scenes.split(","):
             for name, num_theta, run in SCENES[group]:
-                for rule in coarsest:
+                for rule, smooth in ((r, m) for r in coarsest for m in args.coarse_smooth.split(",")):
+                    counts = {} if smooth == "device" else dict(zip(("coarse_pre_smooth", "coarse_post_smooth"),
+                                                                    map(int, smooth.split("+"))))
                     if rule == "fixed4":  # max(4, 0) sweeps, the Neumann border's too
                         P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL = 0.0, 0
                     elif rule == "dirichlet":  # (0: the Dirichlet rule)
                         P._COARSEST_SWEEPS_NEUMANN_PER_CELL = 0
                     try:
-                        r = run(ls.PoissonConfig(num_theta=num_theta, acceleration=acc), args, device)
+                        r = run(ls.PoissonConfig(num_theta=num_theta, acceleration=acc, **counts), args, device)
                     finally:
                         P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL = fraction, neumann
-                    r.update(scene=name, acceleration=acc, coarsest=rule)
+                    r.update(scene=name, acceleration=acc, coarsest=rule, coarse_smooth=smooth)
                     rows.append(r)
                     cold = r["cold"] if isinstance(r["cold"], int) else f"{min(r['cold'])}-{max(r['cold'])}"
                     warm = f"{np.median(r['warm']):.0f} ({min(r['warm'])}-{max(r['warm'])})" if r["warm"] else "-"
-                    print(f"{name:>28} {acc:>5} {rule:>8} {cold:>12} {warm:>20} {r['launches_per_cycle']:>15} "
+                    print(f"{name:>28} {acc:>5} {rule:>8} {smooth:>6} {cold:>12} {warm:>20} {r['launches_per_cycle']:>15} "
                           f"{str(r['ok']):>5}", flush=True)
     if args.json:
         with open(args.json, "w") as fh:

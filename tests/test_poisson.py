@@ -2246,9 +2246,11 @@ def test_held_coarsest_sweeps_give_the_same_bits(device, monkeypatch, n):
         last = psf._levels[-1]
         assert psf._block_level is not None and psf._coarsest_sweeps > 1
         assert (last.nx + 1) // 2 * last.ny <= psf._slice_block_dim  # the held form's condition: it is taken
-        fields = [psf.solve(m, (0.0, 0.0), t=0.1 * i)
-                  for i, m in enumerate((occ, crowded_map(n), np.roll(occ, 3, axis=1)))]
-        runs.append([(f.values.numpy().copy(), f.diagnostics.cycles) for f in fields])
+        run = []
+        for i, m in enumerate((occ, crowded_map(n), np.roll(occ, 3, axis=1))):
+            f = psf.solve(m, (0.0, 0.0), t=0.1 * i)  # read before the next solve, which supersedes it
+            run.append((f.values.numpy().copy(), f.diagnostics.cycles))
+        runs.append(run)
     for (h0, c0), (h1, c1) in zip(*runs):
         assert c0 == c1
         np.testing.assert_array_equal(h0, h1)

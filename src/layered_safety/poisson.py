@@ -206,17 +206,17 @@ _BLOCK_SHARED = True
 ``kernels.poisson.BLOCK_SHARED_BYTES``) instead of global scratch (the packed rows stay there). H100, frame graph
 against global scratch in one run: 0.976 vs 0.996 ms at 120 x 120 x 18 (2026-12-14 02:20 UTC; 0.973 vs 0.992 in the
 tenth session), 3.306 vs 3.320 ms at 256 x 256 x 32, 17.37 vs 17.39 ms at 512 x 512 x 64; the same bits (tested)."""
-_BLOCK_HELD_SWEEPS = False
-"""Opt-in, not yet run on a GPU: the block V-cycle's levels of several sweeps in a row (the coarsest level's,
-``coarsest_sweeps``, or any block level's with ``pre_smooth`` / ``post_smooth`` >= 2) whose cells of one colour fit
-the block (not the grid V-cycle, ``_GRID_VCYCLE``, whose kernel keeps ``slice_smooth``), with each thread's two
-rows (W, weights, b) loaded once into registers for all the sweeps (``kernels.poisson.slice_smooth_held``), so a
-pass reads only u (the coarsest level's 8 sweeps at 120 x 120 x 18 cost ~5 us a V-cycle more than the former 4 on
-an H100, 2026-12-22).
-Meant to give the same bits (``tests/test_poisson.py::test_held_coarsest_sweeps_give_the_same_bits``, CUDA only:
-Warp runs a block as one thread on the CPU); ``benchmarks/ab_poisson_cuda.py`` variant ``held``. Built when the
-session's device time had run out: compiled for sm_90 here it takes the whole 64-register bound (59 without; spills
-not checked). Turn it on by default only once that test passes on CUDA and the A/B shows a gain."""
+_BLOCK_HELD_SWEEPS = True
+"""The block V-cycle's levels of several sweeps in a row (the coarsest level's, ``coarsest_sweeps``, or any block
+level's with ``pre_smooth`` / ``post_smooth`` >= 2) whose cells of one colour fit the block (not the grid V-cycle,
+``_GRID_VCYCLE``, whose kernel keeps ``slice_smooth``), with each thread's two rows (W, weights, b) loaded once into
+registers for all the sweeps (``kernels.poisson.slice_smooth_held``), so a pass reads only u. The same bits
+(``tests/test_poisson.py::test_held_coarsest_sweeps_give_the_same_bits``, CUDA only: Warp runs a block as one thread
+on the CPU). NVIDIA H200, 2026-12-22, frame graph (``benchmarks/ab_poisson_cuda.py``, variant ``held`` against the
+rows read every pass, twice each in one call): 0.879 / 0.882 against 0.918 / 0.915 ms warm and 0.939 against
+0.988 ms cold at 120 x 120 x 18 (coarsest level 15 x 15, 8 sweeps), 2.679 / 2.673 against 2.675 / 2.678 ms at
+256 x 256 x 32 (4 x 4, 4 sweeps: nothing to gain). Compiled for sm_90 it takes the whole 64-register bound (59
+without)."""
 _GRID_BLOCKS_PER_SM = 1
 """Blocks of ``_SLICE_BLOCK_DIM`` threads an SM of the grid V-cycle's launch: 1, the most an SM holds at the kernel's
 64 registers a thread (more: blocks that wait for others to finish, so its barriers time out; a test does that)."""
