@@ -20,7 +20,9 @@ Variants of the committed code, switched at run time through module knobs (no fi
              2 + 1; PoissonConfig.coarse_pre_smooth/coarse_post_smooth; default: the finest level's); s11cs2 /
              s11cs12: 1 + 1 on the finest, 2 + 2 / 1 + 2 below; cs2t: cs2 with packed tiles on the coarse levels
              from 50^2 cells a slice (poisson._PACKED_TILE_MIN_COARSE_CELLS: 120^2's 60^2 level), t1: those tiles
-             alone; cs2c8, cs2tc8: with at least 8 coarsest sweeps
+             alone; cs2c8, cs2tc8: with at least 8 coarsest sweeps. Since 2026-12-22 the default is cs2t (2 + 2
+             below the finest level on both devices, those tiles from 50^2 cells); v11: CUDA's former default (V(1,1)
+             everywhere, the coarse levels by per-cell launches), cs2p: 2 + 2 by per-cell launches
   s22, s3    2 + 2 / 3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default: the device's, 1 + 1 on
              CUDA since 2026-12-13 22:40 UTC, 2 + 2 before)
   unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
@@ -128,6 +130,8 @@ VARIANTS = {"default": {},
             "cs2tc8": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2},
                        "_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50, "_COARSEST_SWEEPS_MIN": 8},
             "t1": {"_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50},
+            "v11": {"config": {"coarse_pre_smooth": 1, "coarse_post_smooth": 1}, "_PACKED_TILE_MIN_COARSE_CELLS": None},
+            "cs2p": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2}, "_PACKED_TILE_MIN_COARSE_CELLS": None},
             "cs12t": {"config": {"coarse_pre_smooth": 1, "coarse_post_smooth": 2},
                       "_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50},
             "unpacked": {"_PACKED_ROWS": {"cuda": False, "cpu": False}},

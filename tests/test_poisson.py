@@ -686,24 +686,22 @@ def test_a_stale_skip_count_never_skips_the_initial_residual(device):
 
 def test_smoothing_sweeps_left_to_the_device_are_fixed_by_the_solver(device):
     """Smoothing counts left None (the default) are filled in as the solver's own config (the caller's is left as it
-    was): V(1,1) on the finest level on both devices, below it the finest level's on CUDA and V(2,2) on the CPU
-    unless the finest level's were given; a value given is kept, also beside a None."""
+    was): V(1,1) on the finest level and V(2,2) below it on both devices unless the finest level's were given; a
+    value given is kept, also beside a None."""
     cfg = ls.PoissonConfig(num_theta=2)
     assert cfg.pre_smooth is None and cfg.post_smooth is None and cfg.coarse_pre_smooth is None
     counts = lambda c: (c.pre_smooth, c.post_smooth, c.coarse_pre_smooth, c.coarse_post_smooth)  # noqa: E731
-    assert counts(cfg.smoothing_for(True)) == (1, 1, 1, 1)
-    assert counts(cfg.smoothing_for(False)) == (1, 1, 2, 2)
-    assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(True)) == (0, 1, 0, 1)  # CUDA: the finest level's
-    # the CPU: a count given for the finest level serves the levels below it too, one left None takes 2 there
-    assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(False)) == (0, 1, 0, 2)
+    for is_cuda in (True, False):
+        assert counts(cfg.smoothing_for(is_cuda)) == (1, 1, 2, 2)
+        # a count given for the finest level serves the levels below it too, one left None takes 2 there
+        assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(is_cuda)) == (0, 1, 0, 2)
     assert counts(ls.PoissonConfig(pre_smooth=3, post_smooth=3).smoothing_for(False)) == (3, 3, 3, 3)
     coarse = ls.PoissonConfig(pre_smooth=1, post_smooth=0, coarse_post_smooth=3).smoothing_for(True)
     assert counts(coarse) == (1, 0, 1, 3)
     with pytest.raises(ConfigError):  # the coarse levels' sweeps as filled in must not be zero
         ls.PoissonConfig(pre_smooth=0, post_smooth=1, coarse_post_smooth=0).smoothing_for(True)
     psf = make(32, 2, device=device)
-    coarse_sweeps = 1 if psf.device.is_cuda else 2
-    assert counts(psf.config) == (1, 1, coarse_sweeps, coarse_sweeps)
+    assert counts(psf.config) == (1, 1, 2, 2)
     field = psf.solve(random_map(np.random.default_rng(3), 32), (0.0, 0.0))
     # Each V-cycle (the full-multigrid start counts as one) adds its finest level's pre + post sweeps.
     d = field.diagnostics
@@ -942,6 +940,7 @@ def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile
     monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)  # the CPU runs CUDA's per-cell kernels
     monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})  # three per-cell levels above the block one
     monkeypatch.setattr(P, "_PACKED_TILE_MIN_CELLS", 0)
+    monkeypatch.setattr(P, "_PACKED_TILE_MIN_COARSE_CELLS", 0)
     runs = []
     for side in (0, tile):
         monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": side, "cpu": side})
@@ -988,17 +987,19 @@ def test_packed_tiles_need_their_region_to_fit_shared_memory(device, monkeypatch
 
 
 def test_packed_tiles_serve_the_large_per_cell_levels_on_cuda(device):
-    """By default packed tiles smooth CUDA's per-cell levels of at least ``_PACKED_TILE_MIN_CELLS`` cells a slice
-    (256 x 256: the 256^2 and 128^2 levels, the block V-cycle from 32 x 32), each with its second buffer; the CPU keeps
-    its row kernels (no tiles, no second buffers)."""
+    """By default packed tiles smooth CUDA's per-cell levels of at least ``_PACKED_TILE_MIN_CELLS`` cells a slice,
+    below the finest from ``_PACKED_TILE_MIN_COARSE_CELLS`` (256 x 256: the 256^2, 128^2 and 64^2 levels, the block
+    V-cycle from 32 x 32), each with its second buffer; the CPU keeps its row kernels (no tiles, no second
+    buffers)."""
     import layered_safety.poisson as P
 
     psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(256, 256), resolution=RES), ls.Footprint.circle(0.0),
                                    ls.PoissonConfig(num_theta=1), device=device)
     if psf.device.is_cuda:
         assert [(lev.nx, lev.ny) for lev in psf._levels][psf._block_level] == (32, 32)
+        least = lambda li: P._PACKED_TILE_MIN_COARSE_CELLS if li else P._PACKED_TILE_MIN_CELLS  # noqa: E731
         assert psf._tiled_levels == {li for li, lev in enumerate(psf._levels[:psf._block_level])
-                                     if lev.nx * lev.ny >= P._PACKED_TILE_MIN_CELLS} == {0, 1}
+                                     if lev.nx * lev.ny >= least(li)} == {0, 1, 2}
     else:
         assert psf._tiled_levels == set()
     assert all((lev.u2 is not None) == (li in psf._tiled_levels) for li, lev in enumerate(psf._levels))
@@ -1016,6 +1017,7 @@ def test_packed_tiles_are_the_per_cell_launches(device, monkeypatch, sweeps):
     monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
     monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": 8, "cpu": 8})
     monkeypatch.setattr(P, "_PACKED_TILE_MIN_CELLS", 0)
+    monkeypatch.setattr(P, "_PACKED_TILE_MIN_COARSE_CELLS", 0)
     mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
     psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, border="neumann"),
                                    device=device, nworld=2)
@@ -2195,16 +2197,17 @@ def structured_maps(n, seed=0):
 @pytest.mark.parametrize("n", [100, 120])
 def test_structured_maps_converge_without_the_sor_fallback(device, n):
     """Corridors, rooms, a maze, clutter, half a window and a pocket, with the Go2 footprint and a point robot, at
-    sides whose coarsening stops at 25 and 15 cells: every cold solve converges by V-cycles alone in at most 18
-    (5-14 on the CPU when written). With the former 4 coarsest sweeps (``poisson.coarsest_sweeps``) the 100 x 100
-    maze took 28, the room 19 and the clutter and the pocket fell back to SOR."""
+    sides whose coarsening stops at 25 and 15 cells: every cold solve converges by V-cycles alone in at most 16
+    (6-14 on the CPU and an H100 when written). With the former 4 coarsest sweeps (``poisson.coarsest_sweeps``) the
+    100 x 100 maze took 28, the room 19 and the clutter and the pocket fell back to SOR; with V(1,1) on the levels
+    below the finest (CUDA's default until 2026-12-22) the 120 x 120 room took 22 and the 5 % clutter 23-28."""
     mc = ls.MapConfig(size_cells=(n, n), resolution=0.05)
     for foot in (ls.Footprint.go2(), ls.Footprint.circle(0.0)):
         psf = ls.PoissonSafetyFunction(mc, foot, ls.PoissonConfig(num_theta=4), device=device)
         for name, occ in structured_maps(n).items():
             d = psf.solve(occ, (0.0, 0.0)).diagnostics
             psf.reset()
-            assert d.converged and not d.fallback and d.cycles <= 18, (name, foot.radius, d)
+            assert d.converged and not d.fallback and d.cycles <= 16, (name, foot.radius, d)
 
 
 @pytest.mark.parametrize("n", [100, 128])
@@ -2212,7 +2215,7 @@ def test_a_neumann_window_with_one_small_disc_converges_in_few_v_cycles(device, 
     """A Neumann border around one small off-centre disc: a nearly singular system, which took the SOR fallback at
     100 x 100 (coarsest level 25 x 25) and 24 V-cycles at 128 x 128 (4 x 4) with the Dirichlet border's coarsest
     sweeps; with the Neumann rule (``poisson._COARSEST_SWEEPS_NEUMANN_PER_CELL``) at most 16 (9 and 12 on the CPU
-    when written; CUDA smooths the coarse levels less), to spsolve's h."""
+    when written), to spsolve's h."""
     xs = (np.arange(n) + 0.5) * RES
     X, Y = np.meshgrid(xs, xs)
     phi = (np.hypot(X - 0.25 * n * RES, Y - n * RES / 3) - 0.2).astype(np.float32)
@@ -2261,8 +2264,8 @@ def test_open_maps_converge_in_few_v_cycles(device, n, boxes):
     """Open maps, whose smooth error only the coarsest level removes: with coarsening stopped at an odd side
     (100 -> 25, 120 -> 15, 200 -> 25 cells) a fixed 4 coarsest sweeps left the SOR fallback on the empty 100 x 100
     window, 17 V-cycles on the empty 120 x 120 one and 18 / 13 with three small boxes at 100 / 200
-    (``poisson.coarsest_sweeps``); now at most 10 from cold (5-8 when written: the CPU's default smoothing and
-    CUDA's differ), to spsolve's h."""
+    (``poisson.coarsest_sweeps``); now at most 10 from cold (5-7 on the CPU and an H100 when written; 11 on CUDA
+    with V(1,1) below the finest level, its default until 2026-12-22), to spsolve's h."""
     occ = np.zeros((n, n), np.float32)
     if boxes:
         for cy, cx, half in ((40, 30, 3), (60, 70, 4), (85, 50, 2)):

@@ -563,22 +563,22 @@ class PoissonConfig:
     (``smoothing_for``): 1 (V(1,1) on the finest level) on CUDA and on the CPU. Measured 2026-12-13 on the bench
     sequence (20 k points): V(1,1) everywhere takes 8 V-cycles a frame instead of 6 and is faster than V(2,2) on CUDA
     (H100 frame graph 1.10 vs 1.12 ms at 120 x 120 x 18, 3.64 vs 3.89 ms at 256 x 256 x 32, 19.2 vs 21.3 ms at
-    512 x 512 x 64); see ``coarse_pre_smooth`` for the CPU."""
+    512 x 512 x 64); see ``coarse_pre_smooth`` for the levels below it."""
     post_smooth: int | None = None
     """Multigrid post-smoothing sweeps on the finest level. None: the device's default, as ``pre_smooth``."""
     coarse_pre_smooth: int | None = None
     """Multigrid pre-smoothing sweeps on every level below the finest (the coarsest level gets its own SOR sweeps).
-    None: the finest level's ``pre_smooth`` where it is given, else the device's default (``smoothing_for``): 2 on
-    the CPU, the finest level's on CUDA. More smoothing below the finest level makes the coarse-grid correction
-    more accurate: V(1,1) on the finest level with V(2,2) below takes 7 V-cycles a frame on the bench sequence at
-    120 x 120 x 18 (warm and cold) instead of 8 / 8-9 for V(1,1) everywhere, at little cost where the coarse levels
-    are cheap (the CPU: interleaved frames, one thread, 49.1-49.4 vs 50.8-51.5 ms for V(2,2) everywhere and
-    50.8-51.0 ms for V(1,1) everywhere; two threads 32.3-34.0 vs 33.3-35.3 ms; 2026-12-14). On CUDA, where a
-    coarse level's sweep costs a launch like the finest's, no setting won at every size (H100 frame graphs,
-    2026-12-14, benchmarks/RESULTS.md): 2 + 2 below the finest level with packed tiles on its 60^2 level gave
-    0.98 / 1.05 ms warm / cold at 120 x 120 x 18 against 0.97 / 1.11 ms, 1 + 2 with those tiles 0.94 / 1.10 ms,
-    2.99 against 3.11 ms warm at 256 x 256 x 32 but 15.9 against 15.3 ms at 512 x 512 x 64, so CUDA keeps the
-    finest level's counts."""
+    None: the finest level's ``pre_smooth`` where it is given, else 2 (``smoothing_for``; on both devices since
+    2026-12-22, before that the finest level's count on CUDA). More smoothing below the finest level makes the
+    coarse-grid correction more accurate, and the correction is what thin walls and clutter test: on structured maps
+    (a room, a maze, clutter; ``tests/test_poisson.py::structured_maps``) at 120 x 120, V(1,1) everywhere took up to
+    22-28 V-cycles from cold (a room 22, 5 % clutter 28 with a point robot) against at most 14 with V(2,2) below
+    (CPU and H100 alike, ``benchmarks/bench_poisson_cycles.py --scenes structured``), and on the bench sequence 7
+    V-cycles a frame instead of 8. The time: on the CPU (interleaved frames, one thread, 2026-12-14) 49.1-49.4 ms
+    against 50.8-51.0 ms for V(1,1) everywhere; on an H100 (frame graph, 2026-12-22, with the coarse levels from
+    50 x 50 cells on packed tiles) 0.892 against 0.901 ms warm and 0.960 against 0.961 ms cold at 120 x 120 x 18,
+    2.721 against 2.748 ms warm and 2.964 against 2.936 ms cold at 256 x 256 x 32, 13.16 against 13.40 ms at
+    512 x 512 x 64 (benchmarks/RESULTS.md)."""
     coarse_post_smooth: int | None = None
     """Multigrid post-smoothing sweeps on every level below the finest. None: as ``coarse_pre_smooth`` (from
     ``post_smooth``)."""
@@ -606,7 +606,7 @@ class PoissonConfig:
     preconditioner plus four launches and about 20 extra float64 passes over the finest grid; V-cycles to 1e-6
     measured on the CPU, 2026-12-13: bench sequence 6-7 -> 5-6, crowded 128 x 128 maps 6 -> 5, so it rarely pays
     since the coarse levels keep the fine domains (before that: 10-29 -> 8-9)); these with V(2,2), while under
-    CUDA's default V(1,1) it saves none on the crowded map (7 V-cycles either way, H200, 2026-12-13)."""
+    V(1,1) everywhere it saved none on the crowded map (7 V-cycles either way, H200, 2026-12-13)."""
 
     def __post_init__(self):
         _require(int(self.num_theta) == self.num_theta and self.num_theta >= 1,
@@ -657,13 +657,13 @@ class PoissonConfig:
 
     def smoothing_for(self, is_cuda: bool) -> "PoissonConfig":
         """This config with every smoothing count set (what a solver on that device runs;
-        ``PoissonSafetyFunction.config``): ``pre_smooth`` / ``post_smooth`` left None take the device's default
-        (1); ``coarse_pre_smooth`` / ``coarse_post_smooth`` left None take the finest level's count where that was
-        given or the device is CUDA, else (the CPU with the finest level's count left None) 2."""
+        ``PoissonSafetyFunction.config``): ``pre_smooth`` / ``post_smooth`` left None take 1;
+        ``coarse_pre_smooth`` / ``coarse_post_smooth`` left None take the finest level's count where that was given,
+        else 2. The same on both devices since 2026-12-22 (``is_cuda`` is kept for callers; CUDA's coarse levels
+        took the finest level's 1 before)."""
         pre = 1 if self.pre_smooth is None else self.pre_smooth
         post = 1 if self.post_smooth is None else self.post_smooth
-        coarse_pre, coarse_post = (c if c is not None else (f if is_cuda else 2)
-                                   for c, f in zip(self._coarse_counts_given(), (pre, post)))
+        coarse_pre, coarse_post = (c if c is not None else 2 for c in self._coarse_counts_given())
         return self.replace(pre_smooth=pre, post_smooth=post, coarse_pre_smooth=coarse_pre,
                             coarse_post_smooth=coarse_post)
 

@@ -108,8 +108,8 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   gives exactly the global red-black sweeps; its pre-smoothing launch also restricts the residual, its
   post-smoothing one adds the prolonged correction first and accumulates the residual norms: 2 launches
   instead of 10 + 2 for the finest level (coarse levels have stored arms, which its tiles do not load);
-* on CUDA the per-cell levels of at least ``_PACKED_TILE_MIN_CELLS`` cells a slice (128^2) are smoothed by *packed
-  tiles* instead (``packed_tile_kernel``, ``_PACKED_TILES``): each block copies a 32 x 32 tile of u and b with a
+* on CUDA the per-cell levels of at least ``_PACKED_TILE_MIN_CELLS`` cells a slice (128^2; the levels below the
+  finest from ``_PACKED_TILE_MIN_COARSE_CELLS``, 50^2) are smoothed by *packed tiles* instead (``packed_tile_kernel``, ``_PACKED_TILES``): each block copies a 32 x 32 tile of u and b with a
   halo of 2 sweeps + 1 cells into shared memory (plus the prolonged correction), relaxes it there on the level's
   mask and packed rows, writes its tile back and restricts its residual: a level's V-cycle is two launches (u -> u2
   -> u) instead of six, with the per-cell launches' bits;
@@ -140,9 +140,10 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
 * on CUDA the reductions over every cell (residual norms, region statistics) launch at most
   ``_REDUCE_BLOCKS_PER_SM`` blocks an SM, each thread adding its cells in a fixed order, and the kernels whose
   heavy path is rare (a cut cell's row beside plain cells) are built with a register cap
-  (``kernels.poisson.CAPPED_REGISTERS``), so an SM holds enough threads to hide the plain cells' loads; CUDA smooths
-  with V(1,1), the CPU with V(1,1) on the finest level and V(2,2) below it (``PoissonConfig.pre_smooth`` /
-  ``post_smooth`` / ``coarse_pre_smooth`` / ``coarse_post_smooth`` None).
+  (``kernels.poisson.CAPPED_REGISTERS``), so an SM holds enough threads to hide the plain cells' loads. Both
+  devices smooth with V(1,1) on the finest level and V(2,2) below it (``PoissonConfig.pre_smooth`` /
+  ``post_smooth`` / ``coarse_pre_smooth`` / ``coarse_post_smooth`` None; CUDA had V(1,1) everywhere until
+  2026-12-22, which took up to 28 V-cycles on structured maps).
 
 The convergence loop is a ``wp.capture_while`` on a device flag (checked on the host each V-cycle on the CPU).
 
@@ -350,11 +351,13 @@ _PACKED_TILE_MIN_CELLS = 128 * 128
 """Packed tiles (``_PACKED_TILES``) only on the per-cell levels of at least this many cells a slice: below it
 (120 x 120 and 60 x 60 at 120 x 120 x 18) a tile launch has too few blocks to hide its passes' latency and the
 per-cell launches are as fast or faster (see ``_PACKED_TILES``)."""
-_PACKED_TILE_MIN_COARSE_CELLS = None
-"""The same threshold for the levels below the finest (None, the default: ``_PACKED_TILE_MIN_CELLS``). The A/B's
-``cs2t`` / ``cs12t`` set 50^2 (120 x 120's 60 x 60 level): with 2 + 2 sweeps there, H100, 2026-12-14, 0.981 against
-1.011 ms for the per-cell launches at 120 x 120 x 18 (0.972 ms for the default's 1 + 1 without tiles); see
-``PoissonConfig.coarse_pre_smooth``."""
+_PACKED_TILE_MIN_COARSE_CELLS = 50 * 50
+"""The same threshold for the levels below the finest (None: ``_PACKED_TILE_MIN_CELLS``): from 50^2 cells a slice
+(120 x 120's 60 x 60 level, 256 x 256's 64 x 64), where the default 2 + 2 sweeps below the finest level
+(``PoissonConfig.coarse_pre_smooth``) make a tile's second sweep cheap. H100, 2026-12-22, frame graph with these
+tiles / with the per-cell launches on those levels (2 + 2 either way): 0.892 / 0.922 ms warm and 0.960 / 0.988 ms
+cold at 120 x 120 x 18, 2.721 / 2.748 ms at 256 x 256 x 32, 13.16 / 13.20 ms at 512 x 512 x 64 (2026-12-14, 2 + 2:
+0.981 against 1.011 ms at 120^2)."""
 _TILE = 16
 """Side of the tile smoother's tiles, cells (each block relaxes a (tile + 4 sweeps + 2)^2 region)."""
 _TILE_BLOCK_DIM = 256
