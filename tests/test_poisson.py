@@ -1614,7 +1614,8 @@ def test_grid_vcycle_is_the_per_level_launches(device, monkeypatch, cfg):
 
 def test_grid_vcycle_is_left_out_when_the_coarse_levels_smooth_otherwise(monkeypatch):
     """The grid V-cycle runs every level with the finest level's sweeps, so a solver whose coarse levels smooth
-    otherwise (``coarse_pre_smooth`` / ``coarse_post_smooth``) keeps to the per-level launches."""
+    otherwise (``coarse_pre_smooth`` / ``coarse_post_smooth``, or the default V(2,2) below V(1,1)) keeps to the
+    per-level launches."""
     import layered_safety.poisson as P
 
     monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
@@ -1622,7 +1623,7 @@ def test_grid_vcycle_is_left_out_when_the_coarse_levels_smooth_otherwise(monkeyp
     monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": 1 << 40, "cpu": 1 << 40})
     mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
     ones = {"pre_smooth": 1, "post_smooth": 1}
-    for counts, grid in (({}, wp.get_device(TEST_DEVICE).is_cuda), (ones, True),
+    for counts, grid in (({}, False), (ones, True),
                          ({**ones, "coarse_pre_smooth": 1, "coarse_post_smooth": 1}, True),
                          ({**ones, "coarse_pre_smooth": 2, "coarse_post_smooth": 2}, False)):
         cfg = ls.PoissonConfig(num_theta=2, **counts)
@@ -1732,7 +1733,8 @@ def test_grid_vcycle_whose_blocks_cannot_all_be_resident_falls_back_to_sor(devic
         monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": (1 << 40) * grid, "cpu": 0})
         monkeypatch.setattr(P, "_GRID_BLOCKS_PER_SM", per_sm)
         mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
-        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2), device=device)
+        cfg = ls.PoissonConfig(num_theta=2, pre_smooth=1, post_smooth=1)  # every level alike: the grid V-cycle's
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), cfg, device=device)
         assert (psf._grid is not None) == grid
         f = psf.solve(occ, (0.0, 0.0))
         assert f.converged and f.diagnostics.fallback == grid
