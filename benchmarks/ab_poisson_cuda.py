@@ -9,22 +9,25 @@ Variants of the committed code, switched at run time through module knobs (no fi
              512 / 1024 threads (1024 is the default block size)
   t256, t512 the block V-cycle with 256 / 512 threads a block (its launch bound: 255 / 128 registers a thread
              instead of 64)
-  held, unheld  the block V-cycle's coarsest sweeps with each thread's rows held in registers / read every pass
-             (poisson._BLOCK_HELD_SWEEPS; default: held since 2026-12-22)
+  held, unheld  the block V-cycle's sweeps of a level in a row (the coarsest level's, and the block levels' 2 + 2)
+             with each thread's rows held in registers / read every pass (poisson._BLOCK_HELD_SWEEPS; default:
+             held since 2026-12-22, so ``held`` is the default)
   coarse4    the coarsest level's former fixed 4 SOR sweeps (2026-12-13 12:50 UTC to 2026-12-22; the default since:
              about half its side, poisson.coarsest_sweeps: 8 at 120^2, whose coarsest level is 15^2; 4 at 256^2
              and 512^2); coarse8: at least 8
   gcr        PoissonConfig(acceleration="gcr"): each cycle one GCR(4) iteration preconditioned by the V-cycle
-  s11, s12, s21  1 + 1 / 1 + 2 / 2 + 1 smoothing sweeps
+  s11, s12, s21  1 + 1 / 1 + 2 / 2 + 1 smoothing sweeps (on the finest level and, given so, below it too: s11 is
+             V(1,1) everywhere, unlike the default's 2 + 2 below)
   cs1, cs2, cs3  1 + 1 / 2 + 2 / 3 + 3 smoothing sweeps on the levels below the finest (cs12 / cs21: 1 + 2 /
-             2 + 1; PoissonConfig.coarse_pre_smooth/coarse_post_smooth; default: the finest level's); s11cs2 /
+             2 + 1; PoissonConfig.coarse_pre_smooth/coarse_post_smooth; default 2 + 2 since 2026-12-22); s11cs2 /
              s11cs12: 1 + 1 on the finest, 2 + 2 / 1 + 2 below; cs2t: cs2 with packed tiles on the coarse levels
              from 50^2 cells a slice (poisson._PACKED_TILE_MIN_COARSE_CELLS: 120^2's 60^2 level), t1: those tiles
              alone; cs2c8, cs2tc8: with at least 8 coarsest sweeps. Since 2026-12-22 the default is cs2t (2 + 2
-             below the finest level on both devices, those tiles from 50^2 cells); v11: CUDA's former default (V(1,1)
+             below the finest level on both devices, those tiles from 50^2 cells: cs2, cs2t and t1 are then the
+             default); v11: CUDA's former default (V(1,1)
              everywhere, the coarse levels by per-cell launches), cs2p: 2 + 2 by per-cell launches
-  s22, s3    2 + 2 / 3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default: the device's, 1 + 1 on
-             CUDA since 2026-12-13 22:40 UTC, 2 + 2 before)
+  s22, s3    2 + 2 / 3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 1 + 1 on the finest
+             level, on CUDA since 2026-12-13 22:40 UTC, 2 + 2 before)
   unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
              (default: packed on CUDA only, poisson._PACKED_ROWS)
   split2, nosplit  coarse arms by a thread an arm from cells of 2 finest cells a side / never (default 4)
@@ -59,17 +62,19 @@ Variants of the committed code, switched at run time through module knobs (no fi
   ptile8, ptile16, ptile32  the per-cell levels' smoothing steps by packed tiles of 8 / 16 / 32 cells a side, the
              restriction and prolongation fused in (poisson._PACKED_TILES; default 32 from 128^2 cells a slice since
              2026-12-14 02:50 UTC), ptile0: none (the per-cell launches); ptile16t128, ptile32t512: with 128 / 512
-             threads a block (default 256); ptile32m16k, ptile32m64k: only on levels of at least 128^2 / 256^2 cells
-             a slice (poisson._PACKED_TILE_MIN_CELLS)
-  ptile120   packed tiles from 100^2 cells a slice (120^2's finest level too); ptile120m50: from 50^2 (its 60^2
-             level too)
+             threads a block (default 256); ptile32m16k, ptile32m64k: only on finest levels of at least 128^2 /
+             256^2 cells a slice (poisson._PACKED_TILE_MIN_CELLS; the coarse levels keep their own threshold,
+             50^2 since 2026-12-22)
+  ptile120   packed tiles from 100^2 cells a slice on the finest level (120^2's too); ptile120m50: from 50^2
+             (the coarse levels from 50^2 by default since 2026-12-22)
   cpusteps   (the CPU) a V-cycle as two launches a level (a step and its restriction, the prolongation and a step,
              a thread a slice each) instead of one launch a thread a slice through every level
              (poisson._CPU_SLICE_VCYCLE); cpusplit: three launches a level (sweeps, restriction, prolongation;
              poisson._CPU_FUSED_STEPS off too); cpuwarpnorms: the CPU's norms over the cells off the plain-cell mask
              by Warp code instead of C++ (poisson._CPU_NATIVE_OFF_MASK); cpuold: all three off; cpunorms0: the
              residual norms a launch of their own after the V-cycle a slice at a time (poisson._CPU_SLICE_NORMS off)
-  grid       every V-cycle of the convergence loop one persistent launch (poisson._GRID_VCYCLE; grid barriers)
+  grid       every V-cycle of the convergence loop one persistent launch (poisson._GRID_VCYCLE; grid barriers), with
+             V(1,1) on every level (the grid V-cycle takes one pair of counts: not the default's)
   tile       the tile smoother on the large levels (one launch per smoothing step, restriction and norms fused)
   tile_t512  ... with 512 threads a block; tile_s3: with 3 + 3 sweeps; tile_t32: 32 x 32 tiles (512 threads;
              ~51 KB of shared memory, above the 48 KB gate: falls back to per-cell sweeps unless
@@ -183,7 +188,7 @@ VARIANTS = {"default": {},
             "ptile32m64k": {"_PACKED_TILES": {"cuda": 32, "cpu": 0}, "_PACKED_TILE_MIN_CELLS": 65536},
             "ptile120": {"_PACKED_TILE_MIN_CELLS": 100 * 100},
             "ptile120m50": {"_PACKED_TILE_MIN_CELLS": 50 * 50},
-            "grid": {"_GRID_VCYCLE": {"cuda": 1 << 40, "cpu": 0}},
+            "grid": {"_GRID_VCYCLE": {"cuda": 1 << 40, "cpu": 0}, "config": {"pre_smooth": 1, "post_smooth": 1}},
             "bshared": {"_BLOCK_SHARED": True}, "bglobal": {"_BLOCK_SHARED": False},
             "tile": TILE, "tile_t512": {**TILE, "_TILE_BLOCK_DIM": 512},
             "tile_s3": {**TILE, "config": {"pre_smooth": 3, "post_smooth": 3}},

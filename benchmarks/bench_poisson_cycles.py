@@ -43,20 +43,31 @@ from test_poisson import RES, random_map, structured_maps  # noqa: E402
 
 
 def cuda_launches_per_cycle(psf) -> int:
-    """Launches of one V-cycle (or GCR iteration) plus the residual check on CUDA, counted from the levels as
-    ``_vcycle`` issues them there: levels above the block level 2 each with the tile smoother (pre-smoothing with
-    the restriction fused, post-smoothing with the prolongation fused), else 2 per sweep + 2; the block V-cycle 1;
-    without a block level the coarsest level's sweeps 2 each; residual norms 1 (fused into the finest
-    post-smoothing with the tile smoother and no GCR), check_convergence 1; GCR 4 more."""
-    cfg, n = psf.config, 0
-    tiles = P._TILE_SMOOTHER in ("cuda", "always")
-    # CUDA's block level (the first of at most _BLOCK_CELLS["cuda"] cells a slice), whatever device ran the solve
+    """Launches of one V-cycle (or GCR iteration) plus the residual check on CUDA, counted from the levels and each
+    level's own smoothing counts as ``_vcycle`` issues them there, whatever device ran the solve: a level above the
+    block level by packed tiles (``_PACKED_TILES``, from ``_PACKED_TILE_MIN_CELLS`` cells a slice on the finest level
+    and ``_PACKED_TILE_MIN_COARSE_CELLS`` below it, where its counts fit a tile) 2, else 2 a sweep (red, black) + a
+    restriction and a prolongation; the tile smoother (``_TILE_SMOOTHER``, finest level only) 2; the block V-cycle 1;
+    without a block level the coarsest level's sweeps 2 each; residual norms 1 (fused into the tile smoother's last
+    launch where it runs, without GCR) and check_convergence 1; GCR 4 more."""
+    from layered_safety.kernels import poisson as kp
+
+    n = 0
+    tile = P._PACKED_TILES["cuda"]
+    coarse_min = P._PACKED_TILE_MIN_COARSE_CELLS
+    coarse_min = P._PACKED_TILE_MIN_CELLS if coarse_min is None else coarse_min
+    # CUDA's block level (the first of at most _BLOCK_CELLS["cuda"] cells a slice)
     block = next((i for i, lev in enumerate(psf._levels) if lev.nx * lev.ny <= P._BLOCK_CELLS["cuda"]), None)
     bottom = len(psf._levels) - 1 if block is None else block
-    for _ in psf._levels[:bottom]:
-        n += 2 if tiles else 2 * (cfg.pre_smooth + cfg.post_smooth) + 2
+    for li, lev in enumerate(psf._levels[:bottom]):
+        counts = psf._smoothing(li)
+        tiled = (tile and lev.nx * lev.ny >= (coarse_min if li else P._PACKED_TILE_MIN_CELLS)
+                 and all(kp.packed_tile_fits(sw, tile, P._PACKED_TILE_BLOCK_DIM) for sw in counts))
+        smoother = li == 0 and P._TILE_SMOOTHER in ("cuda", "always")
+        n += 2 if tiled or smoother else 2 * sum(counts) + 2
     n += 1 if block is not None else 2 * psf._coarsest_sweeps
-    n += (0 if tiles and bottom > 0 and psf._gcr is None else 1) + 1
+    fused_norms = P._TILE_SMOOTHER in ("cuda", "always") and bottom > 0 and psf._gcr is None  # in its last launch
+    n += (0 if fused_norms else 1) + 1
     return n + (4 if psf._gcr is not None else 0)
 
 

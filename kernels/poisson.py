@@ -3257,7 +3257,7 @@ def slice_smooth_held(R: wp.array(dtype=wp.vec4d), D: wp.array(dtype=wp.float64)
                       B: wp.array(dtype=wp.float64), loff: int, lnx: int, lny: int, sweeps: int, om: wp.float64,
                       lane: int, bd: int, flag: Any):
     """``slice_smooth`` of a level whose cells of one colour fit the block (ceil(lnx / 2) lny <= ``bd``; the
-    coarsest level's many sweeps): each thread loads the W, weights and b of its cell of each colour once and
+    coarsest level's many sweeps, any block level's 2 + 2): each thread loads the W, weights and b of its cell of each colour once and
     keeps them in registers across the sweeps, so a pass reads only u. The same cells, colours and values."""
     hx = (lnx + 1) // 2
     half = hx * lny
@@ -3456,8 +3456,8 @@ def slice_vcycle_kernel(nx0: int, ny0: int, levels: int, block_dim: int, shared:
     coarser solution improved by one V-cycle). With ``norms`` = 1 the launch also writes ||b - A u||^2 and
     ||b||^2 of its finest level, per slice, to ``norm_parts_out[w, k]`` (``reduce_norms`` adds them). Launch with
     ``wp.launch_tiled`` over [w, k] and ``block_dim`` threads a block (CUDA: the kernel's launch bound, so the
-    compiler keeps to 65536 / block_dim registers a thread). ``held``: a level's several sweeps (the coarsest
-    level's) with each thread's rows in registers where its colours fit the block (``slice_smooth_held``; the same
+    compiler keeps to 65536 / block_dim registers a thread). ``held``: a level's several sweeps in a row (the coarsest
+    level's, and any level's 2 or more) with each thread's rows in registers where its colours fit the block (``slice_smooth_held``; the same
     values). Cached per (shape, block_dim, shared, held)."""
     return _slice_vcycle(nx0, ny0, levels, block_dim, shared, held)[1]
 

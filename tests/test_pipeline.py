@@ -206,6 +206,24 @@ def test_stage_profile_charges_the_coarse_levels_phi_and_arms_to_the_lifting():
     assert _stage_of(kp.check_convergence.key) == "solve"
 
 
+def test_the_solve_floor_counts_the_coarse_levels_own_sweeps():
+    """``poisson_bytes``' passes at minimal traffic, counted by hand for 2 V-cycles of V(1,1) on a 10 x 8 x 3 grid:
+    28 B a cell a sweep, 76 B a cell a V-cycle for its residual, restriction, prolongation and norm, a third of
+    that again for the coarse levels, whose own sweeps count where they smooth otherwise (V(2,2): 8 sweeps)."""
+    from types import SimpleNamespace
+
+    from layered_safety.bench import coarse_sweeps_of, poisson_bytes
+
+    cells, once = 10 * 8 * 3, 4 * 10 * 8 + 12 * 10 * 8 * 3
+    same = poisson_bytes(10, 8, 3, 4, 2)
+    assert same == {"once": once, "algorithm": int(cells * (28 * 4 + 76 * 2) * 4 / 3 + once)}
+    assert poisson_bytes(10, 8, 3, 4, 2, coarse_sweeps=4) == same
+    assert coarse_sweeps_of(SimpleNamespace(coarse_pre_smooth=2, coarse_post_smooth=2), 2) == 8
+    more = poisson_bytes(10, 8, 3, 4, 2, coarse_sweeps=8)["algorithm"]
+    assert more == int(cells * ((28 * 4 + 76 * 2) + (28 * 8 + 76 * 2) / 3) + once)
+    assert poisson_bytes(10, 8, 3, 0, 0) == {"once": once, "algorithm": once}
+
+
 def test_bench_pipeline_times_the_graphs_of_its_own_frames(device, monkeypatch):
     """On CUDA ``graph`` / ``cold_graph`` are the device times of the timed frames themselves (one per frame,
     each inside that frame's wall time), not replays of one captured frame, which would solve a converged field

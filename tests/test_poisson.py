@@ -159,7 +159,7 @@ def crowded_map(n=128, seed=2):
 
 
 def test_gcr_needs_fewer_vcycles_than_plain_multigrid_for_the_same_answer(device):
-    """With V(2,2) V-cycles (the CPU's default; under CUDA's V(1,1) both take 7 V-cycles on this map, measured on an
+    """With V(2,2) V-cycles on every level (under V(1,1) everywhere both took 7 V-cycles on this map, measured on an
     H200): GCR's V-cycles are fewer, and its h the same."""
     occ = crowded_map()
     fields = {}
@@ -1577,7 +1577,7 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
     assert np.allclose(out["rows"][2], out["cells"][2], rtol=1e-4, atol=1e-6) and np.all(out["rows"][2][..., 5] > 0)
 
 
-@pytest.mark.parametrize("cfg", [{}, {"pre_smooth": 1, "post_smooth": 1}, {"border": "neumann"}])
+@pytest.mark.parametrize("cfg", [{}, {"pre_smooth": 2, "post_smooth": 2}, {"border": "neumann"}])
 def test_grid_vcycle_is_the_per_level_launches(device, monkeypatch, cfg):
     """Every V-cycle of the loop as one launch of ``grid_vcycle_kernel`` (``_GRID_VCYCLE``; on CUDA one block an SM
     with grid barriers, on the CPU one thread): the same h bit for bit, V-cycles and sweeps as the per-level
@@ -1591,7 +1591,7 @@ def test_grid_vcycle_is_the_per_level_launches(device, monkeypatch, cfg):
     for grid in (False, True):
         monkeypatch.setattr(P, "_GRID_VCYCLE", {"cuda": (1 << 40) * grid, "cpu": (1 << 40) * grid})
         mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
-        # (the grid V-cycle smooths every level as the finest: the CPU's default below it is otherwise)
+        # (the grid V-cycle smooths every level as the finest: the default below it is otherwise)
         pc = ls.PoissonConfig(num_theta=2, **cfg).smoothing_for(wp.get_device(device).is_cuda)
         pc = pc.replace(coarse_pre_smooth=pc.pre_smooth, coarse_post_smooth=pc.post_smooth)
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), pc, device=device, nworld=2)
@@ -2233,11 +2233,11 @@ def test_a_neumann_window_with_one_small_disc_converges_in_few_v_cycles(device, 
 
 @pytest.mark.parametrize("n", [100, 120])
 def test_held_coarsest_sweeps_give_the_same_bits(device, monkeypatch, n):
-    """The block V-cycle's coarsest sweeps with each thread's rows held in registers (``_BLOCK_HELD_SWEEPS``,
+    """The block V-cycle's sweeps with each thread's rows held in registers (``_BLOCK_HELD_SWEEPS``,
     ``kernels.poisson.slice_smooth_held``: CUDA, where a colour's cells fit the block; Warp's CPU runs a block as one
-    thread, so there both forms are ``slice_smooth``) = the sweeps that read the rows every pass: the same h bit for
-    bit, cold and warm, on an open map (whose solve the coarsest level decides: 13 sweeps of 25 x 25 at 100, 8 of
-    15 x 15 at 120) and a crowded one."""
+    thread, so there it serves only levels of one cell a colour) = the sweeps that read the rows every pass: the
+    same h bit for bit, cold and warm, on an open map (whose solve the coarsest level decides: 13 sweeps of 25 x 25
+    at 100, 8 of 15 x 15 at 120, where the 30 x 30 block level's 2 + 2 sweeps are held too) and a crowded one."""
     import layered_safety.poisson as P
 
     if not wp.get_device(device).is_cuda:
@@ -2248,9 +2248,12 @@ def test_held_coarsest_sweeps_give_the_same_bits(device, monkeypatch, n):
     for held in (False, True):
         monkeypatch.setattr(P, "_BLOCK_HELD_SWEEPS", held)
         psf = make(n, 2, ls.Footprint.circle(0.0), device)
-        last = psf._levels[-1]
+        last, block = psf._levels[-1], psf._levels[psf._block_level]
         assert psf._block_level is not None and psf._coarsest_sweeps > 1
         assert (last.nx + 1) // 2 * last.ny <= psf._slice_block_dim  # the held form's condition: it is taken
+        if n == 120:  # ... and on the block level above the coarsest (30 x 30) with its default 2 + 2 sweeps
+            assert block is not last and psf.config.coarse_pre_smooth >= 2 and psf.config.coarse_post_smooth >= 2
+            assert (block.nx + 1) // 2 * block.ny <= psf._slice_block_dim
         run = []
         for i, m in enumerate((occ, crowded_map(n), np.roll(occ, 3, axis=1))):
             f = psf.solve(m, (0.0, 0.0), t=0.1 * i)  # read before the next solve, which supersedes it

@@ -257,20 +257,31 @@ def write_json(path: str, payload: dict) -> None:
 
 
 # ------------------------------------------------------------------------------------------- pipeline
-def poisson_bytes(nx: int, ny: int, num_theta: int, sweeps: int, cycles: int) -> dict:
+def poisson_bytes(nx: int, ny: int, num_theta: int, sweeps: int, cycles: int, coarse_sweeps: int | None = None) -> dict:
     """Bytes the Poisson stage must move, two ways (float32 phi, float64 h, b, r; per cell and slice):
 
     * ``once``: write the lifted clearance (4 B) and h (8 B) once, read M_hat once: no iterative solver can
       beat this, and none comes close;
     * ``algorithm``: the passes this solver makes, each at its minimal traffic: a smoothing sweep reads phi,
       b, h and writes h (28 B); a V-cycle adds a residual (28 B), a restriction (10 B), a prolongation
-      (18 B) and a norm (20 B); the coarse levels add 1/3 (each has a quarter of the cells).
+      (18 B) and a norm (20 B); the coarse levels add 1/3 of that (each has a quarter of the cells), with
+      ``coarse_sweeps`` smoothing sweeps in all where they smooth otherwise than the finest level's ``sweeps``
+      (None: as many).
     """
     cells = nx * ny * num_theta
     once = 4 * nx * ny + 12 * cells
     per_cycle = 28 + 10 + 18 + 20
-    algo = cells * (28 * sweeps + per_cycle * cycles) * (4.0 / 3.0 if cycles else 1.0) + once
+    coarse_sweeps = sweeps if coarse_sweeps is None else coarse_sweeps
+    finest = 28 * sweeps + per_cycle * cycles
+    coarse = (28 * coarse_sweeps + per_cycle * cycles) / 3.0 if cycles else 0.0
+    algo = cells * (finest + coarse) + once
     return {"once": int(once), "algorithm": int(algo)}
+
+
+def coarse_sweeps_of(config, cycles: int) -> int:
+    """Smoothing sweeps of the levels below the finest over ``cycles`` V-cycles of a solver's ``config`` (its
+    counts filled in, ``PoissonSafetyFunction.config``), for :func:`poisson_bytes`."""
+    return int(cycles) * (config.coarse_pre_smooth + config.coarse_post_smooth)
 
 
 def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, frames: int = 50, warmup: int = 3,
@@ -349,7 +360,8 @@ def bench_pipeline(device, nx: int, ny: int, num_theta: int, num_points: int, fr
                   "poisson": stats_ms([g - mapping["median_ms"] * 1e-3 for g in gpu])}
         rec["stages"] = stages
         if bandwidth:
-            pb = poisson_bytes(nx, ny, num_theta, int(np.median(sweeps)), int(np.median(cycles)))
+            cyc = int(np.median(cycles))
+            pb = poisson_bytes(nx, ny, num_theta, int(np.median(sweeps)), cyc, coarse_sweeps_of(pipe.poisson.config, cyc))
             floors = {"mapping": mapping_bytes(num_points, nx, ny), "poisson_once": pb["once"],
                       "poisson_algorithm": pb["algorithm"]}
             rec["copy_bandwidth_GBps"] = bandwidth * 1e-9
@@ -576,13 +588,15 @@ def _stage_of(kernel_key: str) -> str:
     return "solve"  # sweeps, residuals, restriction, prolongation, norms, convergence checks, warm start
 
 
-def stage_bytes(nx: int, ny: int, num_theta: int, num_points: int, sweeps: int, cycles: int) -> dict:
+def stage_bytes(nx: int, ny: int, num_theta: int, num_points: int, sweeps: int, cycles: int,
+                coarse_sweeps: int | None = None) -> dict:
     """Bytes each stage must move at least (float32 maps and phi, float64 h; see :func:`poisson_bytes`):
     mapping (cloud + six map grids), lifting (read M_hat, write phi on every level, the coarse arms), forcing (read phi, write b),
     solve (the passes of the solver at minimal traffic), derivatives (read h, h_prev, dh/dt_prev; write dh/dt
     and the packed 8-double derivative record)."""
     c, ck = nx * ny, nx * ny * num_theta
-    solve = poisson_bytes(nx, ny, num_theta, sweeps, cycles)["algorithm"] - poisson_bytes(nx, ny, num_theta, 0, 0)["once"]
+    solve = (poisson_bytes(nx, ny, num_theta, sweeps, cycles, coarse_sweeps)["algorithm"]
+             - poisson_bytes(nx, ny, num_theta, 0, 0)["once"])
     coarse, lx, ly = 0, nx, ny  # coarse levels as the solver builds them (PoissonConfig.min_coarse_cells = 4)
     while lx % 2 == 0 and ly % 2 == 0 and lx // 2 >= 4 and ly // 2 >= 4:
         lx, ly, coarse = lx // 2, ly // 2, coarse + 1
@@ -709,7 +723,8 @@ def profile_stages(device, nx: int, ny: int, num_theta: int, num_points: int, fr
            "num_points": num_points, "timing": f"graph replay x{replay}" if replay and device.is_cuda else "events per launch",
            "stage_device_ms": stages, "launches_per_frame": launches, "sweeps": d.sweeps, "cycles": d.cycles}
     if bandwidth:
-        floors = stage_bytes(nx, ny, num_theta, num_points, d.sweeps, d.cycles)
+        floors = stage_bytes(nx, ny, num_theta, num_points, d.sweeps, d.cycles,
+                             coarse_sweeps_of(pipe.poisson.config, d.cycles))
         rec["floor_ms"] = {s: b / bandwidth * 1e3 for s, b in floors.items()}
         rec["floor_fraction"] = {s: rec["floor_ms"][s] / stages[s] if stages[s] > 0 else None for s in stages}
         rec["times_floor"] = {s: stages[s] / rec["floor_ms"][s] if rec["floor_ms"][s] > 0 else None for s in stages}

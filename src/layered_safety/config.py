@@ -559,21 +559,21 @@ class PoissonConfig:
     check_every: int = 20
     """SOR sweeps between two residual checks."""
     pre_smooth: int | None = None
-    """Multigrid pre-smoothing red-black Gauss-Seidel sweeps on the finest level. None: the device's default
+    """Multigrid pre-smoothing red-black Gauss-Seidel sweeps on the finest level. None: the default
     (``smoothing_for``): 1 (V(1,1) on the finest level) on CUDA and on the CPU. Measured 2026-12-13 on the bench
     sequence (20 k points): V(1,1) everywhere takes 8 V-cycles a frame instead of 6 and is faster than V(2,2) on CUDA
     (H100 frame graph 1.10 vs 1.12 ms at 120 x 120 x 18, 3.64 vs 3.89 ms at 256 x 256 x 32, 19.2 vs 21.3 ms at
     512 x 512 x 64); see ``coarse_pre_smooth`` for the levels below it."""
     post_smooth: int | None = None
-    """Multigrid post-smoothing sweeps on the finest level. None: the device's default, as ``pre_smooth``."""
+    """Multigrid post-smoothing sweeps on the finest level. None: the default, as ``pre_smooth``."""
     coarse_pre_smooth: int | None = None
     """Multigrid pre-smoothing sweeps on every level below the finest (the coarsest level gets its own SOR sweeps).
     None: the finest level's ``pre_smooth`` where it is given, else 2 (``smoothing_for``; on both devices since
     2026-12-22, before that the finest level's count on CUDA). More smoothing below the finest level makes the
     coarse-grid correction more accurate, and the correction is what thin walls and clutter test: on structured maps
     (a room, a maze, clutter; ``tests/test_poisson.py::structured_maps``) at 120 x 120, V(1,1) everywhere took up to
-    22-28 V-cycles from cold (a room 22, 5 % clutter 28 with a point robot) against at most 14 with V(2,2) below
-    (CPU and H100 alike, ``benchmarks/bench_poisson_cycles.py --scenes structured``), and on the bench sequence 7
+    23 V-cycles from cold on an H100 and 28 on the CPU (a room 22, 5 % clutter 23 / 28 with a point robot) against
+    at most 14 with V(2,2) below (CPU and H100 alike, ``benchmarks/bench_poisson_cycles.py --scenes structured``), and on the bench sequence 7
     V-cycles a frame instead of 8. The time: on the CPU (interleaved frames, one thread, 2026-12-14) 49.1-49.4 ms
     against 50.8-51.0 ms for V(1,1) everywhere; on an H100 (frame graph, 2026-12-22, with the coarse levels from
     50 x 50 cells on packed tiles) 0.892 against 0.901 ms warm and 0.960 against 0.961 ms cold at 120 x 120 x 18,
@@ -634,7 +634,7 @@ class PoissonConfig:
                      f"PoissonConfig.{name} must be None or an integer >= 0, got {v!r}")
         _require(self.pre_smooth is None or self.post_smooth is None or self.pre_smooth + self.post_smooth >= 1,
                  "PoissonConfig: pre_smooth + post_smooth must be >= 1")
-        below = self._coarse_counts_given()  # (a None left there takes the device's default, never 0)
+        below = self._coarse_counts_given()  # (a None left there takes the default, 2, never 0)
         _require(None in below or sum(below) >= 1,
                  "PoissonConfig: the levels below the finest would get no smoothing sweep (coarse_pre_smooth and "
                  "coarse_post_smooth, each taken from pre_smooth / post_smooth where left None, are both 0)")
@@ -670,6 +670,6 @@ class PoissonConfig:
     def _coarse_counts_given(self) -> tuple:
         """(pre, post) sweeps below the finest level as far as this config fixes them: ``coarse_pre_smooth`` /
         ``coarse_post_smooth``, or where left None the finest level's count if given (it serves the levels below it
-        too), else None (the device's default; ``smoothing_for``)."""
+        too), else None (the default, 2; ``smoothing_for``)."""
         return tuple(c if c is not None else f for c, f in ((self.coarse_pre_smooth, self.pre_smooth),
                                                            (self.coarse_post_smooth, self.post_smooth)))

@@ -201,7 +201,8 @@ is one persistent launch (``kernels.poisson.grid_vcycle_kernel``: the per-level 
 barriers, every block resident) instead of ~20 launches; 0: never. The same passes, so the same V-cycles bit for bit
 (tested on the CPU, where it runs as one thread); its residual norms add the cells in another order (per block of its
 launch), so their last bits differ, and a solve whose residual lands within that rounding of the tolerance may stop a
-V-cycle apart. Only where every level smooths with the finest level's counts (see ``_make_grid_vcycle``)."""
+V-cycle apart. Only where every level smooths with the finest level's counts (see ``_make_grid_vcycle``): never
+under the default counts (V(2,2) below a V(1,1) finest level)."""
 _BLOCK_SHARED = True
 """The block V-cycle's u and b of every level in the block's shared memory (CUDA, where they fit
 ``kernels.poisson.BLOCK_SHARED_BYTES``) instead of global scratch (the packed rows stay there). H100, frame graph
@@ -211,13 +212,16 @@ _BLOCK_HELD_SWEEPS = True
 """The block V-cycle's levels of several sweeps in a row (the coarsest level's, ``coarsest_sweeps``, or any block
 level's with ``pre_smooth`` / ``post_smooth`` >= 2) whose cells of one colour fit the block (not the grid V-cycle,
 ``_GRID_VCYCLE``, whose kernel keeps ``slice_smooth``), with each thread's two rows (W, weights, b) loaded once into
-registers for all the sweeps (``kernels.poisson.slice_smooth_held``), so a pass reads only u. The same bits
-(``tests/test_poisson.py::test_held_coarsest_sweeps_give_the_same_bits``, CUDA only: Warp runs a block as one thread
-on the CPU). NVIDIA H200, 2026-12-22, frame graph (``benchmarks/ab_poisson_cuda.py``, variant ``held`` against the
-rows read every pass, twice each in one call): 0.879 / 0.882 against 0.918 / 0.915 ms warm and 0.939 against
-0.988 ms cold at 120 x 120 x 18 (coarsest level 15 x 15, 8 sweeps), 2.679 / 2.673 against 2.675 / 2.678 ms at
-256 x 256 x 32 (4 x 4, 4 sweeps: nothing to gain). Compiled for sm_90 it takes the whole 64-register bound (59
-without)."""
+registers for all the sweeps (``kernels.poisson.slice_smooth_held``), so a pass reads only u; with the default
+2 + 2 sweeps below the finest level that is every block level's smoothing too (at 120 x 120 x 18 the 30 x 30 level
+and the 15 x 15 coarsest one). The same bits (``tests/test_poisson.py::test_held_coarsest_sweeps_give_the_same_bits``,
+CUDA only: Warp runs a block as one thread on the CPU, where only a level of one cell a colour takes the held
+form). Frame graphs (``benchmarks/ab_poisson_cuda.py``, 2026-12-22, each comparison in one call): NVIDIA H200 with
+V(1,1) everywhere (only the coarsest level held; variant ``held`` against the rows read every pass) 0.879 / 0.882
+against 0.918 / 0.915 ms warm and 0.939 against 0.988 ms cold at 120 x 120 x 18 (coarsest level 15 x 15, 8 sweeps),
+2.679 / 2.673 against 2.675 / 2.678 ms at 256 x 256 x 32 (4 x 4, 4 sweeps: nothing to gain); H100 with the final
+defaults (variant ``unheld``) 0.893 / 0.890 against 0.943 ms at 120 x 120 x 18, 2.722 / 2.723 against 2.772 ms at
+256 x 256 x 32. Compiled for sm_90 it takes the whole 64-register bound (59 without)."""
 _GRID_BLOCKS_PER_SM = 1
 """Blocks of ``_SLICE_BLOCK_DIM`` threads an SM of the grid V-cycle's launch: 1, the most an SM holds at the kernel's
 64 registers a thread (more: blocks that wait for others to finish, so its barriers time out; a test does that)."""
@@ -348,9 +352,10 @@ too; loading two cells a thread before storing either spilled under the register
 _PACKED_TILE_BLOCK_DIM = 256
 """Threads per block of ``packed_tile_kernel``."""
 _PACKED_TILE_MIN_CELLS = 128 * 128
-"""Packed tiles (``_PACKED_TILES``) only on the per-cell levels of at least this many cells a slice: below it
-(120 x 120 and 60 x 60 at 120 x 120 x 18) a tile launch has too few blocks to hide its passes' latency and the
-per-cell launches are as fast or faster (see ``_PACKED_TILES``)."""
+"""Packed tiles (``_PACKED_TILES``) on the finest level only from this many cells a slice: below it (120 x 120 at
+120 x 120 x 18) a tile launch of its V(1,1) has too few blocks to hide its passes' latency and the per-cell
+launches are as fast or faster (see ``_PACKED_TILES``). The levels below the finest, with their 2 + 2 sweeps, have
+their own threshold, ``_PACKED_TILE_MIN_COARSE_CELLS``."""
 _PACKED_TILE_MIN_COARSE_CELLS = 50 * 50
 """The same threshold for the levels below the finest (None: ``_PACKED_TILE_MIN_CELLS``): from 50^2 cells a slice
 (120 x 120's 60 x 60 level, 256 x 256's 64 x 64), where the default 2 + 2 sweeps below the finest level
@@ -747,7 +752,8 @@ class PoissonSafetyFunction:
         """The grid V-cycle's kernel and arrays where ``_GRID_VCYCLE`` selects it (else None): the levels above the
         block level per-cell and packed (at most ``kernels.poisson.GRID_LEVELS``), multigrid without GCR, no tile
         smoother, no ``cpu_threads`` shards, every level smoothed with the finest level's counts (the kernel takes one
-        pair: not the CPU's default, V(2,2) below a V(1,1) finest level)."""
+        pair: not the default of either device, V(2,2) below a V(1,1) finest level; give ``pre_smooth`` /
+        ``post_smooth`` to smooth every level alike)."""
         dev, cfg, bl = self.device, self.config, self._block_level
         limit = _GRID_VCYCLE["cuda" if dev.is_cuda else "cpu"]
         top = self._levels[0]
