@@ -1,7 +1,8 @@
 #!/usr/bin/env bash
 # The CUDA checks of issue 6 in one device call: tests on cuda:0, the Poisson A/B, the benchmarks.
 #
-# On the device machine (../shared/gpu/README.md), right after staging part a of the bundle:
+# The bundle: benchmarks/cuda_bundle.sh (once per machine, here). On the device machine (../shared/gpu/README.md),
+# right after staging part a of the bundle:
 #   run(command="bash .gpu/b/stage.sh && bash benchmarks/cuda_check.sh", carry=[".gpu/b"])
 # or, on a machine that is still warm and staged:
 #   run(command="bash benchmarks/cuda_check.sh")      (FULL_TESTS=1 bash benchmarks/cuda_check.sh: the whole suite)
