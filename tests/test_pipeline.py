@@ -193,17 +193,32 @@ def test_stage_profile_puts_every_launch_of_a_frame_in_a_stage(device):
     assert rec["cycles"] >= 1
 
 
-def test_stage_profile_charges_the_coarse_levels_phi_and_arms_to_the_lifting():
-    """The kernels that build the coarse levels' phi and arms are the lifting's work (its floor counts their bytes),
-    whichever form builds them: the per-level kernels (CPU and CUDA) or CUDA's coarse tiles (which only CUDA
-    launches, so the frame profile on the CPU never sees its key)."""
+def test_stage_profile_names_the_stage_of_every_kernel_of_a_frame():
+    """Every kernel of the kernels modules (but the field's query, which no frame launches) and of their kernel
+    factories has a stage in the profile's table, none by default, and these by hand: the coarse levels' phi and
+    arms are the lifting's work (its floor counts their bytes), whichever form builds them (the per-level kernels
+    or CUDA's coarse tiles, which only CUDA launches, so a frame profiled on the CPU never sees them), the region
+    statistics' reduction the forcing's, the footprint table the lifting's; a kernel the table does not name is an
+    error, not a default stage."""
     from layered_safety.bench import _stage_of
-    from layered_safety.kernels import poisson as kp
+    from layered_safety.kernels import field as kf, lifting as kl, mapping as km, poisson as kp
 
-    keys = [kp.coarse_tiles_kernel(levels).key for levels in (1, 2, 3)]
-    keys += [kp.coarsen_clearance.key, kp.sign_bits.key]
-    assert [_stage_of(k) for k in keys] == ["lifting"] * len(keys)
-    assert _stage_of(kp.check_convergence.key) == "solve"
+    kernels = {name: obj for mod in (kp, kl, km, kf) for name, obj in vars(mod).items()
+               if isinstance(obj, wp.Kernel) and obj is not kf.query}
+    assert len(kernels) > 50
+    stages = {name: _stage_of(k.key) for name, k in kernels.items()}
+    factories = [kp.coarse_tiles_kernel(levels) for levels in (1, 2, 3)]
+    factories += [kp.slice_vcycle_kernel(30, 30, 2, 256, True, True), kp.grid_vcycle_kernel(8, 8, 2, 256),
+                  kp.tile_smoother_kernel(1), kp.packed_tile_kernel(1, 32)]
+    assert [_stage_of(k.key) for k in factories] == ["lifting"] * 3 + ["solve"] * 4
+    expected = {"coarsen_clearance": "lifting", "sign_bits": "lifting", "coarse_arms_tiled": "lifting",
+                "footprint_table": "lifting", "reduce_region_stats": "forcing", "measure_regions_cells": "forcing",
+                "check_convergence": "solve", "reduce_check_convergence": "solve", "residual_norms_cells": "solve",
+                "update_cells_stamped": "mapping", "time_derivative": "derivatives", "derivatives": "derivatives"}
+    assert {name: stages[name] for name in expected} == expected
+    assert set(stages.values()) == {"mapping", "lifting", "forcing", "solve", "derivatives"}
+    with pytest.raises(ValueError, match="no stage"):
+        _stage_of(kf.query.key)
 
 
 def test_the_solve_floor_counts_the_coarse_levels_own_sweeps():

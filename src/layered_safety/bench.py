@@ -574,18 +574,28 @@ def plot_latency(records: list[dict], path: str) -> None:
 # ------------------------------------------------------------------------------------------- per-stage profile
 _STAGE_OF_KERNEL = (
     ("mapping", ("stamp_points", "convolve_rows_stamped", "update_cells")),
-    ("lifting", ("init_clearance", "compact_boundary", "scatter_boundary", "lift_discs", "coarsen_clearance",
-                 "coarse_tiles", "sign_bits", "coarse_arms", "mark_regular", "list_off_mask")),
-    ("forcing", ("measure_regions", "compute_forcing", "assemble_rhs", "pack_block_level", "pack_level_rows")),
+    ("lifting", ("init_clearance", "compact_boundary", "footprint_table", "scatter_boundary", "lift_discs",
+                 "coarsen_clearance", "coarse_tiles", "sign_bits", "coarse_arms", "mark_regular", "list_off_mask")),
+    ("forcing", ("measure_regions", "reduce_region_stats", "compute_forcing", "assemble_rhs", "pack_block_level",
+                 "pack_level_rows")),
     ("derivatives", ("time_derivative", "derivatives")),
+    ("solve", ("start_solve", "shift_initial_guess", "sweep", "restrict_residual", "prolong", "smooth_restrict",
+               "vcycle_slices", "_slice_vcycle", "grid_vcycle_kernel", "packed_tile_kernel", "tile_smoother_kernel",
+               "residual_norms", "reduce_norms", "check_convergence", "reduce_check_convergence", "krylov_start",
+               "gcr_")),
 )
+"""The perception frame's stage of each kernel, by the start of its key (a kernel factory's key starts with the
+factory's name); every kernel a frame launches must be named here (``_stage_of``)."""
 
 
 def _stage_of(kernel_key: str) -> str:
+    """The stage in ``_STAGE_OF_KERNEL`` of a kernel whose key starts with one of the stage's names; ValueError for
+    a kernel it does not name (a profile charges no launch to a stage by default: that had put the coarse tiles,
+    the lifting's work, in the solve)."""
     for stage, names in _STAGE_OF_KERNEL:
         if any(kernel_key.startswith(n) for n in names):
             return stage
-    return "solve"  # sweeps, residuals, restriction, prolongation, norms, convergence checks, warm start
+    raise ValueError(f"bench: kernel {kernel_key!r} has no stage in _STAGE_OF_KERNEL")
 
 
 def stage_bytes(nx: int, ny: int, num_theta: int, num_points: int, sweeps: int, cycles: int,
