@@ -12,6 +12,9 @@ Variants of the committed code, switched at run time through module knobs (no fi
   held, unheld  the block V-cycle's sweeps of a level in a row (the coarsest level's, and the block levels' 2 + 2)
              with each thread's rows held in registers / read every pass (poisson._BLOCK_HELD_SWEEPS; default:
              held since 2026-12-22, so ``held`` is the default)
+  regtiles   the region statistics from the coarse tiles' blocks instead of a measure_regions_cells launch
+             (poisson._REGIONS_IN_TILES; compiled for sm_90 the tiles' kernel takes 96 registers a thread with them,
+             80 without); regtiles80: under a cap of 80 (poisson._COARSE_TILE_REGISTERS)
   coarse4    the coarsest level's former fixed 4 SOR sweeps (2026-12-13 12:50 UTC to 2026-12-22; the default since:
              about half its side, poisson.coarsest_sweeps: 8 at 120^2, whose coarsest level is 15^2; 4 at 256^2
              and 512^2); coarse8: at least 8
@@ -116,6 +119,8 @@ VARIANTS = {"default": {},
             "coarse8": {"_COARSEST_SWEEPS_MIN": 8},
             "held": {"_BLOCK_HELD_SWEEPS": True},
             "unheld": {"_BLOCK_HELD_SWEEPS": False},
+            "regtiles": {"_REGIONS_IN_TILES": True},
+            "regtiles80": {"_REGIONS_IN_TILES": True, "_COARSE_TILE_REGISTERS": 80},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},

@@ -2199,7 +2199,7 @@ def lines_arm(block: int, phi_c: wp.array4d(dtype=float), win: ArmWindow, iy: in
     return coarse_arm_code(phi_c, win, 0, 0, iy, ix, a, total, counted, found)
 
 
-def coarse_tiles_kernel(levels: int, registers: int | None = None):
+def coarse_tiles_kernel(levels: int, registers: int | None = None, regions: bool = False):
     """The kernel of the coarse phi and arms of levels 1..``levels`` (coarse cells of 2, .., 2^levels finest cells a
     side; ``levels`` 1 to 3) and, with ``write_bits`` 1, the finest phi's sign bits (``sign_bits``' words: a tile
     is a word of each of its rows and columns), from one SIGN_WORD_BITS-cell tile of the finest phi a block (see the
@@ -2212,9 +2212,14 @@ def coarse_tiles_kernel(levels: int, registers: int | None = None):
     past ``levels`` are not read (any arrays). ``bound`` as in ``coarse_arms``. Launch with ``wp.launch_tiled``
     over [w, k, ceil(ny / 32) ceil(nx / 32)] (tiles row-major); ``scratch``: ``coarse_tiles_cells(levels)``
     floats, the region on the CPU (Warp runs a block as one thread there; CUDA uses shared memory and never reads
-    it). ``registers``: its ``cuda_max_registers``. Cached per argument."""
+    it). ``registers``: its ``cuda_max_registers``. ``regions``: the block also adds its tile's cells' region
+    statistics (``region_terms`` on the region in shared memory; its halo of at least two cells holds every
+    neighbour they read) into ``parts_out[((w K + k) tiles + t) 6 + j]`` (``reduce_region_stats`` with ``tiles``
+    blocks sums them), so the forcing needs no ``measure_regions_cells`` pass over phi; else ``resolution`` and
+    ``parts_out`` are not read. Cached per argument."""
     LEVELS = int(levels)
-    key = (LEVELS, registers)
+    REGIONS = bool(regions)
+    key = (LEVELS, registers, REGIONS)
     if key in _COARSE_TILES_KERNELS:
         return _COARSE_TILES_KERNELS[key]
     if not 1 <= LEVELS <= 3:
@@ -2348,7 +2353,9 @@ def coarse_tiles_kernel(levels: int, registers: int | None = None):
         phi0: wp.array4d(dtype=float),
         write_bits: int,
         scratch: wp.array(dtype=float),
+        resolution: float,
         # Out:
+        parts_out: wp.array(dtype=float),
         bits_out: wp.array4d(dtype=wp.uint32),
         phi1_out: wp.array4d(dtype=float),
         arms1_out: wp.array4d(dtype=wp.vec4),
@@ -2400,6 +2407,20 @@ def coarse_tiles_kernel(levels: int, registers: int | None = None):
         uniform = int(0)
         if sides[0] == 0 and sides[1] + sides[2] == 1:
             uniform = 1
+        if wp.static(REGIONS):  # the tile's cells' region statistics (measure_regions_cells' sums, by tile)
+            part = wp.spatial_vector()
+            for c in range(lane, TILE * TILE, bd):
+                cy = c // TILE
+                gy = y0 + cy
+                gx = x0 + c - cy * TILE
+                if gy < ny and gx < nx:
+                    part += region_part(finest, ny, nx, oy, ox, gy, gx)
+            sums = region_sums(resolution, part)
+            if lane == 0:
+                tiles = ((ny + TILE - 1) // TILE) * ((nx + TILE - 1) // TILE)
+                base = ((w * phi0.shape[1] + k) * tiles + t) * 6
+                for j in range(6):
+                    parts_out[base + j] = sums[j]
         if write_bits == 1:  # word tx of the tile's rows, word ty of its columns (sign_bits)
             for c in range(lane, 2 * TILE, bd):
                 word = wp.uint32(0)
@@ -2430,23 +2451,25 @@ def coarse_tiles_kernel(levels: int, registers: int | None = None):
 
 
 @wp.func
-def grad_phi(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int):
-    """Central-difference gradient of phi (one-sided at the window edge), per cell (units cancel)."""
-    ny = phi.shape[2]
-    nx = phi.shape[3]
+def grad_phi(phi: wp.array4d(dtype=float), w: int, k: int, ny: int, nx: int, oy: int, ox: int, iy: int, ix: int):
+    """Central-difference gradient of phi (one-sided at the window edge), per cell (units cancel), at window cell
+    (iy, ix) of a window of ny x nx cells whose cell (oy, ox) is ``phi[w, k, 0, 0]`` (the whole slice: 0, 0; a
+    block's region of it in shared memory: its origin, ``coarse_tiles_kernel``)."""
     x0 = wp.max(ix - 1, 0)
     x1 = wp.min(ix + 1, nx - 1)
     y0 = wp.max(iy - 1, 0)
     y1 = wp.min(iy + 1, ny - 1)
-    gx = (phi[w, k, iy, x1] - phi[w, k, iy, x0]) / float(x1 - x0)
-    gy = (phi[w, k, y1, ix] - phi[w, k, y0, ix]) / float(y1 - y0)
+    gx = (phi[w, k, iy - oy, x1 - ox] - phi[w, k, iy - oy, x0 - ox]) / float(x1 - x0)
+    gy = (phi[w, k, y1 - oy, ix - ox] - phi[w, k, y0 - oy, ix - ox]) / float(y1 - y0)
     return wp.vec2(gx, gy)
 
 
 @wp.func
-def normal_share(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int, jy: int, jx: int, axis: int):
-    """|n_axis| of the interface crossing between cells i and j, n = grad phi / |grad phi| (mean of both cells)."""
-    g = grad_phi(phi, w, k, iy, ix) + grad_phi(phi, w, k, jy, jx)
+def normal_share(phi: wp.array4d(dtype=float), w: int, k: int, ny: int, nx: int, oy: int, ox: int, iy: int, ix: int,
+                 jy: int, jx: int, axis: int):
+    """|n_axis| of the interface crossing between cells i and j, n = grad phi / |grad phi| (mean of both cells;
+    the window as in ``grad_phi``)."""
+    g = grad_phi(phi, w, k, ny, nx, oy, ox, iy, ix) + grad_phi(phi, w, k, ny, nx, oy, ox, jy, jx)
     n = wp.length(g)
     if n <= 0.0:
         return 1.0
@@ -2454,12 +2477,12 @@ def normal_share(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int,
 
 
 @wp.func
-def region_terms(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int):
+def region_terms(phi: wp.array4d(dtype=float), w: int, k: int, ny: int, nx: int, oy: int, ox: int, iy: int,
+                 ix: int):
     """One cell's share of ``measure_regions``: (free 0/1, window-edge faces, interface length / res, crossings)
-    over its +x and +y faces."""
-    ny = phi.shape[2]
-    nx = phi.shape[3]
-    free = phi[w, k, iy, ix] > 0.0
+    over its +x and +y faces, at window cell (iy, ix) (the window as in ``grad_phi``: it reads the cell's
+    neighbours within two cells, inside the window)."""
+    free = phi[w, k, iy - oy, ix - ox] > 0.0
     f = float(0.0)
     if free:
         f = 1.0
@@ -2475,14 +2498,31 @@ def region_terms(phi: wp.array4d(dtype=float), w: int, k: int, iy: int, ix: int)
     per = float(0.0)
     cross = float(0.0)
     if ix + 1 < nx:
-        if (phi[w, k, iy, ix + 1] > 0.0) != free:
-            per += normal_share(phi, w, k, iy, ix, iy, ix + 1, 0)
+        if (phi[w, k, iy - oy, ix + 1 - ox] > 0.0) != free:
+            per += normal_share(phi, w, k, ny, nx, oy, ox, iy, ix, iy, ix + 1, 0)
             cross += 1.0
     if iy + 1 < ny:
-        if (phi[w, k, iy + 1, ix] > 0.0) != free:
-            per += normal_share(phi, w, k, iy, ix, iy + 1, ix, 1)
+        if (phi[w, k, iy + 1 - oy, ix - ox] > 0.0) != free:
+            per += normal_share(phi, w, k, ny, nx, oy, ox, iy, ix, iy + 1, ix, 1)
             cross += 1.0
     return f, faces, per, cross
+
+
+@wp.func
+def region_part(phi: wp.array4d(dtype=float), ny: int, nx: int, oy: int, ox: int, iy: int, ix: int):
+    """One cell's ``region_terms`` (slice [0, 0] of ``phi``) as the six sums' parts: (free, obstacle, interface
+    crossings' normal shares, free and obstacle window-edge faces, crossings)."""
+    f, fc, p, cr = region_terms(phi, 0, 0, ny, nx, oy, ox, iy, ix)
+    return wp.spatial_vector(f, 1.0 - f, p, f * fc, (1.0 - f) * fc, cr)
+
+
+@wp.func
+def region_sums(resolution: float, part: wp.spatial_vector):
+    """A block's six region sums (``measure_regions_cells``, ``coarse_tiles_kernel``): its threads' ``region_part``
+    sums in m^2 and m, added by one block reduction (a vector's components add in the scalar reduction's order)."""
+    r2 = resolution * resolution
+    scale = wp.spatial_vector(r2, r2, resolution, resolution, resolution, 1.0)
+    return wp.tile_sum(wp.tile(wp.cw_mul(part, scale), preserve_type=True))[0]
 
 
 @wp.kernel
@@ -2505,7 +2545,7 @@ def measure_regions(
     cross = float(0.0)
     nx = phi.shape[3]
     for ix in range(nx):
-        free, faces, p, c = region_terms(phi, w, k, iy, ix)
+        free, faces, p, c = region_terms(phi, w, k, phi.shape[2], nx, 0, 0, iy, ix)
         a_free += free
         b_free += free * faces
         b_obs += (1.0 - free) * faces
@@ -2538,26 +2578,12 @@ def measure_regions_cells(
     w, k, blk, lane = wp.tid()
     ny = phi.shape[2]
     nx = phi.shape[3]
-    free = float(0.0)
-    obs = float(0.0)
-    per = float(0.0)
-    cross = float(0.0)
-    free_faces = float(0.0)
-    obs_faces = float(0.0)
+    part = wp.spatial_vector()
     phi_s = slice_view(phi, w, k)  # indexed at [0, 0, y, x]
     for i in range(blk * wp.block_dim() + lane, ny * nx, blocks * wp.block_dim()):
         iy = i // nx
-        f, fc, p, c = region_terms(phi_s, 0, 0, iy, i - iy * nx)
-        free += f
-        obs += 1.0 - f
-        per += p
-        cross += c
-        free_faces += f * fc
-        obs_faces += (1.0 - f) * fc
-    r2 = resolution * resolution
-    # One block reduction of the six sums (a vector's components add in the scalar reduction's order).
-    sums = wp.tile_sum(wp.tile(wp.spatial_vector(free * r2, obs * r2, per * resolution, free_faces * resolution,
-                                                 obs_faces * resolution, cross), preserve_type=True))[0]
+        part += region_part(phi_s, ny, nx, 0, 0, iy, i - iy * nx)
+    sums = region_sums(resolution, part)
     if lane == 0:
         base = ((w * phi.shape[1] + k) * blocks + blk) * 6
         for j in range(6):

@@ -2052,13 +2052,14 @@ def test_coarse_tiles_give_the_per_level_kernels_bits(device, levels):
     tall, the crowded and the sparse field, with and without the bound on |phi|, two worlds of two slices (each its
     own field), blocks of 64 threads (several passes a thread) and of 256 (more threads than the 2-cell level's
     arms of a partial tile); tiles whose region is all at +bound or all at -bound (no arm walks: their links and
-    border arms without the per-arm tests) beside tiles that walk."""
+    border arms without the per-arm tests) beside tiles that walk. With ``regions`` (``_REGIONS_IN_TILES``) the
+    same bits, and the tiles' region statistics summed by ``reduce_region_stats`` = the row kernel
+    ``measure_regions``' (the crossings exactly, areas and lengths to float32 rounding: other orders of addition)."""
     import warp as wp
 
     from layered_safety.kernels import poisson as kp
 
     clamp = 0.8
-    kernel = kp.coarse_tiles_kernel(levels)
     for ny, nx, field in ((64, 96, sparse_field), (40, 24, crossing_field), (120, 72, sparse_field)):
         phi0 = field(ny, nx, clamp, 5)
         if ny == 120:  # the first tile's region all free (on the window's corner), the 3rd row's 2nd all obstacle
@@ -2067,7 +2068,9 @@ def test_coarse_tiles_give_the_per_level_kernels_bits(device, levels):
         slices = np.stack([phi0, phi0[::-1], phi0[:, ::-1], np.roll(phi0, 5, axis=1)]).reshape(2, 2, ny, nx)
         fine = wp.array(np.ascontiguousarray(slices), dtype=float, device=device)
         want_bits = sign_bits_of(fine, device)
-        for bound, block_dim in ((clamp, 64), (1e30, 256)):
+        for bound, block_dim, regions in ((clamp, 64, False), (1e30, 256, False), (clamp, 256, True),
+                                          (clamp, 64, True)):
+            kernel = kp.coarse_tiles_kernel(levels, None, regions)
             want, level = [], fine
             for lev in range(1, levels + 1):
                 coarse = wp.zeros((2, 2, ny >> lev, nx >> lev), dtype=float, device=device)
@@ -2083,9 +2086,23 @@ def test_coarse_tiles_give_the_per_level_kernels_bits(device, levels):
                          wp.full((2, 2, ny >> lev, nx >> lev), wp.vec4(7.0), dtype=wp.vec4, device=device)]
             bits = wp.zeros(want_bits.shape, dtype=wp.uint32, device=device)
             scratch = wp.zeros(kp.coarse_tiles_cells(levels), dtype=float, device=device)
-            wp.launch_tiled(kernel, dim=(2, 2, -(-ny // 32) * -(-nx // 32)), block_dim=block_dim,
-                            inputs=[bound, fine, 1, scratch], outputs=[bits, *outs], device=device)
+            tiles = -(-ny // 32) * -(-nx // 32)
+            parts = wp.full(2 * 2 * tiles * 6, 7.0, dtype=float, device=device)  # every slot written (regions)
+            wp.launch_tiled(kernel, dim=(2, 2, tiles), block_dim=block_dim,
+                            inputs=[bound, fine, 1, scratch, RES], outputs=[parts, bits, *outs], device=device)
             np.testing.assert_array_equal(bits.numpy(), want_bits.numpy())
+            if regions:
+                stats = wp.zeros((2, 2, 6), dtype=float, device=device)
+                wp.launch_tiled(kp.reduce_region_stats, dim=(2, 2), block_dim=block_dim, device=device,
+                                inputs=[2, tiles, parts], outputs=[stats.flatten()])
+                rows = wp.zeros((2, 2, 6), dtype=float, device=device)
+                wp.launch(kp.measure_regions, dim=(2, 2, ny), device=device, inputs=[RES, fine], outputs=[rows])
+                got_s, want_s = stats.numpy(), rows.numpy()
+                assert np.all(want_s[..., 2] > 0) and np.all(want_s[..., 5] > 0) and np.all(want_s[..., 3] > 0)
+                np.testing.assert_array_equal(got_s[..., 5], want_s[..., 5])  # (counts: exact in float32)
+                np.testing.assert_allclose(got_s, want_s, rtol=2e-6)
+            else:
+                assert np.all(parts.numpy() == 7.0)  # not read or written
             for lev, (phi_c, arms) in enumerate(want):
                 np.testing.assert_array_equal(outs[2 * lev].numpy(), phi_c)
                 np.testing.assert_array_equal(outs[2 * lev + 1].numpy(), arms)
@@ -2128,6 +2145,35 @@ def test_coarse_tiles_of_a_whole_solve(device, monkeypatch):
             for fa, fb in zip(runs[0], run):
                 for a, b in zip(fa, fb):
                     np.testing.assert_array_equal(a, b)
+
+
+def test_region_statistics_from_the_coarse_tiles_give_the_same_solve(device, monkeypatch):
+    """``_REGIONS_IN_TILES``: the region statistics from the coarse tiles' blocks (no ``measure_regions`` /
+    ``measure_regions_cells`` launch; ``reduce_region_stats`` over the tiles) = the frame's own statistics to float32
+    rounding, and h to the solver's tolerance, two worlds, two frames, a window of partial tiles (100 x 72)."""
+    import layered_safety.poisson as P
+    from layered_safety.bench import timed_launches
+
+    mc = ls.MapConfig(size_cells=(100, 72), resolution=RES)
+    runs = []
+    for regions in (False, True):
+        monkeypatch.setattr(P, "_COARSE_TILE_LEVELS", {"cuda": 2, "cpu": 2})
+        monkeypatch.setattr(P, "_REGIONS_IN_TILES", regions)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=3),
+                                       device=device, nworld=2)
+        assert psf._coarse_tiles == 2 and psf._regions_in_tiles == regions
+        with timed_launches(device, lambda kernel, kwargs: kernel.key) as (_, count):
+            frames = two_random_frames(psf, (100, 72))
+        assert any(k.startswith("measure_regions") for k in count) != regions
+        assert count.get("reduce_region_stats", 0) == (2 if regions or psf.device.is_cuda else 0)
+        runs.append((frames, psf._stats.numpy().copy()))
+    (fa, sa), (fb, sb) = runs
+    assert np.all(sa[..., 5] > 0)
+    np.testing.assert_array_equal(sb[..., 5], sa[..., 5])
+    np.testing.assert_allclose(sb, sa, rtol=2e-6)
+    for wa, wb in zip(fa, fb):
+        for a, b in zip(wa[:2], wb[:2]):  # each world's h
+            np.testing.assert_allclose(b, a, rtol=0, atol=2e-5 * np.abs(a).max())
 
 
 @pytest.mark.parametrize("size", [(24, 24), (40, 24), (64, 128)])

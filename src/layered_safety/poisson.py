@@ -317,6 +317,16 @@ phi and arms, and the finest phi its sign bits, from one launch of coarse tiles
 measured there): its levels are C++ row loops, and Warp runs a tile kernel's block as one thread."""
 _COARSE_TILE_BLOCK_DIM = 256
 """Threads a block of the coarse tiles (``_COARSE_TILE_LEVELS``)."""
+_REGIONS_IN_TILES = False
+"""Opt-in, not yet run on a GPU: where the coarse tiles run (``_COARSE_TILE_LEVELS``), each of their blocks also adds
+its tile's region statistics (``kernels.poisson.coarse_tiles_kernel`` with ``regions``: ``region_terms`` on the tile
+in shared memory), and ``reduce_region_stats`` sums the tiles' partials, instead of a ``measure_regions_cells`` pass
+over the finest phi (CUDA; the CPU's row kernel ``measure_regions`` where it runs the tiles, in tests). The same
+statistics up to the order of their float32 sums (tested against the row kernel), so the forcing and h may differ
+in their last bits. For the forcing's floor at 512 x 512 x 64 (H200, 2026-12-22: ``measure_regions_cells`` 196 us of
+the forcing's 0.49 ms, 7.3x its floor; 8.8 us at 120 x 120 x 18), at the cost of the tiles' extra work (compiled
+for sm_90 here their kernel takes 96 registers a thread with it, 80 without; the A/B's ``regtiles`` and
+``regtiles80``). The profile then charges that work to the lifting (``bench._STAGE_OF_KERNEL``)."""
 _COARSE_TILE_REGISTERS = None
 """``cuda_max_registers`` of the coarse tiles' kernel (None: the compiler's choice)."""
 
@@ -601,7 +611,7 @@ class PoissonSafetyFunction:
         self._coarse_tiles = min(_COARSE_TILE_LEVELS["cuda" if dev.is_cuda else "cpu"], len(self._levels) - 1)
         self._coarse_tiles_scratch = None
         if self._coarse_tiles:
-            kpois.coarse_tiles_kernel(self._coarse_tiles, _COARSE_TILE_REGISTERS)  # the kernel exists from here on
+            kpois.coarse_tiles_kernel(self._coarse_tiles, _COARSE_TILE_REGISTERS, _REGIONS_IN_TILES)  # exists from here
             # the CPU's region (CUDA's is in shared memory)
             cells = 1 if dev.is_cuda else kpois.coarse_tiles_cells(self._coarse_tiles)
             self._coarse_tiles_scratch = wp.zeros(cells, dtype=float, device=dev)
@@ -700,6 +710,11 @@ class PoissonSafetyFunction:
         # Per-block partial sums of the region statistics (CUDA), summed in a fixed order (reduce_region_stats).
         self._region_blocks = _reduce_blocks(dev, nx * ny, n * K)
         self._region_parts = wp.zeros(n * K * self._region_blocks * 6 if dev.is_cuda else 1, dtype=float, device=dev)
+        # ... or the coarse tiles' partials, one a tile (_REGIONS_IN_TILES)
+        self._regions_in_tiles = bool(self._coarse_tiles and _REGIONS_IN_TILES)
+        self._tile_count = -(-ny // kpois.SIGN_WORD_BITS) * -(-nx // kpois.SIGN_WORD_BITS)
+        self._tile_region_parts = wp.zeros(n * K * self._tile_count * 6 if self._regions_in_tiles else 1, dtype=float,
+                                           device=dev)
         self._forcing = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
         self._forcing_prev = wp.zeros((n, K, 2), dtype=wp.float64, device=dev)
         self._dirichlet = wp.zeros((n, K), dtype=int, device=dev)
@@ -804,6 +819,7 @@ class PoissonSafetyFunction:
         # No shard runs the coarse tiles: Warp's CPU tile kernels keep their shared storage behind one static pointer
         # (not thread-local), so two threads in tile kernels at once corrupt each other's.
         self._coarse_tiles, self._coarse_tiles_scratch = 0, None
+        self._regions_in_tiles, self._tile_region_parts = False, None
         bounds = np.linspace(0, K, threads + 1).round().astype(int)
         shards = []
         for k0, k1 in zip(bounds[:-1], bounds[1:]):
@@ -1206,11 +1222,10 @@ class PoissonSafetyFunction:
         walks_bits = len(self._levels) > 1 and bits_from <= 2 << (len(self._levels) - 2)  # a coarse level walks them
         if tiles:  # levels 1..tiles (and the bits) by coarse tiles; a level past them is given for none (not read)
             outs = [a for lev in (self._levels[min(li, tiles)] for li in (1, 2, 3)) for a in (lev.phi, lev.arms)]
-            side = kpois.SIGN_WORD_BITS
-            wp.launch_tiled(kpois.coarse_tiles_kernel(tiles, _COARSE_TILE_REGISTERS),
-                            dim=(n, K, -(-ny // side) * -(-nx // side)),
-                            block_dim=_COARSE_TILE_BLOCK_DIM, device=dev,
-                            inputs=[bound, phi, int(walks_bits), self._coarse_tiles_scratch], outputs=[bits, *outs])
+            wp.launch_tiled(kpois.coarse_tiles_kernel(tiles, _COARSE_TILE_REGISTERS, self._regions_in_tiles),
+                            dim=(n, K, self._tile_count), block_dim=_COARSE_TILE_BLOCK_DIM, device=dev,
+                            inputs=[bound, phi, int(walks_bits), self._coarse_tiles_scratch, res],
+                            outputs=[self._tile_region_parts, bits, *outs])
         elif walks_bits:
             if self._cpu_rows:  # C++ slices
                 wp.launch(kpois.sign_bits_slices, dim=(n, K), device=dev, inputs=[phi], outputs=[bits])
@@ -1254,7 +1269,10 @@ class PoissonSafetyFunction:
         if not dev.is_cuda:
             wp.launch(kpois.list_off_mask, dim=(n, K), device=dev, inputs=[self._levels[0].regular],
                       outputs=[self._off_cells, self._off_count])
-        if dev.is_cuda:
+        if self._regions_in_tiles and tiles:  # the tiles' partials (the shards run no tiles)
+            wp.launch_tiled(kpois.reduce_region_stats, dim=(n, K), block_dim=_BLOCK_DIM, device=dev,
+                            inputs=[K, self._tile_count, self._tile_region_parts], outputs=[self._stats.flatten()])
+        elif dev.is_cuda:
             blocks = self._region_blocks
             wp.launch_tiled(kpois.measure_regions_cells, dim=(n, K, blocks), block_dim=_BLOCK_DIM,
                             device=dev, inputs=[res, blocks, phi], outputs=[self._region_parts])
