@@ -15,6 +15,8 @@ Variants of the committed code, switched at run time through module knobs (no fi
   regtiles   the region statistics from the coarse tiles' blocks instead of a measure_regions_cells launch
              (poisson._REGIONS_IN_TILES; compiled for sm_90 the tiles' kernel takes 96 registers a thread with them,
              80 without); regtiles80: under a cap of 80 (poisson._COARSE_TILE_REGISTERS)
+  maptiles   the mapping's fused update by 16 x 16 tiles in shared memory (mapping._TILED_CONVOLUTION; 64
+             registers, 5.9 KB of shared memory a block at radius 4, sm_90 here)
   scatter512, scatter8192  the lifting's boundary sweep with 512 / 8192 threads a (world, slice, box row) instead
              of 2048 (poisson._SCATTER_LANES; its launch is sized on the host for any boundary count)
   coarse4    the coarsest level's former fixed 4 SOR sweeps (2026-12-13 12:50 UTC to 2026-12-22; the default since:
@@ -123,6 +125,7 @@ VARIANTS = {"default": {},
             "unheld": {"_BLOCK_HELD_SWEEPS": False},
             "regtiles": {"_REGIONS_IN_TILES": True},
             "scatter512": {"_SCATTER_LANES": 512}, "scatter8192": {"_SCATTER_LANES": 8192},
+            "maptiles": {"mapping._TILED_CONVOLUTION": {"cuda": True, "cpu": False}},
             "regtiles80": {"_REGIONS_IN_TILES": True, "_COARSE_TILE_REGISTERS": 80},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},

@@ -283,3 +283,114 @@ def update_cells_stamped(
     convolved_out[world, iy, ix] = m_bar
     cell_update(model, m0, m_bar, gamma, occupancy, shift[world], reset[world], dt[world], gamma_out, occupancy_out,
                 world, iy, ix)
+
+
+# M_bar and the confidence update by tiles: each block a MAP_TILE x MAP_TILE tile of cells, its region's M0 (the
+# tile and a halo of the kernel's radius) and the x pass of the region's rows in shared memory, so a cell's (2r + 1)^2
+# stamp loads of ``update_cells_stamped`` become 2 (2r + 1) reads of shared memory. The same additions in the same
+# order: the same maps bit for bit.
+
+MAP_TILE = 16
+"""Cells a side of ``update_cells_tiled_kernel``'s tiles."""
+_TILED_UPDATE_KERNELS = {}
+
+
+def update_cells_tiled_cells(radius: int) -> int:
+    """4-byte words of an ``update_cells_tiled_kernel(radius)`` block's shared region: M0 of the tile and its halo,
+    then the x pass of each of its rows."""
+    side = MAP_TILE + 2 * int(radius)
+    return side * side + side * MAP_TILE
+
+
+def update_cells_tiled_kernel(radius: int):
+    """``update_cells_stamped`` by tiles (see above) for a Gaussian of ``radius`` cells (``weights`` of 2 radius + 1
+    taps). Launch with ``wp.launch_tiled`` over [world, ceil(ny / MAP_TILE) ceil(nx / MAP_TILE)] (tiles row-major);
+    ``scratch``: ``update_cells_tiled_cells(radius)`` floats, the region on the CPU (Warp runs a block as one thread
+    there; CUDA uses shared memory and never reads it). Cached per radius."""
+    from .poisson import block_barrier  # (the kernels' one block barrier)
+
+    R = int(radius)
+    if R in _TILED_UPDATE_KERNELS:
+        return _TILED_UPDATE_KERNELS[R]
+    if R < 0:
+        raise ValueError(f"update_cells_tiled_kernel: radius must be >= 0, got {radius}")
+    SIDE = MAP_TILE + 2 * R
+    M0 = SIDE * SIDE
+    WORDS = update_cells_tiled_cells(R)
+    snippet = (f"#if defined(__CUDA_ARCH__)\n    __shared__ float region[{WORDS}];\n    return (uint64_t)region;\n"
+               f"#else\n    return (uint64_t)fallback.data;\n#endif\n")
+
+    @wp.func_native(snippet)
+    def region_ptr(fallback: wp.array(dtype=float)) -> wp.uint64:
+        """The block's region: shared memory on CUDA, ``fallback`` on the CPU."""
+        ...
+
+    @wp.kernel(module="unique", enable_backward=False)
+    def update_cells_tiled(
+        # Model:
+        model: ConfidenceModel,
+        weights: wp.array(dtype=float),
+        # Data in:
+        stamp: wp.array3d(dtype=int),
+        frame_stamp: wp.array(dtype=int),
+        gamma: wp.array3d(dtype=float),
+        occupancy: wp.array3d(dtype=float),
+        shift: wp.array(dtype=wp.vec2i),
+        reset: wp.array(dtype=int),
+        dt: wp.array(dtype=float),
+        scratch: wp.array(dtype=float),
+        # Data out:
+        point_map_out: wp.array3d(dtype=float),
+        convolved_out: wp.array3d(dtype=float),
+        gamma_out: wp.array3d(dtype=float),
+        occupancy_out: wp.array3d(dtype=float),
+    ):
+        world, t, lane = wp.tid()
+        bd = wp.block_dim()
+        ny = stamp.shape[1]
+        nx = stamp.shape[2]
+        ntx = (nx + MAP_TILE - 1) // MAP_TILE
+        ty = t // ntx
+        y0 = ty * MAP_TILE
+        x0 = (t - ty * ntx) * MAP_TILE
+        region = wp.array(ptr=region_ptr(scratch), shape=(WORDS,), dtype=float)
+        flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
+        f = frame_stamp[world]
+        for c in range(lane, M0, bd):  # M0 of the region, 0 outside the window
+            ry = c // SIDE
+            gy = y0 - R + ry
+            gx = x0 - R + c - ry * SIDE
+            v = float(0.0)
+            if gx >= 0 and gy >= 0 and gx < nx and gy < ny:
+                if stamp[world, gy, gx] == f:
+                    v = 1.0
+            region[c] = v
+        block_barrier(flag)
+        for c in range(lane, SIDE * MAP_TILE, bd):  # stamped_row_sum of each region row's tile columns
+            ry = c // MAP_TILE
+            cx = c - ry * MAP_TILE
+            acc = float(0.0)
+            for d in range(2 * R + 1):
+                if region[ry * SIDE + cx + d] == 1.0:
+                    acc += weights[d]
+            region[M0 + c] = acc
+        block_barrier(flag)
+        for c in range(lane, MAP_TILE * MAP_TILE, bd):
+            cy = c // MAP_TILE
+            cx = c - cy * MAP_TILE
+            iy = y0 + cy
+            ix = x0 + cx
+            if iy < ny and ix < nx:
+                m_bar = float(0.0)
+                for d in range(2 * R + 1):
+                    jy = iy + d - R
+                    if jy >= 0 and jy < ny:
+                        m_bar += weights[d] * region[M0 + (cy + d) * MAP_TILE + cx]
+                m0 = region[(cy + R) * SIDE + cx + R]
+                point_map_out[world, iy, ix] = m0
+                convolved_out[world, iy, ix] = m_bar
+                cell_update(model, m0, m_bar, gamma, occupancy, shift[world], reset[world], dt[world], gamma_out,
+                            occupancy_out, world, iy, ix)
+
+    _TILED_UPDATE_KERNELS[R] = update_cells_tiled
+    return update_cells_tiled

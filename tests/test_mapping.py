@@ -448,9 +448,10 @@ def test_a_held_frame_keeps_the_map_for_every_method(device, method):
 
 @pytest.mark.parametrize("method", ["custom", "standard", "naive"])
 def test_fused_convolution_gives_the_two_launch_maps(device, monkeypatch, method):
-    """M_bar's two passes and the confidence update in one launch (``update_cells_stamped``, CUDA's form) and in
-    two (``convolve_rows_stamped`` + ``update_cells``, the CPU's): the same M0, M_bar, Gamma and M_hat bits, frame
-    by frame, over a moving window (rolling shifts), a held frame and a reset."""
+    """M_bar's two passes and the confidence update in one launch (``update_cells_stamped``, CUDA's form), in
+    two (``convolve_rows_stamped`` + ``update_cells``, the CPU's) and by tiles (``update_cells_tiled_kernel``,
+    ``_TILED_CONVOLUTION``; 16 x 16 tiles that do not divide the window): the same M0, M_bar, Gamma and M_hat bits,
+    frame by frame, over a moving window (rolling shifts), a held frame and a reset."""
     import layered_safety.mapping as M
 
     cfg = MapConfig(size_cells=(44, 36), resolution=0.05, method=method, kernel_radius=3, kernel_sigma=1.5)
@@ -459,9 +460,11 @@ def test_fused_convolution_gives_the_two_launch_maps(device, monkeypatch, method
                              Cylinder((-1.16, 0.5), 0.08, 1.0), Cylinder((0.2, 0.95), 0.08, 1.0),
                              Cylinder((-0.3, -0.96), 0.08, 1.0)), spheres=(Sphere((-0.4, -0.5, 0.15), 0.15),))
     runs = []
-    for fused in (False, True):
+    for fused, tiled in ((False, False), (True, False), (True, True)):
         monkeypatch.setattr(M, "_FUSED_CONVOLUTION", {"cuda": fused, "cpu": fused})
+        monkeypatch.setattr(M, "_TILED_CONVOLUTION", {"cuda": tiled, "cpu": tiled})
         mapper = OccupancyMapper(cfg, device=device, nworld=2)
+        assert (mapper._tiled is not None) == tiled
         rng = np.random.default_rng(21)
         frames = []
         for k in range(7):
@@ -475,9 +478,10 @@ def test_fused_convolution_gives_the_two_launch_maps(device, monkeypatch, method
             frames.append([(m.point_map.numpy().copy(), m.convolved.numpy().copy(), m.confidence.numpy().copy(),
                             m.occupancy.numpy().copy()) for m in out])
         runs.append(frames)
-    for fa, fb in zip(*runs):
-        for wa, wb in zip(fa, fb):
-            for a, b in zip(wa, wb):
-                np.testing.assert_array_equal(a, b)
+    for run in runs[1:]:
+        for fa, fb in zip(runs[0], run):
+            for wa, wb in zip(fa, fb):
+                for a, b in zip(wa, wb):
+                    np.testing.assert_array_equal(a, b)
     m0 = runs[0][0][0][0]  # the first frame, the window centred on the origin
     assert runs[0][3][0][3].sum() > 0 and all(m0[e].any() for e in (np.s_[:, 0], np.s_[:, -1], np.s_[0], np.s_[-1]))

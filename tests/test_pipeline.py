@@ -209,8 +209,8 @@ def test_stage_profile_names_the_stage_of_every_kernel_of_a_frame():
     stages = {name: _stage_of(k.key) for name, k in kernels.items()}
     factories = [kp.coarse_tiles_kernel(levels) for levels in (1, 2, 3)]
     factories += [kp.slice_vcycle_kernel(30, 30, 2, 256, True, True), kp.grid_vcycle_kernel(8, 8, 2, 256),
-                  kp.tile_smoother_kernel(1), kp.packed_tile_kernel(1, 32)]
-    assert [_stage_of(k.key) for k in factories] == ["lifting"] * 3 + ["solve"] * 4
+                  kp.tile_smoother_kernel(1), kp.packed_tile_kernel(1, 32), km.update_cells_tiled_kernel(3)]
+    assert [_stage_of(k.key) for k in factories] == ["lifting"] * 3 + ["solve"] * 4 + ["mapping"]
     expected = {"coarsen_clearance": "lifting", "sign_bits": "lifting", "coarse_arms_tiled": "lifting",
                 "footprint_table": "lifting", "reduce_region_stats": "forcing", "measure_regions_cells": "forcing",
                 "check_convergence": "solve", "reduce_check_convergence": "solve", "residual_norms_cells": "solve",

@@ -35,6 +35,14 @@ _FUSED_CONVOLUTION = {"cuda": True, "cpu": False}
 each cell sums its rows' x passes from the frame stamps itself, (2r + 1)^2 loads a cell) instead of two
 (``convolve_rows_stamped``, then ``update_cells``: 2 (2r + 1)). The same maps, bit for bit; the GPU saves a
 launch, the CPU's one thread would pay for the loads."""
+_TILED_BLOCK_DIM = 256
+"""Threads a block of the update by tiles (``_TILED_CONVOLUTION``): one a cell of its 16 x 16 tile."""
+_TILED_CONVOLUTION = {"cuda": False, "cpu": False}
+"""By device kind, opt-in, not yet run on a GPU: the fused update by tiles (``kernels.mapping.update_cells_tiled_kernel``:
+a block a 16 x 16 tile, its region's M0 and rows' x pass in shared memory, 2 (2r + 1) shared reads a cell instead of
+``update_cells_stamped``'s (2r + 1)^2 stamp loads; the same maps bit for bit, tested). For the mapping's floor on
+CUDA: ``update_cells_stamped`` is 33 us of the mapping's 38 us at 512 x 512 (H200, 2026-12-22), 15.5 us at
+120 x 120."""
 
 
 def confidence_model(cfg: MapConfig) -> kmap.ConfidenceModel:
@@ -166,6 +174,12 @@ class OccupancyMapper:
         shape = (n, cfg.ny, cfg.nx)
         self._weights = wp.array(gaussian_kernel_1d(cfg.kernel_radius, cfg.kernel_sigma), dtype=float, device=dev)
         self._model = confidence_model(cfg)
+        self._tiled = None  # (kernel, tiles, scratch) of the update by tiles (_TILED_CONVOLUTION)
+        if _TILED_CONVOLUTION["cuda" if dev.is_cuda else "cpu"]:
+            tiles = -(-cfg.ny // kmap.MAP_TILE) * -(-cfg.nx // kmap.MAP_TILE)
+            words = 1 if dev.is_cuda else kmap.update_cells_tiled_cells(cfg.kernel_radius)  # the CPU's region
+            self._tiled = (kmap.update_cells_tiled_kernel(cfg.kernel_radius), tiles,
+                           wp.zeros(words, dtype=float, device=dev))
         self._stamp = wp.full(shape, -1, dtype=int, device=dev)
         self._point_map = wp.zeros(shape, dtype=float, device=dev)
         self._rows = wp.zeros(shape, dtype=float, device=dev)
@@ -425,6 +439,8 @@ class OccupancyMapper:
         cur = self._cur
         if self._graphs[cur] is None:
             wp.load_module(kmap, device=self.device)  # compile before capture, without running a frame
+            if self._tiled is not None:
+                wp.load_module(self._tiled[0].module, device=self.device)
             with wp.ScopedCapture(device=self.device, force_module_load=False) as capture:
                 self._launch()
             self._graphs[cur] = capture.graph
@@ -446,6 +462,12 @@ class OccupancyMapper:
                       outputs=[self._stamp, self._kept])
         model = [self._model, self._weights]
         state = [self._gammas[src], self._occupancies[src], self._shift, self._reset, self._dt]
+        if self._tiled is not None:
+            kernel, tiles, scratch = self._tiled
+            wp.launch_tiled(kernel, dim=(n, tiles), block_dim=_TILED_BLOCK_DIM, device=dev,
+                            inputs=[*model, self._stamp, self._frame_stamp, *state, scratch],
+                            outputs=[self._point_map, self._convolved, self._gammas[dst], self._occupancies[dst]])
+            return
         if _FUSED_CONVOLUTION["cuda" if dev.is_cuda else "cpu"]:
             wp.launch(kmap.update_cells_stamped, dim=grid, device=dev,
                       inputs=[*model, self._stamp, self._frame_stamp, *state],
