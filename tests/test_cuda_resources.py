@@ -147,3 +147,26 @@ def test_block_vcycle_in_shared_memory_fits_its_block(tmp_path):
         r = forward_resources(kp.slice_vcycle_kernel(nx, nx, levels, P._SLICE_BLOCK_DIM, True), tmp_path)
         assert 16 * sum((nx >> lev) ** 2 for lev in range(levels)) <= r["shared"] <= STATIC_SHARED, r
     assert not kp.block_shared_fits(48, 48, 4, P._SLICE_BLOCK_DIM)
+
+
+@pytest.mark.parametrize("regions", [False, True])
+def test_coarse_tiles_fit_their_block(tmp_path, regions):
+    """The coarse tiles (the default on CUDA, 3 levels; with the region statistics, ``_REGIONS_IN_TILES``, opt-in):
+    their region in static shared memory within 48 KB, and their registers for ``_COARSE_TILE_BLOCK_DIM`` threads
+    within an SM's 65536 (96 with the statistics and 80 without, 2026-12-22)."""
+    r = forward_resources(kp.coarse_tiles_kernel(3, P._COARSE_TILE_REGISTERS, regions), tmp_path)
+    assert 4 * kp.coarse_tiles_cells(3) <= r["shared"] <= STATIC_SHARED, r
+    assert r["registers"] * P._COARSE_TILE_BLOCK_DIM <= REGISTERS_PER_SM, r
+
+
+def test_mapping_tiles_fit_their_block(tmp_path):
+    """The mapping's update by tiles (``mapping._TILED_CONVOLUTION``, opt-in) at the default radius: its region in
+    static shared memory within 48 KB, its registers for ``_TILED_BLOCK_DIM`` threads within an SM's 65536."""
+    import layered_safety.mapping as M
+    from layered_safety import MapConfig
+    from layered_safety.kernels import mapping as km
+
+    radius = MapConfig().kernel_radius
+    r = forward_resources(km.update_cells_tiled_kernel(radius), tmp_path)
+    assert 4 * km.update_cells_tiled_cells(radius) <= r["shared"] <= STATIC_SHARED, r
+    assert r["registers"] * M._TILED_BLOCK_DIM <= REGISTERS_PER_SM, r
