@@ -307,7 +307,7 @@ def update_cells_tiled_kernel(radius: int):
     taps). Launch with ``wp.launch_tiled`` over [world, ceil(ny / MAP_TILE) ceil(nx / MAP_TILE)] (tiles row-major);
     ``scratch``: ``update_cells_tiled_cells(radius)`` floats, the region on the CPU (Warp runs a block as one thread
     there; CUDA uses shared memory and never reads it). Cached per radius."""
-    from .poisson import block_barrier  # (the kernels' one block barrier)
+    from .poisson import block_barrier, tile_of  # (the kernels' one block barrier and tile order)
 
     R = int(radius)
     if R in _TILED_UPDATE_KERNELS:
@@ -349,10 +349,9 @@ def update_cells_tiled_kernel(radius: int):
         bd = wp.block_dim()
         ny = stamp.shape[1]
         nx = stamp.shape[2]
-        ntx = (nx + MAP_TILE - 1) // MAP_TILE
-        ty = t // ntx
+        ty, tx = tile_of(t, nx, MAP_TILE)
         y0 = ty * MAP_TILE
-        x0 = (t - ty * ntx) * MAP_TILE
+        x0 = tx * MAP_TILE
         region = wp.array(ptr=region_ptr(scratch), shape=(WORDS,), dtype=float)
         flag = wp.tile_zeros(shape=1, dtype=int, storage="shared")
         f = frame_stamp[world]

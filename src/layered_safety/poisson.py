@@ -143,7 +143,7 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   (``kernels.poisson.CAPPED_REGISTERS``), so an SM holds enough threads to hide the plain cells' loads. Both
   devices smooth with V(1,1) on the finest level and V(2,2) below it (``PoissonConfig.pre_smooth`` /
   ``post_smooth`` / ``coarse_pre_smooth`` / ``coarse_post_smooth`` None; CUDA had V(1,1) everywhere until
-  2026-12-22, which took up to 28 V-cycles on structured maps).
+  2026-12-22, which took up to 23 V-cycles on structured maps on an H100, 28 on the CPU).
 
 The convergence loop is a ``wp.capture_while`` on a device flag (checked on the host each V-cycle on the CPU).
 
@@ -324,7 +324,8 @@ in shared memory), and ``reduce_region_stats`` sums the tiles' partials, instead
 over the finest phi (CUDA; the CPU's row kernel ``measure_regions`` where it runs the tiles, in tests). The same
 statistics up to the order of their float32 sums (tested against the row kernel), so the forcing and h may differ
 in their last bits. For the forcing's floor at 512 x 512 x 64 (H200, 2026-12-22: ``measure_regions_cells`` 196 us of
-the forcing's 0.49 ms, 7.3x its floor; 8.8 us at 120 x 120 x 18), at the cost of the tiles' extra work (compiled
+the forcing's stage, 0.49 ms and 7.3x its floor at 512^2 on an H100 the same day; 8.8 us at 120 x 120 x 18 on the
+H200), at the cost of the tiles' extra work (compiled
 for sm_90 here their kernel takes 96 registers a thread with it, 80 without; the A/B's ``regtiles`` and
 ``regtiles80``). The profile then charges that work to the lifting (``bench._STAGE_OF_KERNEL``)."""
 _COARSE_TILE_REGISTERS = None
@@ -610,8 +611,9 @@ class PoissonSafetyFunction:
         # bits are of the tiles' words (a word past a line's end stays 0 from here).
         self._coarse_tiles = min(_COARSE_TILE_LEVELS["cuda" if dev.is_cuda else "cpu"], len(self._levels) - 1)
         self._coarse_tiles_scratch = None
-        if self._coarse_tiles:
-            kpois.coarse_tiles_kernel(self._coarse_tiles, _COARSE_TILE_REGISTERS, _REGIONS_IN_TILES)  # exists from here
+        self._regions_in_tiles = bool(self._coarse_tiles and _REGIONS_IN_TILES)  # their region statistics too
+        if self._coarse_tiles:  # the kernel exists from here on
+            kpois.coarse_tiles_kernel(self._coarse_tiles, _COARSE_TILE_REGISTERS, self._regions_in_tiles)
             # the CPU's region (CUDA's is in shared memory)
             cells = 1 if dev.is_cuda else kpois.coarse_tiles_cells(self._coarse_tiles)
             self._coarse_tiles_scratch = wp.zeros(cells, dtype=float, device=dev)
@@ -680,13 +682,9 @@ class PoissonSafetyFunction:
         self._no_packed = (wp.zeros((1, 1, 1), dtype=wp.vec4d, device=dev), wp.zeros((1, 1, 1), dtype=wp.float64,
                                                                                       device=dev))
         if self._packed_tile:
-            coarse_min = _PACKED_TILE_MIN_COARSE_CELLS
-            coarse_min = _PACKED_TILE_MIN_CELLS if coarse_min is None else coarse_min
             # (a level whose sweeps need a tile region larger than shared memory keeps its per-cell launches)
-            self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1]) if lev.packed is not None
-                                  and lev.nx * lev.ny >= (coarse_min if li else _PACKED_TILE_MIN_CELLS)
-                                  and all(kpois.packed_tile_fits(sw, self._packed_tile, _PACKED_TILE_BLOCK_DIM)
-                                          for sw in self._smoothing(li))}
+            self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1])
+                                  if lev.packed is not None and self._packed_tile_serves(li, self._packed_tile)}
             if not self._tiled_levels:
                 self._packed_tile = 0
         if self._tiled_levels:
@@ -711,7 +709,6 @@ class PoissonSafetyFunction:
         self._region_blocks = _reduce_blocks(dev, nx * ny, n * K)
         self._region_parts = wp.zeros(n * K * self._region_blocks * 6 if dev.is_cuda else 1, dtype=float, device=dev)
         # ... or the coarse tiles' partials, one a tile (_REGIONS_IN_TILES)
-        self._regions_in_tiles = bool(self._coarse_tiles and _REGIONS_IN_TILES)
         self._tile_count = -(-ny // kpois.SIGN_WORD_BITS) * -(-nx // kpois.SIGN_WORD_BITS)
         self._tile_region_parts = wp.zeros(n * K * self._tile_count * 6 if self._regions_in_tiles else 1, dtype=float,
                                            device=dev)
@@ -1269,7 +1266,7 @@ class PoissonSafetyFunction:
         if not dev.is_cuda:
             wp.launch(kpois.list_off_mask, dim=(n, K), device=dev, inputs=[self._levels[0].regular],
                       outputs=[self._off_cells, self._off_count])
-        if self._regions_in_tiles and tiles:  # the tiles' partials (the shards run no tiles)
+        if self._regions_in_tiles:  # the tiles' partials (never in the shards, which run no tiles)
             wp.launch_tiled(kpois.reduce_region_stats, dim=(n, K), block_dim=_BLOCK_DIM, device=dev,
                             inputs=[K, self._tile_count, self._tile_region_parts], outputs=[self._stats.flatten()])
         elif dev.is_cuda:
@@ -1463,6 +1460,18 @@ class PoissonSafetyFunction:
         ``coarse_pre_smooth`` / ``coarse_post_smooth`` below it."""
         cfg = self.config
         return (cfg.pre_smooth, cfg.post_smooth) if li == 0 else (cfg.coarse_pre_smooth, cfg.coarse_post_smooth)
+
+    def _packed_tile_serves(self, li: int, tile: int) -> bool:
+        """Whether packed tiles of ``tile`` cells a side (0: none) smooth level ``li`` where its rows are packed (see
+        ``_PACKED_TILES``): from ``_PACKED_TILE_MIN_CELLS`` cells a slice on the finest level and
+        ``_PACKED_TILE_MIN_COARSE_CELLS`` below it, where each of its smoothing steps' sweeps fits a tile's shared
+        memory (else the level keeps its per-cell launches)."""
+        lev = self._levels[li]
+        least = _PACKED_TILE_MIN_CELLS
+        if li and _PACKED_TILE_MIN_COARSE_CELLS is not None:
+            least = _PACKED_TILE_MIN_COARSE_CELLS
+        return bool(tile) and lev.nx * lev.ny >= least and all(
+            kpois.packed_tile_fits(sw, tile, _PACKED_TILE_BLOCK_DIM) for sw in self._smoothing(li))
 
     def _slice_vcycle_from(self, li: int) -> bool:
         """Whether the CPU's V-cycle from level ``li`` down is ``_slice_vcycle``'s one launch (``_CPU_SLICE_VCYCLE``:
