@@ -41,8 +41,8 @@ _TILED_CONVOLUTION = {"cuda": False, "cpu": False}
 """By device kind, opt-in, not yet run on a GPU: the fused update by tiles (``kernels.mapping.update_cells_tiled_kernel``:
 a block a 16 x 16 tile, its region's M0 and rows' x pass in shared memory, 2 (2r + 1) shared reads a cell instead of
 ``update_cells_stamped``'s (2r + 1)^2 stamp loads; the same maps bit for bit, tested). For the mapping's floor on
-CUDA: ``update_cells_stamped`` is 33 us of the mapping's 38 us at 512 x 512 (H200, 2026-12-22), 15.5 us at
-120 x 120."""
+CUDA: ``update_cells_stamped`` takes 33 us at 512 x 512 and 15.5 us at 120 x 120 (H200 profile, 2026-12-22), where
+the whole mapping stage took 38 / 20 us on an H100 the same day."""
 
 
 def confidence_model(cfg: MapConfig) -> kmap.ConfidenceModel:
