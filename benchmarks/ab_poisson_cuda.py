@@ -12,13 +12,21 @@ Variants of the committed code, switched at run time through module knobs (no fi
   held, unheld  the block V-cycle's sweeps of a level in a row (the coarsest level's, and the block levels' 2 + 2)
              with each thread's rows held in registers / read every pass (poisson._BLOCK_HELD_SWEEPS; default:
              held since 2026-12-22, so ``held`` is the default)
-  regtiles   the region statistics from the coarse tiles' blocks instead of a measure_regions_cells launch
-             (poisson._REGIONS_IN_TILES; compiled for sm_90 the tiles' kernel takes 96 registers a thread with them,
-             80 without); regtiles80: under a cap of 80 (poisson._COARSE_TILE_REGISTERS)
-  maptiles   the mapping's fused update by 16 x 16 tiles in shared memory (mapping._TILED_CONVOLUTION; 64
-             registers, 5.9 KB of shared memory a block at radius 4, sm_90 here)
-  scatter512, scatter8192  the lifting's boundary sweep with 512 / 8192 threads a (world, slice, box row) instead
-             of 2048 (poisson._SCATTER_LANES; its launch is sized on the host for any boundary count)
+  noregtiles the region statistics by a measure_regions_cells launch instead of the coarse tiles' blocks
+             (poisson._REGIONS_IN_TILES, the default since 2026-12-22, with the tiles' cap of 80 registers,
+             poisson._COARSE_TILE_REGISTERS, which the kernel without them takes anyway); regtiles96: the statistics
+             in the tiles uncapped (96 registers on sm_90)
+  nomaptiles the mapping's fused update by update_cells_stamped instead of 16 x 16 tiles in shared memory
+             (mapping._TILED_CONVOLUTION, the default on CUDA since 2026-12-22)
+  scatter256, scatter1024, scatter2048, scatter8192  the lifting's boundary sweep with 256 / 1024 / 2048 / 8192
+             threads a (world, slice, box row) instead of 512 (poisson._SCATTER_LANES, 512 since 2026-12-22, 2048
+             before; its launch is sized on the host for any boundary count)
+  pts12, pts20, pts32  the levels below the finest whose packed tiles of 32 would give fewer blocks than the
+             SMs in tiles of 12 / 20 / 32 cells a side instead of 16 (poisson._PACKED_TILE_SMALL, since
+             2026-12-22: 120 x 120's 60 x 60 level, 256 x 256's 64 x 64); pts16b06, pts16b2: with that threshold at
+             0.6 / 2 blocks an SM (poisson._PACKED_TILE_SMALL_BLOCKS, default 1); ptsb128: 128 threads a block on
+             every tiled level (poisson._PACKED_TILE_BLOCK_DIM, default 256)
+  s18        the four as before 2026-12-22 (2048 lanes, update_cells_stamped, measure_regions_cells, tiles of 32)
   coarse4    the coarsest level's former fixed 4 SOR sweeps (2026-12-13 12:50 UTC to 2026-12-22; the default since:
              about half its side, poisson.coarsest_sweeps: 8 at 120^2, whose coarsest level is 15^2; 4 at 256^2
              and 512^2); coarse8: at least 8
@@ -123,10 +131,16 @@ VARIANTS = {"default": {},
             "coarse8": {"_COARSEST_SWEEPS_MIN": 8},
             "held": {"_BLOCK_HELD_SWEEPS": True},
             "unheld": {"_BLOCK_HELD_SWEEPS": False},
-            "regtiles": {"_REGIONS_IN_TILES": True},
-            "scatter512": {"_SCATTER_LANES": 512}, "scatter8192": {"_SCATTER_LANES": 8192},
-            "maptiles": {"mapping._TILED_CONVOLUTION": {"cuda": True, "cpu": False}},
-            "regtiles80": {"_REGIONS_IN_TILES": True, "_COARSE_TILE_REGISTERS": 80},
+            "noregtiles": {"_REGIONS_IN_TILES": False, "_COARSE_TILE_REGISTERS": None},
+            "regtiles96": {"_COARSE_TILE_REGISTERS": None},
+            "nomaptiles": {"mapping._TILED_CONVOLUTION": {"cuda": False, "cpu": False}},
+            **{f"scatter{lanes}": {"_SCATTER_LANES": lanes} for lanes in (256, 1024, 2048, 8192)},
+            **{f"pts{side}": {"_PACKED_TILE_SMALL": {"cuda": side or 32, "cpu": None}} for side in (12, 20, 32)},
+            "pts16b06": {"_PACKED_TILE_SMALL_BLOCKS": 0.6}, "pts16b2": {"_PACKED_TILE_SMALL_BLOCKS": 2.0},
+            "ptsb128": {"_PACKED_TILE_BLOCK_DIM": 128},
+            "s18": {"_REGIONS_IN_TILES": False, "_COARSE_TILE_REGISTERS": None, "_SCATTER_LANES": 2048,
+                    "mapping._TILED_CONVOLUTION": {"cuda": False, "cpu": False},
+                    "_PACKED_TILE_SMALL": {"cuda": 32, "cpu": None}},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},

@@ -51,13 +51,12 @@ def cuda_launches_per_cycle(psf) -> int:
     without a block level the coarsest level's sweeps 2 each; residual norms 1 (fused into the tile smoother's last
     launch where it runs, without GCR) and check_convergence 1; GCR 4 more."""
     n = 0
-    tile = P._PACKED_TILES["cuda"]
     # CUDA's block level (the first of at most _BLOCK_CELLS["cuda"] cells a slice)
     block = next((i for i, lev in enumerate(psf._levels) if lev.nx * lev.ny <= P._BLOCK_CELLS["cuda"]), None)
     bottom = len(psf._levels) - 1 if block is None else block
     for li, lev in enumerate(psf._levels[:bottom]):
         counts = psf._smoothing(li)
-        tiled = psf._packed_tile_serves(li, tile)  # (CUDA packs every per-cell level's rows)
+        tiled = psf._packed_tile_serves(li, P._PACKED_TILES["cuda"])  # (CUDA packs every per-cell level's rows)
         smoother = li == 0 and P._TILE_SMOOTHER in ("cuda", "always")
         n += 2 if tiled or smoother else 2 * sum(counts) + 2
     n += 1 if block is not None else 2 * psf._coarsest_sweeps

@@ -974,6 +974,7 @@ def test_packed_tiles_need_their_region_to_fit_shared_memory(device, monkeypatch
     assert kp.packed_tile_fits(2, 32, 256) and not kp.packed_tile_fits(3, 32, 256) and kp.packed_tile_fits(3, 16, 256)
     monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
     monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": 32, "cpu": 32})
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL", {"cuda": None, "cpu": None})  # tiles of 32 on every level
     for pre, post, tiled in ((2, 2, True), (3, 1, False), (1, 3, False)):
         psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(256, 256), resolution=RES), ls.Footprint.circle(0.0),
                                        ls.PoissonConfig(num_theta=1, pre_smooth=pre, post_smooth=post), device=device)
@@ -984,6 +985,39 @@ def test_packed_tiles_need_their_region_to_fit_shared_memory(device, monkeypatch
                                    ls.PoissonConfig(num_theta=1, pre_smooth=1, post_smooth=1, coarse_pre_smooth=3,
                                                     coarse_post_smooth=1), device=device)
     assert psf._packed_tile == 32 and psf._tiled_levels == {0}
+    # where the levels below the finest take smaller tiles, 3 sweeps fit them there
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL", {"cuda": 16, "cpu": 16})
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL_BLOCKS", 1e9)
+    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(256, 256), resolution=RES), ls.Footprint.circle(0.0),
+                                   ls.PoissonConfig(num_theta=1, pre_smooth=3, post_smooth=1), device=device)
+    assert psf._tile_sides == {1: 16, 2: 16}
+
+
+def test_small_packed_tiles_where_large_ones_leave_sms_idle(device, monkeypatch):
+    """A level below the finest takes ``_PACKED_TILE_SMALL``'s side where ``_PACKED_TILES``'s would launch fewer than
+    ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM (the CPU counts one SM), the finest level never; more worlds, more
+    blocks; the small side is the largest even one down to half of it that divides the level. 256 x 256 x 2,
+    tiles of 32: the 128^2 level 32 blocks a world, the 64^2 one 8; 240 x 240: tiles of 12 on its 120^2 and 60^2
+    levels; 200 x 136: tiles of 16 on its 100 x 68 level, which no even side from 16 down to 8 divides."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
+    monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": 32, "cpu": 32})
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL", {"cuda": 16, "cpu": 16})
+    sms = wp.get_device(device).sm_count if wp.get_device(device).is_cuda else 1
+    mc = ls.MapConfig(size_cells=(256, 256), resolution=RES)
+    for blocks, nworld, want in ((20, 1, {0: 32, 1: 32, 2: 16}), (20, 3, {0: 32, 1: 32, 2: 32}),
+                                 (1e9, 1, {0: 32, 1: 16, 2: 16})):
+        monkeypatch.setattr(P, "_PACKED_TILE_SMALL_BLOCKS", blocks / sms)
+        psf = ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.0), ls.PoissonConfig(num_theta=2), device=device,
+                                       nworld=nworld)
+        assert psf._tile_sides == want
+    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(240, 240), resolution=RES), ls.Footprint.circle(0.0),
+                                   ls.PoissonConfig(num_theta=2), device=device)
+    assert psf._tile_sides == {0: 32, 1: 12, 2: 12}
+    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(200, 136), resolution=RES), ls.Footprint.circle(0.0),
+                                   ls.PoissonConfig(num_theta=2), device=device)
+    assert psf._tile_sides == {0: 32, 1: 16}  # (its 50 x 34 level is below the tiles' 50^2 cells)
 
 
 def test_packed_tiles_serve_the_large_per_cell_levels_on_cuda(device):
@@ -1005,27 +1039,36 @@ def test_packed_tiles_serve_the_large_per_cell_levels_on_cuda(device):
     assert all((lev.u2 is not None) == (li in psf._tiled_levels) for li, lev in enumerate(psf._levels))
 
 
-@pytest.mark.parametrize("sweeps", [0, 1, 2])
-def test_packed_tiles_are_the_per_cell_launches(device, monkeypatch, sweeps):
+@pytest.mark.parametrize("sweeps,coarse_side", [(0, None), (1, None), (2, None), (2, 6)])
+def test_packed_tiles_are_the_per_cell_launches(device, monkeypatch, sweeps, coarse_side):
     """One packed-tile launch (``_packed_tiles``) against the launches it replaces, on every per-cell level of a
     frame's packed rows, from a rough random u and a random coarse correction, one world active and one not:
     pre-smoothing + restriction against ``_relax`` then ``_restrict``, prolongation + post-smoothing against
-    ``_prolong`` then ``_relax``; the inactive world's u comes back unchanged."""
+    ``_prolong`` then ``_relax``; the inactive world's u comes back unchanged. ``coarse_side``: the levels below
+    the finest with tiles of their own sides (``_PACKED_TILE_SMALL``)."""
     import layered_safety.poisson as P
 
     monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)
     monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
     monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": 8, "cpu": 8})
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL", {"cuda": coarse_side, "cpu": coarse_side})
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL_BLOCKS", 1e9 if coarse_side else 0)  # every level below the finest
     monkeypatch.setattr(P, "_PACKED_TILE_MIN_CELLS", 0)
     monkeypatch.setattr(P, "_PACKED_TILE_MIN_COARSE_CELLS", 0)
     mc = ls.MapConfig(size_cells=(72, 56), resolution=RES)
-    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, border="neumann"),
+    # (the CPU's scratch holds the largest region of the configured steps: with tiles of two sides, the finest
+    # level's region for ``sweeps`` may exceed it unless its own counts are ``sweeps``)
+    smoothing = {"pre_smooth": sweeps, "post_smooth": sweeps} if coarse_side else {}
+    psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1),
+                                   ls.PoissonConfig(num_theta=2, border="neumann", **smoothing),
                                    device=device, nworld=2)
     rng = np.random.default_rng(3)
     maps = np.stack([random_map(rng, 72, blobs=6)[:56, :72] for _ in range(2)]).astype(np.float32)
     psf.update_batch(maps, np.zeros((2, 2)), 0.0)
     psf._active.assign(np.array([1, 0], dtype=np.int32))
     assert psf._tiled_levels == {0, 1, 2}
+    # (the small side: 4 divides 36 x 28, nothing from 6 down to 3 divides 18 x 14)
+    assert psf._tile_sides == ({0: 8, 1: 4, 2: 6} if coarse_side else {0: 8, 1: 8, 2: 8})
     for li in range(psf._block_level):
         lev, coarse = psf._levels[li], psf._levels[li + 1]
         u0 = rng.standard_normal(lev.u.shape)
@@ -1040,7 +1083,7 @@ def test_packed_tiles_are_the_per_cell_launches(device, monkeypatch, sweeps):
         coarse.u.assign(e0)
         coarse.rhs.zero_()
         lev.u2.zero_()
-        psf._packed_tiles(lev, sweeps, lev.u, lev.u2, coarse, restrict=True)
+        psf._packed_tiles(li, sweeps, lev.u, lev.u2, restrict=True)
         got = (lev.u2.numpy(), coarse.rhs.numpy(), coarse.u.numpy())
         for a, b in zip(want, got):
             np.testing.assert_array_equal(a, b)
@@ -1055,7 +1098,7 @@ def test_packed_tiles_are_the_per_cell_launches(device, monkeypatch, sweeps):
         want = lev.u.numpy().copy()
         lev.u.zero_()
         lev.u2.assign(u0)
-        psf._packed_tiles(lev, sweeps, lev.u2, lev.u, coarse, restrict=False)
+        psf._packed_tiles(li, sweeps, lev.u2, lev.u, restrict=False)
         np.testing.assert_array_equal(lev.u.numpy(), want)
         np.testing.assert_array_equal(want[1], u0[1])
 
@@ -2131,6 +2174,9 @@ def test_coarse_tiles_of_a_whole_solve(device, monkeypatch):
     import layered_safety.poisson as P
 
     cpu = not wp.get_device(device).is_cuda
+    # (the region statistics from the tiles, ``_REGIONS_IN_TILES``, differ from the row kernels' in the order of their
+    # float32 sums, so h only to rounding: their own test below)
+    monkeypatch.setattr(P, "_REGIONS_IN_TILES", False)
     for size in ((128, 96), (24, 40)):
         mc = ls.MapConfig(size_cells=size, resolution=RES)
         runs = []

@@ -37,12 +37,14 @@ each cell sums its rows' x passes from the frame stamps itself, (2r + 1)^2 loads
 launch, the CPU's one thread would pay for the loads."""
 _TILED_BLOCK_DIM = 256
 """Threads a block of the update by tiles (``_TILED_CONVOLUTION``): one a cell of its 16 x 16 tile."""
-_TILED_CONVOLUTION = {"cuda": False, "cpu": False}
-"""By device kind, opt-in, not yet run on a GPU: the fused update by tiles (``kernels.mapping.update_cells_tiled_kernel``:
-a block a 16 x 16 tile, its region's M0 and rows' x pass in shared memory, 2 (2r + 1) shared reads a cell instead of
-``update_cells_stamped``'s (2r + 1)^2 stamp loads; the same maps bit for bit, tested). For the mapping's floor on
-CUDA: ``update_cells_stamped`` takes 33 us at 512 x 512 and 15.5 us at 120 x 120 (H200 profile, 2026-12-22), where
-the whole mapping stage took 38 / 20 us on an H100 the same day."""
+_TILED_CONVOLUTION = {"cuda": True, "cpu": False}
+"""By device kind: the fused update by tiles (``kernels.mapping.update_cells_tiled_kernel``: a block a 16 x 16 tile, its
+region's M0 and rows' x pass in shared memory, 2 (2r + 1) shared reads a cell instead of ``update_cells_stamped``'s
+(2r + 1)^2 stamp loads; the same maps bit for bit, tested). The default on CUDA since 2026-12-22 (H100, frame graph
+of the whole pipeline against ``update_cells_stamped`` in one run: 0.885 against 0.897 / 0.898 ms at 120 x 120 x 18,
+2.714 / 2.715 against 2.724 / 2.725 ms at 256 x 256 x 32, 13.14 against 13.16 / 13.17 ms at 512 x 512 x 64; the
+stamped kernel took 33 us at 512 x 512 and 15.5 us at 120 x 120 in an H200 profile). Off on the CPU (not measured
+there: Warp runs a tile kernel's block as one thread)."""
 
 
 def confidence_model(cfg: MapConfig) -> kmap.ConfidenceModel:

@@ -250,9 +250,11 @@ model; their last bits depend on the count of SMs (the cells each thread adds). 
 the kernels' register cap (4 x 256 threads x 64 registers = 65536). H100, 2026-12-13, frame graph with 4 / 8 / 16 / one cell a
 thread: 1.102 / 1.123 / 1.122 / 1.123 ms at 120 x 120 x 18, 3.868 / 3.894 / 3.951 / 4.287 ms at 256 x 256 x 32,
 21.32 / 21.28 / 21.29 / 24.77 ms at 512 x 512 x 64 (before the register cap)."""
-_SCATTER_LANES = 2048
+_SCATTER_LANES = 512
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
-cells (their count is known on the device only)."""
+cells (their count is known on the device only). 512 since 2026-12-22 (2048 before); H100, frame graph, one run each
+size, 256 / 512 / 1024 / 2048 / 8192: 0.886 / 0.884 / 0.885 / 0.897 / 0.932 ms at 120 x 120 x 18; 512 / 1024 / 2048:
+2.708-2.714 / 2.711 / 2.724 ms at 256 x 256 x 32 (256: 2.738), 13.12 / 13.15 / 13.16 ms at 512 x 512 x 64."""
 _ARMS_TILED_BLOCK = 16
 """On CUDA, coarse levels whose cells are at least this many finest cells a side get their arms from
 ``coarse_arms_tiled`` (a thread block a coarse cell sharing its 4 x block fine lines) instead of ``coarse_arms`` (a
@@ -317,19 +319,21 @@ phi and arms, and the finest phi its sign bits, from one launch of coarse tiles
 measured there): its levels are C++ row loops, and Warp runs a tile kernel's block as one thread."""
 _COARSE_TILE_BLOCK_DIM = 256
 """Threads a block of the coarse tiles (``_COARSE_TILE_LEVELS``)."""
-_REGIONS_IN_TILES = False
-"""Opt-in, not yet run on a GPU: where the coarse tiles run (``_COARSE_TILE_LEVELS``), each of their blocks also adds
-its tile's region statistics (``kernels.poisson.coarse_tiles_kernel`` with ``regions``: ``region_terms`` on the tile
-in shared memory), and ``reduce_region_stats`` sums the tiles' partials, instead of a ``measure_regions_cells`` pass
-over the finest phi (CUDA; the CPU's row kernel ``measure_regions`` where it runs the tiles, in tests). The same
-statistics up to the order of their float32 sums (tested against the row kernel), so the forcing and h may differ
-in their last bits. For the forcing's floor at 512 x 512 x 64 (H200, 2026-12-22: ``measure_regions_cells`` 196 us of
-the forcing's stage, 0.49 ms and 7.3x its floor at 512^2 on an H100 the same day; 8.8 us at 120 x 120 x 18 on the
-H200), at the cost of the tiles' extra work (compiled
-for sm_90 here their kernel takes 96 registers a thread with it, 80 without; the A/B's ``regtiles`` and
-``regtiles80``). The profile then charges that work to the lifting (``bench._STAGE_OF_KERNEL``)."""
-_COARSE_TILE_REGISTERS = None
-"""``cuda_max_registers`` of the coarse tiles' kernel (None: the compiler's choice)."""
+_REGIONS_IN_TILES = True
+"""Where the coarse tiles run (``_COARSE_TILE_LEVELS``), each of their blocks also adds its tile's region statistics
+(``kernels.poisson.coarse_tiles_kernel`` with ``regions``: ``region_terms`` on the tile in shared memory), and
+``reduce_region_stats`` sums the tiles' partials, instead of a ``measure_regions_cells`` pass over the finest phi
+(CUDA; the CPU's row kernel ``measure_regions`` where it runs the tiles, in tests). The same statistics up to the
+order of their float32 sums (tested against the row kernel), so the forcing and h may differ in their last bits.
+The default since 2026-12-22, under the tiles' register cap of 80 (``_COARSE_TILE_REGISTERS``; uncapped, sm_90
+takes 96 with the statistics and 80 without). H100, frame graph against the ``measure_regions_cells`` pass in one
+run: 0.889 against 0.897 / 0.898 ms warm and 0.958 against 0.960 / 0.959 ms cold at 120 x 120 x 18, 2.715 against
+2.724 / 2.725 ms at 256 x 256 x 32, 13.12 against 13.16 / 13.17 ms at 512 x 512 x 64 (``measure_regions_cells`` took
+196 us at 512^2 in an H200 profile); uncapped (96 registers) it lost: 0.900, 2.745 and 13.26 ms. The profile
+charges the statistics' work to the lifting then (``bench._STAGE_OF_KERNEL``)."""
+_COARSE_TILE_REGISTERS = 80
+"""``cuda_max_registers`` of the coarse tiles' kernel (None: the compiler's choice, 96 with the region statistics
+and 80 without on sm_90; see ``_REGIONS_IN_TILES``)."""
 
 _ARMS_SPLIT_BLOCK = 4
 """On CUDA, coarse levels below ``_ARMS_TILED_BLOCK`` whose cells are at least this many finest cells a side get their
@@ -360,6 +364,24 @@ tiles), 3.278 / 3.148 / 3.132 ms at 256 x 256 x 32, 16.70 / 15.22 ms / (from 256
 (-9 %). Tiles of 16 lost everywhere (1.165 / 5.20 / 31.5 ms with the kernel's first form), 512 threads a block
 too; loading two cells a thread before storing either spilled under the register cap and lost (3.69 ms at
 256^2). CPU (tests): only with ``_CPU_ROW_KERNELS`` False (the CUDA kernels' wiring on the CPU)."""
+_PACKED_TILE_SMALL = {"cuda": 16, "cpu": None}
+"""By device kind: the largest side (cells, even; None: ``_PACKED_TILES``'s) of the packed tiles on a level below the
+finest whose launch would have fewer than ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM with ``_PACKED_TILES``'s side;
+such a level takes the largest even side from this one down to half of it that divides its sides (this one where
+none does): 120 x 120 x 18's 60 x 60 level (72 blocks of 32 x 32 on 132 SMs) tiles of 12 (450 blocks), 256 x 256 x
+32's 64 x 64 level (128 blocks) tiles of 16 (512). Smaller tiles relax more halo cells for each tile cell ((16 +
+10)^2 / 16^2 = 2.6 at 2 + 2 sweeps, 1.7 for 32), so they pay only where the larger ones leave SMs idle. The default
+since 2026-12-22; H100, frame graph in one run against tiles of 32 there: 0.805 (tiles of 12 on the 60^2 level) /
+0.817-0.819 (16) / 0.820 (20) against 0.865-0.868 ms warm and 0.877 (16) against 0.930 ms cold at 120 x 120 x 18;
+2.640-2.644 (16) / 2.671 (20) / 2.767 (12, which does not divide 64) against 2.694-2.699 ms warm and 3.104 against
+3.182 ms cold at 256 x 256 x 32; at 512 x 512 x 64 no level has so few blocks (with the threshold at 2 blocks an SM,
+its 64^2 level's 256 blocks in tiles of 16: 13.05 against 13.00 / 13.01 ms). H200, tiles of 10 / 12 / 16 / 20 / 30
+/ 32 on every level below the finest at 120 x 120 x 18: 0.856 / 0.800 / 0.808 / 0.805 / 0.841 / 0.853-0.855 ms,
+and tiles of 16 there lost at 256 x 256 x 32 (2.834 against 2.651-2.655 ms: its 128^2 level has 512 blocks of 32)
+and 512 x 512 x 64 (15.00 against 12.84 ms)."""
+_PACKED_TILE_SMALL_BLOCKS = 1.0
+"""Blocks an SM below which a level below the finest takes ``_PACKED_TILE_SMALL``'s tiles (see there; the CPU counts
+one SM)."""
 _PACKED_TILE_BLOCK_DIM = 256
 """Threads per block of ``packed_tile_kernel``."""
 _PACKED_TILE_MIN_CELLS = 128 * 128
@@ -675,16 +697,20 @@ class PoissonSafetyFunction:
                     lev.packed = (wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.vec4d, device=dev),
                                   wp.zeros((n, K, lev.nx * lev.ny), dtype=wp.float64, device=dev))
         # Per-cell levels on packed rows smoothed by packed tiles (see _PACKED_TILES) ping-pong between u and u2.
-        self._packed_tile = _PACKED_TILES["cuda" if dev.is_cuda else "cpu"] if not self._cpu_rows else 0
+        kind = "cuda" if dev.is_cuda else "cpu"
+        self._packed_tile = _PACKED_TILES[kind] if not self._cpu_rows else 0
+        self._packed_tile_small = (_PACKED_TILE_SMALL[kind] or self._packed_tile) if self._packed_tile else 0
         self._packed_tile_scratch = None
         self._tiled_levels = set()
+        self._tile_sides = {}  # level -> side of its packed tiles (the levels of _tiled_levels)
         self._row_levels = None  # the CPU's levels as kernels.poisson.CellLevel structs (_slice_vcycle)
         self._no_packed = (wp.zeros((1, 1, 1), dtype=wp.vec4d, device=dev), wp.zeros((1, 1, 1), dtype=wp.float64,
                                                                                       device=dev))
         if self._packed_tile:
             # (a level whose sweeps need a tile region larger than shared memory keeps its per-cell launches)
-            self._tiled_levels = {li for li, lev in enumerate(self._levels[:-1])
-                                  if lev.packed is not None and self._packed_tile_serves(li, self._packed_tile)}
+            self._tile_sides = {li: self._tile_side(li) for li, lev in enumerate(self._levels[:-1])
+                                if lev.packed is not None and self._packed_tile_serves(li, self._tile_side(li))}
+            self._tiled_levels = set(self._tile_sides)
             if not self._tiled_levels:
                 self._packed_tile = 0
         if self._tiled_levels:
@@ -692,10 +718,10 @@ class PoissonSafetyFunction:
                 lev = self._levels[li]
                 if lev.u2 is None:
                     lev.u2 = wp.zeros((n, K, lev.ny, lev.nx), dtype=wp.float64, device=dev)
-            counts = {sw for li in self._tiled_levels for sw in self._smoothing(li)}
-            for sweeps in counts:  # the kernels exist from here on
-                kpois.packed_tile_kernel(sweeps, self._packed_tile)
-            cells = max(kpois.packed_tile_cells(sw, self._packed_tile) for sw in counts)
+            steps = {(sw, self._tile_sides[li]) for li in self._tiled_levels for sw in self._smoothing(li)}
+            for sweeps, side in steps:  # the kernels exist from here on
+                kpois.packed_tile_kernel(sweeps, side)
+            cells = max(kpois.packed_tile_cells(sw, side) for sw, side in steps)
             self._packed_tile_scratch = wp.zeros(1 if dev.is_cuda else 3 * cells, dtype=wp.float64, device=dev)
         # The CPU's V-cycle a slice at a time adds each slice's norms at its end.
         self._fused_norms = self._fused_norms or self._slice_norms
@@ -1461,6 +1487,21 @@ class PoissonSafetyFunction:
         cfg = self.config
         return (cfg.pre_smooth, cfg.post_smooth) if li == 0 else (cfg.coarse_pre_smooth, cfg.coarse_post_smooth)
 
+    def _tile_side(self, li: int) -> int:
+        """The side of the packed tiles that would smooth level ``li`` (0: none): ``_PACKED_TILES``'s, or below the
+        finest level, where the launch would have fewer than ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM with it,
+        the largest even side from ``_PACKED_TILE_SMALL``'s down to half of it that divides the level's sides
+        (``_PACKED_TILE_SMALL``'s where none does); whether they do is ``_packed_tile_serves``."""
+        side, lev = self._packed_tile, self._levels[li]
+        if li == 0 or not side:
+            return side
+        blocks = self.nworld * self.config.num_theta * -(-lev.ny // side) * -(-lev.nx // side)
+        sms = max(self.device.sm_count, 1) if self.device.is_cuda else 1
+        if blocks >= _PACKED_TILE_SMALL_BLOCKS * sms:
+            return side
+        small = self._packed_tile_small  # the largest even side down to half of it that tiles the level exactly
+        return next((s for s in range(small, small // 2 - 1, -2) if lev.nx % s == 0 and lev.ny % s == 0), small)
+
     def _packed_tile_serves(self, li: int, tile: int) -> bool:
         """Whether packed tiles of ``tile`` cells a side (0: none) smooth level ``li`` where its rows are packed (see
         ``_PACKED_TILES``): from ``_PACKED_TILE_MIN_CELLS`` cells a slice on the finest level and
@@ -1626,9 +1667,9 @@ class PoissonSafetyFunction:
                               lev.regular, *lev.packed, lev.rhs, self._active], outputs=[lev.u])
             return
         if li in self._tiled_levels:  # u -> u2 (smoothed, restricted) -> u (+ correction, smoothed)
-            self._packed_tiles(lev, pre, lev.u, lev.u2, coarse, restrict=True)
+            self._packed_tiles(li, pre, lev.u, lev.u2, restrict=True)
             self._vcycle(li + 1)
-            self._packed_tiles(lev, post, lev.u2, lev.u, coarse, restrict=False)
+            self._packed_tiles(li, post, lev.u2, lev.u, restrict=False)
             return
         self._relax(lev, pre, self._smooth_omega)
         self._restrict(lev, coarse)
@@ -1658,12 +1699,13 @@ class PoissonSafetyFunction:
                           self._no_skip if skip is None else skip],
                   outputs=[self._r2, self._b2])
 
-    def _packed_tiles(self, lev: _Level, sweeps: int, u_in, u_out, coarse: _Level, restrict: bool) -> None:
-        """``u_out`` = ``sweeps`` red-black sweeps of ``u_in`` on ``lev``'s packed rows, in one launch
-        (``kernels.poisson.packed_tile_kernel``): with ``restrict`` the residual restricted to ``coarse`` too (as
-        ``_relax`` then ``_restrict``), else ``coarse``'s correction prolonged first (as ``_prolong`` then
-        ``_relax``). The same values as those launches."""
-        n, K, side = self.nworld, self.config.num_theta, self._packed_tile
+    def _packed_tiles(self, li: int, sweeps: int, u_in, u_out, restrict: bool) -> None:
+        """``u_out`` = ``sweeps`` red-black sweeps of ``u_in`` on level ``li``'s packed rows, in one launch
+        (``kernels.poisson.packed_tile_kernel``, tiles of ``_tile_sides[li]``): with ``restrict`` the residual
+        restricted to the level below too (as ``_relax`` then ``_restrict``), else the correction of the level below
+        prolonged first (as ``_prolong`` then ``_relax``). The same values as those launches."""
+        lev, coarse = self._levels[li], self._levels[li + 1]
+        n, K, side = self.nworld, self.config.num_theta, self._tile_sides[li]
         tiles = -(-lev.ny // side) * -(-lev.nx // side)
         if not self.device.is_cuda and self._packed_tile_scratch.shape[0] < 3 * kpois.packed_tile_cells(sweeps, side):
             raise SolverError(f"packed tiles: the CPU's scratch was sized for fewer than {sweeps} sweeps")
