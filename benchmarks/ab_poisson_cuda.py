@@ -26,6 +26,9 @@ Variants of the committed code, switched at run time through module knobs (no fi
              2026-12-22: 120 x 120's 60 x 60 level, 256 x 256's 64 x 64); pts16b06, pts16b2: with that threshold at
              0.6 / 2 blocks an SM (poisson._PACKED_TILE_SMALL_BLOCKS, default 1); ptsb128: 128 threads a block on
              every tiled level (poisson._PACKED_TILE_BLOCK_DIM, default 256)
+  b256t      the block V-cycle from levels of <= 256 cells a slice, the levels above it from 30^2 cells by packed
+             tiles (120^2's 30^2 level, 256^2's 32^2); rb1, rb2: the norms' reductions with 1 / 2 blocks an SM
+             (poisson._REDUCE_BLOCKS_PER_SM, default 4)
   s18        the four as before 2026-12-22 (2048 lanes, update_cells_stamped, measure_regions_cells, tiles of 32)
   coarse4    the coarsest level's former fixed 4 SOR sweeps (2026-12-13 12:50 UTC to 2026-12-22; the default since:
              about half its side, poisson.coarsest_sweeps: 8 at 120^2, whose coarsest level is 15^2; 4 at 256^2
@@ -138,6 +141,8 @@ VARIANTS = {"default": {},
             **{f"pts{side}": {"_PACKED_TILE_SMALL": {"cuda": side or 32, "cpu": None}} for side in (12, 20, 32)},
             "pts16b06": {"_PACKED_TILE_SMALL_BLOCKS": 0.6}, "pts16b2": {"_PACKED_TILE_SMALL_BLOCKS": 2.0},
             "ptsb128": {"_PACKED_TILE_BLOCK_DIM": 128},
+            "b256t": {"_BLOCK_CELLS": {"cuda": 256, "cpu": 256}, "_PACKED_TILE_MIN_COARSE_CELLS": 900},
+            "rb1": {"_REDUCE_BLOCKS_PER_SM": 1}, "rb2": {"_REDUCE_BLOCKS_PER_SM": 2},
             "s18": {"_REGIONS_IN_TILES": False, "_COARSE_TILE_REGISTERS": None, "_SCATTER_LANES": 2048,
                     "mapping._TILED_CONVOLUTION": {"cuda": False, "cpu": False},
                     "_PACKED_TILE_SMALL": {"cuda": 32, "cpu": None}},
