@@ -21,11 +21,15 @@ Variants of the committed code, switched at run time through module knobs (no fi
   scatter256, scatter1024, scatter2048, scatter8192  the lifting's boundary sweep with 256 / 1024 / 2048 / 8192
              threads a (world, slice, box row) instead of 512 (poisson._SCATTER_LANES, 512 since 2026-12-22, 2048
              before; its launch is sized on the host for any boundary count)
-  pts12, pts20, pts32  the levels below the finest whose packed tiles of 32 would give fewer blocks than the
-             SMs in tiles of 12 / 20 / 32 cells a side instead of 16 (poisson._PACKED_TILE_SMALL, since
-             2026-12-22: 120 x 120's 60 x 60 level, 256 x 256's 64 x 64); pts16b06, pts16b2: with that threshold at
-             0.6 / 2 blocks an SM (poisson._PACKED_TILE_SMALL_BLOCKS, default 1); ptsb128: 128 threads a block on
-             every tiled level (poisson._PACKED_TILE_BLOCK_DIM, default 256)
+  pts0, pts12, pts20  no small packed tiles (poisson._PACKED_TILE_SMALL_BLOCKS 0: tiles of 32 on every tiled level) /
+             the levels below the finest whose tiles of 32 would give fewer blocks than the SMs in small tiles from
+             12 / 20 cells a side instead of 16 (poisson._PACKED_TILE_SMALL, since 2026-12-22; the side the largest
+             even one from it down to half of it that divides the level: 16 gives 12 on 120 x 120's 60 x 60 level
+             and 16 on 256 x 256's 64 x 64, 12 gives 12 and 8, 20 gives 20 and 16); pts16b06, pts16b2: with that
+             threshold at 0.6 / 2 blocks an SM (poisson._PACKED_TILE_SMALL_BLOCKS, default 1); ptsb128: 128 threads
+             a block on every tiled level (poisson._PACKED_TILE_BLOCK_DIM, default 256). The session's recorded runs
+             (benchmarks/data/h100_2026-12-22_s19_ab_small_tiles_*.json) ran before the side search, with one fixed
+             small side each (pts32 there: what pts0 is now)
   b256t      the block V-cycle from levels of <= 256 cells a slice, the levels above it from 30^2 cells by packed
              tiles (120^2's 30^2 level, 256^2's 32^2); rb1, rb2: the norms' reductions with 1 / 2 blocks an SM
              (poisson._REDUCE_BLOCKS_PER_SM, default 4)
@@ -138,14 +142,15 @@ VARIANTS = {"default": {},
             "regtiles96": {"_COARSE_TILE_REGISTERS": None},
             "nomaptiles": {"mapping._TILED_CONVOLUTION": {"cuda": False, "cpu": False}},
             **{f"scatter{lanes}": {"_SCATTER_LANES": lanes} for lanes in (256, 1024, 2048, 8192)},
-            **{f"pts{side}": {"_PACKED_TILE_SMALL": {"cuda": side or 32, "cpu": None}} for side in (12, 20, 32)},
+            "pts0": {"_PACKED_TILE_SMALL_BLOCKS": 0},
+            **{f"pts{side}": {"_PACKED_TILE_SMALL": {"cuda": side, "cpu": None}} for side in (12, 20)},
             "pts16b06": {"_PACKED_TILE_SMALL_BLOCKS": 0.6}, "pts16b2": {"_PACKED_TILE_SMALL_BLOCKS": 2.0},
             "ptsb128": {"_PACKED_TILE_BLOCK_DIM": 128},
             "b256t": {"_BLOCK_CELLS": {"cuda": 256, "cpu": 256}, "_PACKED_TILE_MIN_COARSE_CELLS": 900},
             "rb1": {"_REDUCE_BLOCKS_PER_SM": 1}, "rb2": {"_REDUCE_BLOCKS_PER_SM": 2},
             "s18": {"_REGIONS_IN_TILES": False, "_COARSE_TILE_REGISTERS": None, "_SCATTER_LANES": 2048,
                     "mapping._TILED_CONVOLUTION": {"cuda": False, "cpu": False},
-                    "_PACKED_TILE_SMALL": {"cuda": 32, "cpu": None}},
+                    "_PACKED_TILE_SMALL_BLOCKS": 0},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},

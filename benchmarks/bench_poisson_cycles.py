@@ -42,11 +42,17 @@ from bench_poisson import scene  # noqa: E402
 from test_poisson import RES, random_map, structured_maps  # noqa: E402
 
 
+CUDA_SMS = 132
+"""SMs of the CUDA device whose launches the script counts when the solve ran elsewhere (``--sms``; H100 and H200
+SXM: 132): the small packed tiles depend on it (``poisson.tile_side``)."""
+
+
 def cuda_launches_per_cycle(psf) -> int:
     """Launches of one V-cycle (or GCR iteration) plus the residual check on CUDA, counted from the levels and each
     level's own smoothing counts as ``_vcycle`` issues them there, whatever device ran the solve: a level above the
     block level by packed tiles (``_PACKED_TILES``, from ``_PACKED_TILE_MIN_CELLS`` cells a slice on the finest level
-    and ``_PACKED_TILE_MIN_COARSE_CELLS`` below it, where its counts fit a tile) 2, else 2 a sweep (red, black) + a
+    and ``_PACKED_TILE_MIN_COARSE_CELLS`` below it, where its counts fit a tile of its side, ``poisson.tile_side``;
+    on CUDA the solver's own levels) 2, else 2 a sweep (red, black) + a
     restriction and a prolongation; the tile smoother (``_TILE_SMOOTHER``, finest level only) 2; the block V-cycle 1;
     without a block level the coarsest level's sweeps 2 each; residual norms 1 (fused into the tile smoother's last
     launch where it runs, without GCR) and check_convergence 1; GCR 4 more."""
@@ -56,7 +62,12 @@ def cuda_launches_per_cycle(psf) -> int:
     bottom = len(psf._levels) - 1 if block is None else block
     for li, lev in enumerate(psf._levels[:bottom]):
         counts = psf._smoothing(li)
-        tiled = psf._packed_tile_serves(li, P._PACKED_TILES["cuda"])  # (CUDA packs every per-cell level's rows)
+        if psf.device.is_cuda:  # (CUDA packs every per-cell level's rows)
+            tiled = li in psf._tiled_levels
+        else:  # the side CUDA would take (small tiles where tiles of the finest side leave its SMs idle)
+            side = P.tile_side(li, lev.nx, lev.ny, psf.nworld * psf.config.num_theta, P._PACKED_TILES["cuda"],
+                               P._PACKED_TILE_SMALL["cuda"] or 0, CUDA_SMS)
+            tiled = psf._packed_tile_serves(li, side)
         smoother = li == 0 and P._TILE_SMOOTHER in ("cuda", "always")
         n += 2 if tiled or smoother else 2 * sum(counts) + 2
     n += 1 if block is not None else 2 * psf._coarsest_sweeps
@@ -164,9 +175,12 @@ SCENES = {
 
 
 def main(argv=None) -> int:
+    global CUDA_SMS
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--device", default="cpu", help='Warp device (default "cpu")')
     parser.add_argument("--frames", type=int, default=12, help="pipeline frames per size (first one cold)")
+    parser.add_argument("--sms", type=int, default=CUDA_SMS,
+                        help=f"SMs of the CUDA device whose launches are counted, off CUDA (default {CUDA_SMS})")
     parser.add_argument("--json", default=None, help="write the results to this JSON file")
     parser.add_argument("--scenes", default=",".join(SCENES), help=f"comma list of {', '.join(SCENES)} (default all)")
     parser.add_argument("--accel", default="none,gcr", help="comma list of accelerations (default none,gcr)")
@@ -178,6 +192,7 @@ def main(argv=None) -> int:
                         help='comma list of the smoothing sweeps below the finest level, "device" (the device\'s '
                              'default) or PRE+POST, e.g. "device,1+1,1+2,2+2"')
     args = parser.parse_args(argv)
+    CUDA_SMS = args.sms
     wp.config.quiet = True
     device = wp.get_device(args.device)
     rows = []

@@ -125,12 +125,13 @@ def test_kernels_with_a_rare_heavy_path_keep_to_their_register_cap(tmp_path):
         assert len(regs) == 1 and 0 < regs[0] <= cap, (kernel.key, regs)
 
 
+@pytest.mark.parametrize("tile", [P._PACKED_TILES["cuda"], P._PACKED_TILE_SMALL["cuda"], 12])
 @pytest.mark.parametrize("sweeps", [1, 2])
-def test_packed_tiles_fit_their_block(tmp_path, sweeps):
-    """The packed tiles (the default on CUDA's large levels, tiles of ``_PACKED_TILES``): up to 2 sweeps a step fit
-    48 KB of static shared memory (``packed_tile_fits``), under the 64-register cap, with ``_PACKED_TILE_BLOCK_DIM``
-    threads; the build itself fails beyond (the solver then keeps the per-cell launches)."""
-    tile = P._PACKED_TILES["cuda"]
+def test_packed_tiles_fit_their_block(tmp_path, sweeps, tile):
+    """The packed tiles (the default on CUDA's large levels, tiles of ``_PACKED_TILES``, and on coarse levels with
+    few blocks of those ``_PACKED_TILE_SMALL`` and the sides below it that divide a level: 12 at 120 x 120): up to
+    2 sweeps a step fit 48 KB of static shared memory (``packed_tile_fits``), under the 64-register cap, with
+    ``_PACKED_TILE_BLOCK_DIM`` threads; the build itself fails beyond (the solver then keeps the per-cell launches)."""
     assert kp.packed_tile_fits(sweeps, tile, P._PACKED_TILE_BLOCK_DIM)
     r = forward_resources(kp.packed_tile_kernel(sweeps, tile), tmp_path)
     assert r["registers"] <= kp.CAPPED_REGISTERS and r["shared"] <= STATIC_SHARED, r
@@ -151,17 +152,20 @@ def test_block_vcycle_in_shared_memory_fits_its_block(tmp_path):
 
 @pytest.mark.parametrize("regions", [False, True])
 def test_coarse_tiles_fit_their_block(tmp_path, regions):
-    """The coarse tiles (the default on CUDA, 3 levels; with the region statistics, ``_REGIONS_IN_TILES``, opt-in):
-    their region in static shared memory within 48 KB, and their registers for ``_COARSE_TILE_BLOCK_DIM`` threads
-    within an SM's 65536 (96 with the statistics and 80 without, 2026-12-22)."""
+    """The coarse tiles (the default on CUDA, 3 levels; with the region statistics, ``_REGIONS_IN_TILES``, the default
+    since 2026-12-22): their region in static shared memory within 48 KB, and their registers within their cap
+    (``_COARSE_TILE_REGISTERS``, 80; uncapped 96 with the statistics and 80 without, 2026-12-22) and, for
+    ``_COARSE_TILE_BLOCK_DIM`` threads, within an SM's 65536."""
     r = forward_resources(kp.coarse_tiles_kernel(3, P._COARSE_TILE_REGISTERS, regions), tmp_path)
     assert 4 * kp.coarse_tiles_cells(3) <= r["shared"] <= STATIC_SHARED, r
+    assert r["registers"] <= (P._COARSE_TILE_REGISTERS or 255), r
     assert r["registers"] * P._COARSE_TILE_BLOCK_DIM <= REGISTERS_PER_SM, r
 
 
 def test_mapping_tiles_fit_their_block(tmp_path):
-    """The mapping's update by tiles (``mapping._TILED_CONVOLUTION``, opt-in) at the default radius: its region in
-    static shared memory within 48 KB, its registers for ``_TILED_BLOCK_DIM`` threads within an SM's 65536."""
+    """The mapping's update by tiles (``mapping._TILED_CONVOLUTION``, CUDA's default since 2026-12-22) at the default
+    radius: its region in static shared memory within 48 KB, its registers for ``_TILED_BLOCK_DIM`` threads within
+    an SM's 65536."""
     import layered_safety.mapping as M
     from layered_safety import MapConfig
     from layered_safety.kernels import mapping as km

@@ -609,7 +609,7 @@ def test_several_cycles_per_check_give_the_same_solve(device, monkeypatch, cfg):
             np.testing.assert_allclose(a[0], b[0], rtol=0, atol=1e-10 * np.abs(a[0]).max())
 
 
-from layered_safety.bench import _assemble  # noqa: E402  (the scaled system's assembly in plain Python)
+from layered_safety.bench import _assemble, timed_launches  # noqa: E402  (_assemble: the scaled system in plain Python)
 
 
 def _moving_maps(n=96, frames=4, seed=3):
@@ -925,19 +925,23 @@ def test_cpu_fused_steps_are_the_three_launches(device, monkeypatch, cfg):
                 np.testing.assert_array_equal(a[0], b[0])
 
 
-@pytest.mark.parametrize("tile", [6, 32])
+@pytest.mark.parametrize("tile,small", [(6, None), (32, None), (32, 6)])
 @pytest.mark.parametrize("cfg", [{}, {"border": "neumann"}, {"acceleration": "gcr"}, {"pre_smooth": 1, "post_smooth": 0},
                                  {"pre_smooth": 2, "post_smooth": 2},
                                  {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 2, "coarse_post_smooth": 0}])
-def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile):
+def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile, small):
     """Whole solves (two worlds, a cold frame with the full-multigrid start and a warm one, GCR's copy of the finest
     level) with the per-cell levels smoothed by packed tiles
     (``_PACKED_TILES``: each smoothing step one launch, the restriction or the prolongation fused in) give the bits
     of CUDA's per-cell launches: h, every world's V-cycles, and the coarse levels' last right-hand sides. Tiles
-    that do not divide the levels (6 on 72 x 56), levels smaller than a tile (32 on 36 x 28 and 18 x 14)."""
+    that do not divide the levels (6 on 72 x 56), levels smaller than a tile (32 on 36 x 28 and 18 x 14), and
+    levels below the finest in small tiles (``_PACKED_TILE_SMALL`` 6, every level below the finest: 4, which
+    divides 36 x 28, and 6 on 18 x 14, which no even side from 6 down to 3 divides)."""
     import layered_safety.poisson as P
 
     monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)  # the CPU runs CUDA's per-cell kernels
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL", {"cuda": small, "cpu": small})
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL_BLOCKS", 1e9)  # (where small tiles are given: on every coarse level)
     monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})  # three per-cell levels above the block one
     monkeypatch.setattr(P, "_PACKED_TILE_MIN_CELLS", 0)
     monkeypatch.setattr(P, "_PACKED_TILE_MIN_COARSE_CELLS", 0)
@@ -948,7 +952,8 @@ def test_packed_tiles_solve_is_the_per_cell_solve(device, monkeypatch, cfg, tile
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.box(0.2, 0.1), ls.PoissonConfig(num_theta=2, **cfg),
                                        device=device, nworld=2)
         assert psf._block_level == 3 and psf._packed_tile == side
-        assert psf._tiled_levels == ({0, 1, 2} if side else set())
+        assert psf._tile_sides == ({0: side, 1: 4, 2: 6} if small and side else dict.fromkeys((0, 1, 2), side)
+                                   if side else {})
         frames = two_frames_72x56(psf)
         runs.append((frames, [lev.rhs.numpy().copy() for lev in psf._levels[1:4]]))
     (fa, ra), (fb, rb) = runs
@@ -996,7 +1001,8 @@ def test_packed_tiles_need_their_region_to_fit_shared_memory(device, monkeypatch
 def test_small_packed_tiles_where_large_ones_leave_sms_idle(device, monkeypatch):
     """A level below the finest takes ``_PACKED_TILE_SMALL``'s side where ``_PACKED_TILES``'s would launch fewer than
     ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM (the CPU counts one SM), the finest level never; more worlds, more
-    blocks; the small side is the largest even one down to half of it that divides the level. 256 x 256 x 2,
+    blocks (a launch of as many blocks as the threshold keeps its tiles); the small side is the largest even one
+    down to half of it that divides the level; the SMs scale the threshold (``tile_side``; None: no small tiles). 256 x 256 x 2,
     tiles of 32: the 128^2 level 32 blocks a world, the 64^2 one 8; 240 x 240: tiles of 12 on its 120^2 and 60^2
     levels; 200 x 136: tiles of 16 on its 100 x 68 level, which no even side from 16 down to 8 divides."""
     import layered_safety.poisson as P
@@ -1007,6 +1013,7 @@ def test_small_packed_tiles_where_large_ones_leave_sms_idle(device, monkeypatch)
     sms = wp.get_device(device).sm_count if wp.get_device(device).is_cuda else 1
     mc = ls.MapConfig(size_cells=(256, 256), resolution=RES)
     for blocks, nworld, want in ((20, 1, {0: 32, 1: 32, 2: 16}), (20, 3, {0: 32, 1: 32, 2: 32}),
+                                 (8, 1, {0: 32, 1: 32, 2: 32}), (9, 1, {0: 32, 1: 32, 2: 16}),
                                  (1e9, 1, {0: 32, 1: 16, 2: 16})):
         monkeypatch.setattr(P, "_PACKED_TILE_SMALL_BLOCKS", blocks / sms)
         psf = ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.0), ls.PoissonConfig(num_theta=2), device=device,
@@ -1018,6 +1025,16 @@ def test_small_packed_tiles_where_large_ones_leave_sms_idle(device, monkeypatch)
     psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(200, 136), resolution=RES), ls.Footprint.circle(0.0),
                                    ls.PoissonConfig(num_theta=2), device=device)
     assert psf._tile_sides == {0: 32, 1: 16}  # (its 50 x 34 level is below the tiles' 50^2 cells)
+    psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(144, 112), resolution=RES), ls.Footprint.circle(0.0),
+                                   ls.PoissonConfig(num_theta=2), device=device)
+    assert psf._tile_sides == {1: 8}  # 72 x 56: only half the small side divides it (144 x 112: below 128^2 cells)
+    # the SMs count: 64^2 cells in tiles of 32, 8 slices = 32 blocks, against one block an SM
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL_BLOCKS", 1.0)
+    assert P.tile_side(2, 64, 64, 8, 32, 16, sms=32) == 32 and P.tile_side(2, 64, 64, 8, 32, 16, sms=33) == 16
+    assert P.tile_side(0, 64, 64, 8, 32, 16, sms=10 ** 6) == 32 and P.tile_side(2, 64, 64, 8, 32, 0, sms=33) == 32
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL", {"cuda": 15, "cpu": 15})  # odd: no tile aligns with coarse cells
+    with pytest.raises(ValueError, match="even"):
+        ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.0), ls.PoissonConfig(num_theta=2), device=device)
 
 
 def test_packed_tiles_serve_the_large_per_cell_levels_on_cuda(device):
@@ -1083,7 +1100,10 @@ def test_packed_tiles_are_the_per_cell_launches(device, monkeypatch, sweeps, coa
         coarse.u.assign(e0)
         coarse.rhs.zero_()
         lev.u2.zero_()
-        psf._packed_tiles(li, sweeps, lev.u, lev.u2, restrict=True)
+        with timed_launches(device, lambda kernel, kwargs: tuple(kwargs["dim"])) as (_ms, launched):
+            psf._packed_tiles(li, sweeps, lev.u, lev.u2, restrict=True)
+        side = psf._tile_sides[li]  # (the values are the same at any side: the launch's tiles are its own)
+        assert list(launched) == [(2, 2, -(-lev.ny // side) * -(-lev.nx // side))]
         got = (lev.u2.numpy(), coarse.rhs.numpy(), coarse.u.numpy())
         for a, b in zip(want, got):
             np.testing.assert_array_equal(a, b)
@@ -2198,7 +2218,6 @@ def test_region_statistics_from_the_coarse_tiles_give_the_same_solve(device, mon
     ``measure_regions_cells`` launch; ``reduce_region_stats`` over the tiles) = the frame's own statistics to float32
     rounding, and h to the solver's tolerance, two worlds, two frames, a window of partial tiles (100 x 72)."""
     import layered_safety.poisson as P
-    from layered_safety.bench import timed_launches
 
     mc = ls.MapConfig(size_cells=(100, 72), resolution=RES)
     runs = []

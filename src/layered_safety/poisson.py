@@ -109,7 +109,7 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   post-smoothing one adds the prolonged correction first and accumulates the residual norms: 2 launches
   instead of 10 + 2 for the finest level (coarse levels have stored arms, which its tiles do not load);
 * on CUDA the per-cell levels of at least ``_PACKED_TILE_MIN_CELLS`` cells a slice (128^2; the levels below the
-  finest from ``_PACKED_TILE_MIN_COARSE_CELLS``, 50^2) are smoothed by *packed tiles* instead (``packed_tile_kernel``, ``_PACKED_TILES``): each block copies a 32 x 32 tile of u and b with a
+  finest from ``_PACKED_TILE_MIN_COARSE_CELLS``, 50^2) are smoothed by *packed tiles* instead (``packed_tile_kernel``, ``_PACKED_TILES``): each block copies a 32 x 32 tile of u and b (smaller on a coarse level that tiles of 32 would leave SMs idle on, ``_PACKED_TILE_SMALL``) with a
   halo of 2 sweeps + 1 cells into shared memory (plus the prolonged correction), relaxes it there on the level's
   mask and packed rows, writes its tile back and restricts its residual: a level's V-cycle is two launches (u -> u2
   -> u) instead of six, with the per-cell launches' bits;
@@ -252,9 +252,10 @@ thread: 1.102 / 1.123 / 1.122 / 1.123 ms at 120 x 120 x 18, 3.868 / 3.894 / 3.95
 21.32 / 21.28 / 21.29 / 24.77 ms at 512 x 512 x 64 (before the register cap)."""
 _SCATTER_LANES = 512
 """On CUDA, threads per (world, slice, box row) of the lifting's boundary sweep; each strides over the boundary
-cells (their count is known on the device only). 512 since 2026-12-22 (2048 before); H100, frame graph, one run each
-size, 256 / 512 / 1024 / 2048 / 8192: 0.886 / 0.884 / 0.885 / 0.897 / 0.932 ms at 120 x 120 x 18; 512 / 1024 / 2048:
-2.708-2.714 / 2.711 / 2.724 ms at 256 x 256 x 32 (256: 2.738), 13.12 / 13.15 / 13.16 ms at 512 x 512 x 64."""
+cells (their count is known on the device only). 512 since 2026-12-22 (2048 before); H100, frame graph, 2026-12-22,
+512 / 2048 / 8192 in one call: 0.884 / 0.897-0.898 / 0.932 ms at 120 x 120 x 18, 2.708-2.714 / 2.724-2.725 ms at
+256 x 256 x 32, 13.12 / 13.16-13.17 ms at 512 x 512 x 64; 256 / 1024 against 2048 in the next call: 0.886 / 0.885
+against 0.895 ms, 2.738 / 2.711 against 2.722-2.724 ms, 13.16 / 13.15 against 13.16-13.17 ms."""
 _ARMS_TILED_BLOCK = 16
 """On CUDA, coarse levels whose cells are at least this many finest cells a side get their arms from
 ``coarse_arms_tiled`` (a thread block a coarse cell sharing its 4 x block fine lines) instead of ``coarse_arms`` (a
@@ -365,13 +366,14 @@ tiles), 3.278 / 3.148 / 3.132 ms at 256 x 256 x 32, 16.70 / 15.22 ms / (from 256
 too; loading two cells a thread before storing either spilled under the register cap and lost (3.69 ms at
 256^2). CPU (tests): only with ``_CPU_ROW_KERNELS`` False (the CUDA kernels' wiring on the CPU)."""
 _PACKED_TILE_SMALL = {"cuda": 16, "cpu": None}
-"""By device kind: the largest side (cells, even; None: ``_PACKED_TILES``'s) of the packed tiles on a level below the
+"""By device kind: the largest side (cells, even; None: no small tiles) of the packed tiles on a level below the
 finest whose launch would have fewer than ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM with ``_PACKED_TILES``'s side;
 such a level takes the largest even side from this one down to half of it that divides its sides (this one where
 none does): 120 x 120 x 18's 60 x 60 level (72 blocks of 32 x 32 on 132 SMs) tiles of 12 (450 blocks), 256 x 256 x
 32's 64 x 64 level (128 blocks) tiles of 16 (512). Smaller tiles relax more halo cells for each tile cell ((16 +
 10)^2 / 16^2 = 2.6 at 2 + 2 sweeps, 1.7 for 32), so they pay only where the larger ones leave SMs idle. The default
-since 2026-12-22; H100, frame graph in one run against tiles of 32 there: 0.805 (tiles of 12 on the 60^2 level) /
+since 2026-12-22; H100, frame graph in one run against tiles of 32 there, each variant with one fixed small side
+(before the side was searched for): 0.805 (tiles of 12 on the 60^2 level) /
 0.817-0.819 (16) / 0.820 (20) against 0.865-0.868 ms warm and 0.877 (16) against 0.930 ms cold at 120 x 120 x 18;
 2.640-2.644 (16) / 2.671 (20) / 2.767 (12, which does not divide 64) against 2.694-2.699 ms warm and 3.104 against
 3.182 ms cold at 256 x 256 x 32; at 512 x 512 x 64 no level has so few blocks (with the threshold at 2 blocks an SM,
@@ -504,6 +506,18 @@ def _arms_tiled_threads(block: int) -> int:
     """Threads a block of ``coarse_arms_tiled`` for coarse cells of ``block`` finest cells a side: one a fine line,
     whole warps, at most ``_ARMS_TILED_THREADS``."""
     return min(_ARMS_TILED_THREADS, max(32, 4 * block))
+
+
+def tile_side(li: int, nx: int, ny: int, slices: int, side: int, small: int, sms: int) -> int:
+    """The side of the packed tiles of level ``li`` (nx x ny cells, ``slices`` slices of all worlds; 0: none) for
+    tiles of ``side`` and small tiles up to ``small`` (0: none) on a device of ``sms`` SMs: ``side``, but below the
+    finest level, where a launch of ``side`` tiles would have fewer than ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM,
+    the largest even side from ``small`` down to half of it that divides nx and ny (``small`` where none does)."""
+    if li == 0 or not side or not small:
+        return side
+    if slices * -(-ny // side) * -(-nx // side) >= _PACKED_TILE_SMALL_BLOCKS * sms:
+        return side
+    return next((s for s in range(small, small // 2 - 1, -2) if nx % s == 0 and ny % s == 0), small)
 
 
 def tile_shared_bytes(sweeps: int, tile: int) -> int:
@@ -699,7 +713,9 @@ class PoissonSafetyFunction:
         # Per-cell levels on packed rows smoothed by packed tiles (see _PACKED_TILES) ping-pong between u and u2.
         kind = "cuda" if dev.is_cuda else "cpu"
         self._packed_tile = _PACKED_TILES[kind] if not self._cpu_rows else 0
-        self._packed_tile_small = (_PACKED_TILE_SMALL[kind] or self._packed_tile) if self._packed_tile else 0
+        self._packed_tile_small = (_PACKED_TILE_SMALL[kind] or 0) if self._packed_tile else 0
+        if self._packed_tile_small % 2:
+            raise ValueError(f"poisson._PACKED_TILE_SMALL: the tile side must be even, got {self._packed_tile_small}")
         self._packed_tile_scratch = None
         self._tiled_levels = set()
         self._tile_sides = {}  # level -> side of its packed tiles (the levels of _tiled_levels)
@@ -1488,19 +1504,12 @@ class PoissonSafetyFunction:
         return (cfg.pre_smooth, cfg.post_smooth) if li == 0 else (cfg.coarse_pre_smooth, cfg.coarse_post_smooth)
 
     def _tile_side(self, li: int) -> int:
-        """The side of the packed tiles that would smooth level ``li`` (0: none): ``_PACKED_TILES``'s, or below the
-        finest level, where the launch would have fewer than ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM with it,
-        the largest even side from ``_PACKED_TILE_SMALL``'s down to half of it that divides the level's sides
-        (``_PACKED_TILE_SMALL``'s where none does); whether they do is ``_packed_tile_serves``."""
-        side, lev = self._packed_tile, self._levels[li]
-        if li == 0 or not side:
-            return side
-        blocks = self.nworld * self.config.num_theta * -(-lev.ny // side) * -(-lev.nx // side)
+        """The side of the packed tiles that would smooth level ``li`` (0: none; ``tile_side`` with this solver's
+        tiles, worlds and SMs, the CPU counting one); whether they do is ``_packed_tile_serves``."""
+        lev = self._levels[li]
         sms = max(self.device.sm_count, 1) if self.device.is_cuda else 1
-        if blocks >= _PACKED_TILE_SMALL_BLOCKS * sms:
-            return side
-        small = self._packed_tile_small  # the largest even side down to half of it that tiles the level exactly
-        return next((s for s in range(small, small // 2 - 1, -2) if lev.nx % s == 0 and lev.ny % s == 0), small)
+        return tile_side(li, lev.nx, lev.ny, self.nworld * self.config.num_theta, self._packed_tile,
+                         self._packed_tile_small, sms)
 
     def _packed_tile_serves(self, li: int, tile: int) -> bool:
         """Whether packed tiles of ``tile`` cells a side (0: none) smooth level ``li`` where its rows are packed (see
