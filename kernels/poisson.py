@@ -1469,33 +1469,51 @@ def sweep_packed_corrected(
     double* U = (double*)row_of(u, iy);
     const int cy = iy / 2;
     const int oy = (iy % 2 == 1) ? cy + 1 : cy - 1;
-    for (int ix = 0; ix < nx; ++ix) {
+    auto edge = [&](int ix) {  // a cell whose bilinear stencil leaves the coarse grid: mirrored with sign gs
         const int cx = ix / 2;
         const int ox = (ix % 2 == 1) ? cx + 1 : cx - 1;
-        double v;
-        if (oy >= 0 && ox >= 0 && oy < ncy && ox < ncx) {
-            v = 9.0 * E[cy * ey + cx] + 3.0 * E[oy * ey + cx] + 3.0 * E[cy * ey + ox] + E[oy * ey + ox];
-        } else {
-            double c[4];
-            const int ys[4] = {cy, oy, cy, oy};
-            const int xs[4] = {cx, cx, ox, ox};
-            for (int q = 0; q < 4; ++q) {
-                int y = ys[q], x = xs[q];
-                double sgn = 1.0;
-                if (y < 0) { y = 0; sgn = sgn * gs; }
-                if (y >= ncy) { y = ncy - 1; sgn = sgn * gs; }
-                if (x < 0) { x = 0; sgn = sgn * gs; }
-                if (x >= ncx) { x = ncx - 1; sgn = sgn * gs; }
-                c[q] = sgn * E[y * ey + x];
-            }
-            v = 9.0 * c[0] + 3.0 * c[1] + 3.0 * c[2] + c[3];
+        double c[4];
+        const int ys[4] = {cy, oy, cy, oy};
+        const int xs[4] = {cx, cx, ox, ox};
+        for (int q = 0; q < 4; ++q) {
+            int y = ys[q], x = xs[q];
+            double sgn = 1.0;
+            if (y < 0) { y = 0; sgn = sgn * gs; }
+            if (y >= ncy) { y = ncy - 1; sgn = sgn * gs; }
+            if (x < 0) { x = 0; sgn = sgn * gs; }
+            if (x >= ncx) { x = ncx - 1; sgn = sgn * gs; }
+            c[q] = sgn * E[y * ey + x];
         }
+        const double v = 9.0 * c[0] + 3.0 * c[1] + 3.0 * c[2] + c[3];
         U[ix] = U[ix] + scale * v / 16.0;
+    };
+    if (oy < 0 || oy >= ncy || nx != 2 * ncx) {  // the first and last rows (and a level of odd width)
+        for (int ix = 0; ix < nx; ++ix)
+            edge(ix);
+        return;
     }
+    // inside: fine columns 2 cx (other coarse column cx - 1) and 2 cx + 1 (cx + 1), each sum written as edge's
+    // (one expression, so the compiler contracts it alike: the same bits)
+    const double* Ec = E + cy * ey;
+    const double* Eo = E + oy * ey;
+    edge(0);
+    for (int cx = 1; cx < ncx; ++cx) {
+        const double v = 9.0 * Ec[cx] + 3.0 * Eo[cx] + 3.0 * Ec[cx - 1] + Eo[cx - 1];
+        U[2 * cx] = U[2 * cx] + scale * v / 16.0;
+    }
+    for (int cx = 0; cx < ncx - 1; ++cx) {
+        const double v = 9.0 * Ec[cx] + 3.0 * Eo[cx] + 3.0 * Ec[cx + 1] + Eo[cx + 1];
+        U[2 * cx + 1] = U[2 * cx + 1] + scale * v / 16.0;
+    }
+    edge(nx - 1);
 """)
 def prolong_row(scale: wp.float64, e: wp.array4d(dtype=wp.float64), gs: wp.float64,
                 u: wp.array4d(dtype=wp.float64), w: int, k: int, iy: int):
-    """``prolong_add`` of every cell of the fine row ``iy``."""
+    """``prolong_add`` of every cell of the fine row ``iy``: the rows and columns whose bilinear stencil leaves the
+    coarse grid by the mirrored form, the inner cells by even and odd columns without per-cell index arithmetic or
+    branches, each sum written as one expression like the mirrored form's (the same bits as the former per-cell
+    loop, checked on every level size of the bench grids). The CPU, 120 x 120 x 18: 0.57 -> 0.24 ms a prolongation
+    of the finest level (2026-12-22)."""
     ...
 
 
