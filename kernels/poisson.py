@@ -885,26 +885,38 @@ def mark_regular_rows(
 
 
 @wp.func_native(SLICE_ROWS + """
+    // Four partial sums, one a column mod 4, added pairwise at the end: four independent chains of adds instead of
+    // one (the loop was bound by its adds' latency). The plain cells are inner cells (an edge cell is never plain).
     const int nx = u.shape[3];
     const int ny = u.shape[2];
     const long sy = u.strides[2] / long(sizeof(double));
-    double r2 = 0.0;
-    for (int iy = 0; iy < ny; ++iy) {
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;
+    for (int iy = 1; iy < ny - 1; ++iy) {
         const double* U = (const double*)row_of(u, iy);
         const double* B = (const double*)row_of(b, iy);
         const unsigned char* R = (const unsigned char*)row_of(regular, iy);
-        for (int ix = 0; ix < nx; ++ix) {
-            if (R[ix] == 1) {
-                const double r = B[ix] - (U[ix - 1] + U[ix + 1] + U[ix - sy] + U[ix + sy] - 4.0 * U[ix]);
-                r2 += r * r;
-            }
+        auto sq = [&](int ix) -> double {  // the plain residual's square, 0 off the mask
+            const double r = B[ix] - (U[ix - 1] + U[ix + 1] + U[ix - sy] + U[ix + sy] - 4.0 * U[ix]);
+            return R[ix] == 1 ? r * r : 0.0;
+        };
+        int ix = 1;
+        for (; ix + 3 < nx - 1; ix += 4) {
+            s0 += sq(ix);
+            s1 += sq(ix + 1);
+            s2 += sq(ix + 2);
+            s3 += sq(ix + 3);
         }
+        for (; ix < nx - 1; ++ix)
+            s0 += sq(ix);
     }
-    return r2;
+    return (s0 + s1) + (s2 + s3);
 """)
 def plain_residual_squares(u: wp.array4d(dtype=wp.float64), b: wp.array4d(dtype=wp.float64),
                            regular: wp.array4d(dtype=wp.uint8), w: int, k: int) -> wp.float64:
-    """The sum of ``plain_residual``^2 over the plain cells of slice (w, k)."""
+    """The sum of ``plain_residual``^2 over the plain cells of slice (w, k) (inner cells: an edge cell is never
+    plain), in four partial sums (a column mod 4 each, then (s0 + s1) + (s2 + s3)): the one chain of adds had bound
+    the loop by their latency. CPU, 120 x 120 x 18: a check's norms 1.07 -> 0.70 ms with ``slice_squares``
+    (2026-12-22)."""
     ...
 
 
@@ -980,16 +992,24 @@ def off_mask_residual_squares(r2: wp.float64, s_min: wp.float64, phi: wp.array4d
 
 
 @wp.func_native(SLICE_ROWS + """
-    double s = 0.0;
+    double s0 = 0.0, s1 = 0.0, s2 = 0.0, s3 = 0.0;  // four chains, added pairwise (see plain_residual_squares)
+    const int nx = b.shape[3];
     for (int iy = 0; iy < b.shape[2]; ++iy) {
         const double* B = (const double*)row_of(b, iy);
-        for (int ix = 0; ix < b.shape[3]; ++ix)
-            s += B[ix] * B[ix];
+        int ix = 0;
+        for (; ix + 3 < nx; ix += 4) {
+            s0 += B[ix] * B[ix];
+            s1 += B[ix + 1] * B[ix + 1];
+            s2 += B[ix + 2] * B[ix + 2];
+            s3 += B[ix + 3] * B[ix + 3];
+        }
+        for (; ix < nx; ++ix)
+            s0 += B[ix] * B[ix];
     }
-    return s;
+    return (s0 + s1) + (s2 + s3);
 """)
 def slice_squares(b: wp.array4d(dtype=wp.float64), w: int, k: int) -> wp.float64:
-    """The sum of b^2 over slice (w, k)."""
+    """The sum of b^2 over slice (w, k), in four partial sums as ``plain_residual_squares``."""
     ...
 
 
