@@ -174,3 +174,21 @@ def test_mapping_tiles_fit_their_block(tmp_path):
     r = forward_resources(km.update_cells_tiled_kernel(radius), tmp_path)
     assert 4 * km.update_cells_tiled_cells(radius) <= r["shared"] <= STATIC_SHARED, r
     assert r["registers"] * M._TILED_BLOCK_DIM <= REGISTERS_PER_SM, r
+
+
+@pytest.mark.parametrize("name", ["poisson", "field", "mapping"])
+def test_kernel_modules_build_for_sm90(tmp_path, name):
+    """Each kernels module as a whole (its CPU row kernels' C++ snippets included, which Warp builds for the device
+    with the rest of the module) compiles for sm_90 with NVRTC: CI has no GPU, and a snippet that only the CPU's
+    compiler accepts would break every CUDA launch of the module; and the cubin holds the module's kernels."""
+    import importlib
+
+    module = importlib.import_module(f"layered_safety.kernels.{name}")
+    kernels = [v for v in vars(module).values() if isinstance(v, wp.Kernel) and v.module.name == module.__name__]
+    assert kernels
+    out = [str(p) for p in wp.compile_aot_module(kernels[0].module, arch=90, module_dir=str(tmp_path), use_ptx=False)]
+    cubins = [p for p in out if p.endswith(".cubin")]
+    assert len(cubins) == 1
+    symbols = cubin_resources(cubins[0])
+    for kernel in kernels:
+        assert any(s.startswith(kernel.get_mangled_name()) for s in symbols), kernel.key
