@@ -1022,16 +1022,27 @@ def list_off_mask(
     count_out: wp.array2d(dtype=int),
 ):
     """The cells off a level's plain-cell mask, per slice: their row-major indices into ``cells_out[w, k, :n]``,
-    n into ``count_out[w, k]``. Launch over [w, k]."""
+    n into ``count_out[w, k]`` (``list_off_mask_slice``, in C++). Launch over [w, k]."""
     w, k = wp.tid()
-    nx = regular.shape[3]
-    n = int(0)
-    for iy in range(regular.shape[2]):
-        for ix in range(nx):
-            if regular[w, k, iy, ix] != wp.uint8(1):
-                cells_out[w, k, n] = iy * nx + ix
-                n += 1
-    count_out[w, k] = n
+    count_out[w, k] = list_off_mask_slice(regular, cells_out, w, k)
+
+
+@wp.func_native(SLICE_ROWS + """
+    const int nx = regular.shape[3];
+    int* C = (int*)slice_of(cells);
+    int n = 0;
+    for (int iy = 0; iy < regular.shape[2]; ++iy) {
+        const unsigned char* R = (const unsigned char*)row_of(regular, iy);
+        for (int ix = 0; ix < nx; ++ix) {
+            if (R[ix] != 1)
+                C[n++] = iy * nx + ix;
+        }
+    }
+    return n;
+""")
+def list_off_mask_slice(regular: wp.array4d(dtype=wp.uint8), cells: wp.array3d(dtype=int), w: int, k: int) -> int:
+    """Slice (w, k)'s cells off the plain-cell mask, row-major, into ``cells[w, k, :n]``; returns n."""
+    ...
 
 
 @wp.kernel
@@ -3499,6 +3510,31 @@ def pack_level_rows(
     for ix in range(phi.shape[3]):
         if regular[w, k, iy, ix] != wp.uint8(1):
             pack_cell(0, s_min, phi, arms, use_arms, d, rows_out, diag_out, w, k, iy, ix)
+
+
+@wp.kernel
+def pack_listed_rows(
+    # In:
+    s_min: wp.float64,
+    phi: wp.array4d(dtype=float),
+    arms: wp.array4d(dtype=wp.vec4),
+    use_arms: int,
+    dirichlet: wp.array2d(dtype=int),
+    cells: wp.array3d(dtype=int),
+    count: wp.array2d(dtype=int),
+    # Out:
+    rows_out: wp.array3d(dtype=wp.vec4d),
+    diag_out: wp.array3d(dtype=wp.float64),
+):
+    """``pack_level_rows`` of the cells ``cells[w, k, :count[w, k]]`` lists (``list_off_mask``: those off the level's
+    plain-cell mask), a slice a thread: the same rows without a pass over the mask. Launch over [w, k]."""
+    w, k = wp.tid()
+    nx = phi.shape[3]
+    d = dirichlet[w, k]
+    for j in range(count[w, k]):
+        c = cells[w, k, j]
+        iy = c // nx
+        pack_cell(0, s_min, phi, arms, use_arms, d, rows_out, diag_out, w, k, iy, c - iy * nx)
 
 
 _SLICE_VCYCLE_KERNELS = {}

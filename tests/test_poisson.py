@@ -1169,6 +1169,26 @@ def test_packed_kernels_are_the_row_kernels(device, li):
         np.testing.assert_array_equal(diag_m.numpy()[off], d[off])
         np.testing.assert_array_equal(rows_m.numpy()[off], rows.numpy()[off])
         assert np.all(diag_m.numpy()[~off] == 0)
+        # ... and the CPU's finest level's pack from the list of those cells (list_off_mask, pack_listed_rows), on
+        # two slice views: the same rows, nothing else written
+        cells = wp.full((n, K, nx * ny), -1, dtype=int, device=device)
+        count = wp.zeros((n, K), dtype=int, device=device)
+        rows_l, diag_l = wp.zeros_like(rows), wp.zeros_like(diag)
+        arms, use_arms = psf._arms(top)
+        for k0, k1 in ((0, 1), (1, K)):
+            wp.launch(kpois.list_off_mask, dim=(n, k1 - k0), device=device, inputs=[plain[:, k0:k1]],
+                      outputs=[cells[:, k0:k1], count[:, k0:k1]])
+            wp.launch(kpois.pack_listed_rows, dim=(n, k1 - k0), device=device,
+                      inputs=[s_min, top.phi[:, k0:k1], arms[:, k0:k1] if use_arms else arms, use_arms,
+                              psf._dirichlet[:, k0:k1], cells[:, k0:k1], count[:, k0:k1]],
+                      outputs=[rows_l[:, k0:k1], diag_l[:, k0:k1]])
+        np.testing.assert_array_equal(count.numpy(), off.sum(axis=2))
+        listed = cells.numpy()
+        for w in range(n):
+            for k in range(K):
+                np.testing.assert_array_equal(listed[w, k, :count.numpy()[w, k]], np.flatnonzero(off[w, k]))
+        np.testing.assert_array_equal(diag_l.numpy(), diag_m.numpy())
+        np.testing.assert_array_equal(rows_l.numpy(), rows_m.numpy())
         full_rows, full_diag = rows.numpy(), d
         rows = wp.full(rows.shape, wp.vec4d(*([np.nan] * 4)), dtype=wp.vec4d, device=device)
         diag = wp.full(diag.shape, np.nan, dtype=wp.float64, device=device)

@@ -577,7 +577,7 @@ _STAGE_OF_KERNEL = (
     ("lifting", ("init_clearance", "compact_boundary", "footprint_table", "scatter_boundary", "lift_discs",
                  "coarsen_clearance", "coarse_tiles", "sign_bits", "coarse_arms", "mark_regular", "list_off_mask")),
     ("forcing", ("measure_regions", "reduce_region_stats", "compute_forcing", "assemble_rhs", "pack_block_level",
-                 "pack_level_rows")),
+                 "pack_level_rows", "pack_listed_rows")),
     ("derivatives", ("time_derivative", "derivatives")),
     ("solve", ("start_solve", "shift_initial_guess", "sweep", "restrict_residual", "prolong", "smooth_restrict",
                "vcycle_slices", "_slice_vcycle", "grid_vcycle_kernel", "packed_tile_kernel", "tile_smoother_kernel",

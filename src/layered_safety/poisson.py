@@ -1347,7 +1347,11 @@ class PoissonSafetyFunction:
             in_block = self._block_level is not None and li >= self._block_level
             if (lev.packed is None and not in_block) or (li == 0 and fused):
                 continue
-            if not in_block and self._cpu_rows:
+            if not in_block and self._cpu_rows and li == 0:  # the cells list_off_mask listed
+                wp.launch(kpois.pack_listed_rows, dim=(n, cfg.num_theta), device=dev,
+                          inputs=[wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev), self._dirichlet,
+                                  self._off_cells, self._off_count], outputs=list(lev.packed))
+            elif not in_block and self._cpu_rows:
                 wp.launch(kpois.pack_level_rows, dim=(n, cfg.num_theta, lev.ny), device=dev,
                           inputs=[wp.float64(cfg.min_fraction), lev.phi, *self._arms(lev), self._dirichlet,
                                   lev.regular], outputs=list(lev.packed))
