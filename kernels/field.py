@@ -49,19 +49,20 @@ def derivatives(
         y1 = wp.min(iy + stencil_cells, ny - 1)
         km = (k + nk - 1) % nk
         kp = (k + 1) % nk
-        sx = wp.float64(float(x1 - x0) * resolution)
-        sy = wp.float64(float(y1 - y0) * resolution)
-        st = wp.float64(2.0 * dtheta)
+        # (each difference times the reciprocal of its spacing: one division a spacing, not one a difference)
+        isx = wp.float64(1.0) / wp.float64(float(x1 - x0) * resolution)
+        isy = wp.float64(1.0) / wp.float64(float(y1 - y0) * resolution)
+        ist = wp.float64(1.0) / wp.float64(2.0 * dtheta)
         out = vec8()
         out[0] = float(u[w, k, iy, ix])
-        out[1] = float((u[w, k, iy, x1] - u[w, k, iy, x0]) / sx)
-        out[2] = float((u[w, k, y1, ix] - u[w, k, y0, ix]) / sy)
+        out[1] = float((u[w, k, iy, x1] - u[w, k, iy, x0]) * isx)
+        out[2] = float((u[w, k, y1, ix] - u[w, k, y0, ix]) * isy)
         out[4] = float(dhdt[w, k, iy, ix])
-        out[5] = float((dhdt[w, k, iy, x1] - dhdt[w, k, iy, x0]) / sx)
-        out[6] = float((dhdt[w, k, y1, ix] - dhdt[w, k, y0, ix]) / sy)
+        out[5] = float((dhdt[w, k, iy, x1] - dhdt[w, k, iy, x0]) * isx)
+        out[6] = float((dhdt[w, k, y1, ix] - dhdt[w, k, y0, ix]) * isy)
         if nk > 1:
-            out[3] = float((u[w, kp, iy, ix] - u[w, km, iy, ix]) / st)
-            out[7] = float((dhdt[w, kp, iy, ix] - dhdt[w, km, iy, ix]) / st)
+            out[3] = float((u[w, kp, iy, ix] - u[w, km, iy, ix]) * ist)
+            out[7] = float((dhdt[w, kp, iy, ix] - dhdt[w, km, iy, ix]) * ist)
         field_out[w, k, iy, ix] = out
 
 
@@ -74,8 +75,11 @@ def derivatives(
     const int y1 = iy + s < ny - 1 ? iy + s : ny - 1;
     const int km = (k + nk - 1) % nk;
     const int kp = (k + 1) % nk;
-    const double sy = static_cast<double>(static_cast<float>(y1 - y0) * resolution);
-    const double st = static_cast<double>(2.0f * dtheta);
+    // each difference times the reciprocal of its spacing, as derivatives computes them (the same bits)
+    const double isy = 1.0 / static_cast<double>(static_cast<float>(y1 - y0) * resolution);
+    const double ist = 1.0 / static_cast<double>(2.0f * dtheta);
+    const double sx_in = static_cast<double>(static_cast<float>(2 * s) * resolution);  // an inner cell's
+    const double isx_in = 1.0 / sx_in;
     const double* U = (const double*)row_of(u, iy);
     const double* Ud = (const double*)row_of(u, y0);
     const double* Uu = (const double*)row_of(u, y1);
@@ -91,15 +95,16 @@ def derivatives(
         const int x0 = ix - s > 0 ? ix - s : 0;
         const int x1 = ix + s < nx - 1 ? ix + s : nx - 1;
         const double sx = static_cast<double>(static_cast<float>(x1 - x0) * resolution);
+        const double isx = sx == sx_in ? isx_in : 1.0 / sx;
         float* o = F + 8 * ix;
         o[0] = static_cast<float>(U[ix]);
-        o[1] = static_cast<float>((U[x1] - U[x0]) / sx);
-        o[2] = static_cast<float>((Uu[ix] - Ud[ix]) / sy);
+        o[1] = static_cast<float>((U[x1] - U[x0]) * isx);
+        o[2] = static_cast<float>((Uu[ix] - Ud[ix]) * isy);
         o[4] = static_cast<float>(D[ix]);
-        o[5] = static_cast<float>((D[x1] - D[x0]) / sx);
-        o[6] = static_cast<float>((Du[ix] - Dd[ix]) / sy);
-        o[3] = nk > 1 ? static_cast<float>((Up[ix] - Um[ix]) / st) : 0.0f;
-        o[7] = nk > 1 ? static_cast<float>((Dp[ix] - Dm[ix]) / st) : 0.0f;
+        o[5] = static_cast<float>((D[x1] - D[x0]) * isx);
+        o[6] = static_cast<float>((Du[ix] - Dd[ix]) * isy);
+        o[3] = nk > 1 ? static_cast<float>((Up[ix] - Um[ix]) * ist) : 0.0f;
+        o[7] = nk > 1 ? static_cast<float>((Dp[ix] - Dm[ix]) * ist) : 0.0f;
     }
 """)
 def derivative_row(resolution: float, dtheta: float, s: int, u: wp.array4d(dtype=wp.float64),
