@@ -763,6 +763,38 @@ def test_cell_kernels_match_the_row_kernels(device):
         assert np.allclose(u_a, u_b, rtol=0, atol=1e-12 * np.abs(u_b).max())
 
 
+@pytest.mark.parametrize("dirichlet", [0, 1])
+def test_prolongation_rows_are_the_cell_kernel(device, dirichlet):
+    """The CPU's prolongation rows in C++ (``prolong_add_rows``: inner cells by even and odd columns, the border by the
+    mirrored form) give the bits of the per-cell kernel (``prolong_add``, CUDA's) on the CPU, both borders (the
+    mirror's sign), coarse grids of one to many cells a side, on a view of some slices (the rest untouched)."""
+    import warp as wp
+
+    from layered_safety.kernels import poisson as kp
+
+    rng = np.random.default_rng(6)
+    cpu = not wp.get_device(device).is_cuda
+    for ncy, ncx in ((1, 1), (1, 3), (2, 1), (5, 7), (30, 30)):
+        shape = (2, 3, 2 * ncy, 2 * ncx)
+        e = wp.array(rng.normal(size=(2, 3, ncy, ncx)), dtype=wp.float64, device=device)
+        d = wp.full((2, 3), dirichlet, dtype=int, device=device)
+        active = wp.array([1, 1], dtype=int, device=device)
+        u0 = rng.normal(size=shape)
+        out = []
+        for rows in (False, True):
+            u = wp.array(u0, dtype=wp.float64, device=device)
+            view = (e[:, 1:], d[:, 1:], u[:, 1:])
+            wp.launch(kp.prolong_add_rows if rows else kp.prolong_add, dim=(2, 2, shape[2]) if rows else (2, 2, *shape[2:]),
+                      device=device, inputs=[wp.float64(0.7), view[0], view[1], active], outputs=[view[2]])
+            out.append(u.numpy())
+        if cpu:  # (CUDA may contract the sums to FMAs in either form)
+            np.testing.assert_array_equal(out[1], out[0])
+        else:
+            np.testing.assert_allclose(out[1], out[0], rtol=1e-14, atol=1e-14)
+        np.testing.assert_array_equal(out[1][:, 0], u0[:, 0])
+        assert not np.array_equal(out[1][:, 1:], u0[:, 1:])
+
+
 def test_element_wise_kernels_with_several_cells_a_thread(device, monkeypatch):
     """The element-wise kernels (the lifting's initial clearance, the plain-cell masks, the right-hand side, the
     warm start, dh/dt, the derivative record) striding several cells a thread (``_CUDA_CELLS_PER_THREAD``; on the
@@ -1600,7 +1632,7 @@ def test_cuda_forms_of_the_norms_and_region_statistics_match_the_row_forms(devic
     import warp as wp
     from layered_safety.kernels import poisson as kp
 
-    psf = _batch(device, (76, 52), K=3, nworld=2)
+    psf = _batch(device, (78, 52), K=3, nworld=2)  # (78: rows of the norms' four partial sums and a remainder)
     top, n, K = psf._levels[0], 2, 3
     top.u.assign(np.random.default_rng(2).normal(size=top.u.shape))
     s_min = wp.float64(psf.config.min_fraction)

@@ -763,7 +763,7 @@ class PoissonSafetyFunction:
                                     dtype=wp.float64, device=dev)
         self._b2 = wp.zeros(n, dtype=wp.float64, device=dev)
         # The CPU: the finest level's cells off its plain-cell mask, listed once a frame (list_off_mask) for the
-        # residual norms, which take those cells' rows from phi.
+        # residual norms, which take those cells' rows from phi, and for the level's packed rows (pack_listed_rows).
         self._off_cells = wp.zeros((n, K, ny * nx) if not dev.is_cuda else (n, K, 1), dtype=int, device=dev)
         self._off_count = wp.zeros((n, K), dtype=int, device=dev)
         self._rel = wp.zeros(n, dtype=wp.float64, device=dev)
@@ -1697,6 +1697,8 @@ class PoissonSafetyFunction:
         """One V-cycle from level ``li`` down in one launch of a thread a slice (``kernels.poisson.vcycle_slices_packed``;
         the CPU's packed levels): the values of the per-level launches; with ``norms`` (``li`` 0) the residual norms
         added into ``_r2`` / ``_b2`` too, as ``_norms(skip)`` adds them."""
+        if norms and li != 0:  # (the kernel pairs level li's u with the finest level's phi and off-mask list)
+            raise ValueError(f"_slice_vcycle: the residual norms are the finest level's, not level {li}'s")
         cfg, last = self.config, self._levels[-1]
         key = tuple(id(lev.u) for lev in self._levels)  # GCR swaps in its own finest level for its V-cycle
         if self._row_levels is None or self._row_levels[0] != key:
