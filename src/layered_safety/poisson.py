@@ -724,8 +724,8 @@ class PoissonSafetyFunction:
                                                                                       device=dev))
         if self._packed_tile:
             # (a level whose sweeps need a tile region larger than shared memory keeps its per-cell launches)
-            self._tile_sides = {li: self._tile_side(li) for li, lev in enumerate(self._levels[:-1])
-                                if lev.packed is not None and self._packed_tile_serves(li, self._tile_side(li))}
+            sides = {li: self._tile_side(li) for li, lev in enumerate(self._levels[:-1]) if lev.packed is not None}
+            self._tile_sides = {li: side for li, side in sides.items() if self._packed_tile_serves(li, side)}
             self._tiled_levels = set(self._tile_sides)
             if not self._tiled_levels:
                 self._packed_tile = 0
