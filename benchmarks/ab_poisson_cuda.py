@@ -34,6 +34,10 @@ Variants of the committed code, switched at run time through module knobs (no fi
              tiles (120^2's 30^2 level, 256^2's 32^2); rb1, rb2: the norms' reductions with 1 / 2 blocks an SM
              (poisson._REDUCE_BLOCKS_PER_SM, default 4)
   s18        the four as before 2026-12-22 (2048 lanes, update_cells_stamped, measure_regions_cells, tiles of 32)
+  s19        the nineteenth session's defaults: V(1,1) on the finest level (V(2,2) below it) and the finest level by
+             packed tiles only from 128^2 cells a slice (the default since 2026-12-22: V(1,2), packed tiles from 100^2,
+             PoissonConfig.post_smooth, poisson._PACKED_TILE_MIN_CELLS); ptf0: the finest level's tiles always of 32
+             (poisson._PACKED_TILE_FINEST_BLOCKS 0; default: smaller where 32 gives under 3 blocks an SM, 24 at 120^2)
   coarse4    the coarsest level's former fixed 4 SOR sweeps (2026-12-13 12:50 UTC to 2026-12-22; the default since:
              about half its side, poisson.coarsest_sweeps: 8 at 120^2, whose coarsest level is 15^2; 4 at 256^2
              and 512^2); coarse8: at least 8
@@ -151,6 +155,9 @@ VARIANTS = {"default": {},
             "s18": {"_REGIONS_IN_TILES": False, "_COARSE_TILE_REGISTERS": None, "_SCATTER_LANES": 2048,
                     "mapping._TILED_CONVOLUTION": {"cuda": False, "cpu": False},
                     "_PACKED_TILE_SMALL_BLOCKS": 0},
+            "s19": {"config": {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 2, "coarse_post_smooth": 2},
+                    "_PACKED_TILE_MIN_CELLS": 128 * 128},
+            "ptf0": {"_PACKED_TILE_FINEST_BLOCKS": 0.0},
             "gcr": {"config": {"acceleration": "gcr"}},
             "s11": {"config": {"pre_smooth": 1, "post_smooth": 1}},
             "s12": {"config": {"pre_smooth": 1, "post_smooth": 2}},

@@ -188,6 +188,9 @@ def main(argv=None) -> int:
                         help="the coarsest level's SOR sweeps: poisson.coarsest_sweeps (rule), the former fixed 4, "
                              "the Dirichlet rule on a Neumann border too (dirichlet), rule and fixed4 (both), "
                              "all three")
+    parser.add_argument("--smooth", default="device",
+                        help='comma list of the smoothing sweeps on the finest level, "device" (the device\'s '
+                             'default) or PRE+POST, e.g. "device,1+2" (PoissonConfig.pre_smooth / post_smooth)')
     parser.add_argument("--coarse-smooth", default="device",
                         help='comma list of the smoothing sweeps below the finest level, "device" (the device\'s '
                              'default) or PRE+POST, e.g. "device,1+1,1+2,2+2"')
@@ -199,14 +202,19 @@ def main(argv=None) -> int:
     fraction, neumann = P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL
     coarsest = {"both": ("rule", "fixed4"), "all": ("rule", "dirichlet", "fixed4")}.get(args.coarsest, (args.coarsest,))
     print(f"V-cycles to tolerance 1e-6 on {device}")
-    print(f"{'scene':>28} {'accel':>5} {'coarsest':>8} {'coarse':>6} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} "
+    print(f"{'scene':>28} {'accel':>5} {'coarsest':>8} {'finest':>6} {'coarse':>6} {'cold':>12} {'warm median (range)':>20} {'launches/cycle':>15} "
           f"{'ok':>5}")
     for acc in args.accel.split(","):
         for group in args.scenes.split(","):
             for name, num_theta, run in SCENES[group]:
-                for rule, smooth in ((r, m) for r in coarsest for m in args.coarse_smooth.split(",")):
+                for rule, fine, smooth in ((r, f, m) for r in coarsest for f in args.smooth.split(",")
+                                           for m in args.coarse_smooth.split(",")):
                     counts = {} if smooth == "device" else dict(zip(("coarse_pre_smooth", "coarse_post_smooth"),
                                                                     map(int, smooth.split("+"))))
+                    if fine != "device":
+                        counts.update(zip(("pre_smooth", "post_smooth"), map(int, fine.split("+"))))
+                        if smooth == "device":  # (the levels below keep the default's 2 + 2, not the finest's)
+                            counts.update(coarse_pre_smooth=2, coarse_post_smooth=2)
                     if rule == "fixed4":  # max(4, 0) sweeps, the Neumann border's too
                         P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL = 0.0, 0
                     elif rule == "dirichlet":  # (0: the Dirichlet rule)
@@ -215,11 +223,11 @@ def main(argv=None) -> int:
                         r = run(ls.PoissonConfig(num_theta=num_theta, acceleration=acc, **counts), args, device)
                     finally:
                         P._COARSEST_SWEEPS_FRACTION, P._COARSEST_SWEEPS_NEUMANN_PER_CELL = fraction, neumann
-                    r.update(scene=name, acceleration=acc, coarsest=rule, coarse_smooth=smooth)
+                    r.update(scene=name, acceleration=acc, coarsest=rule, smooth=fine, coarse_smooth=smooth)
                     rows.append(r)
                     cold = r["cold"] if isinstance(r["cold"], int) else f"{min(r['cold'])}-{max(r['cold'])}"
                     warm = f"{np.median(r['warm']):.0f} ({min(r['warm'])}-{max(r['warm'])})" if r["warm"] else "-"
-                    print(f"{name:>28} {acc:>5} {rule:>8} {smooth:>6} {cold:>12} {warm:>20} {r['launches_per_cycle']:>15} "
+                    print(f"{name:>28} {acc:>5} {rule:>8} {fine:>6} {smooth:>6} {cold:>12} {warm:>20} {r['launches_per_cycle']:>15} "
                           f"{str(r['ok']):>5}", flush=True)
     if args.json:
         with open(args.json, "w") as fh:

@@ -684,28 +684,41 @@ def test_a_stale_skip_count_never_skips_the_initial_residual(device):
         np.testing.assert_array_equal(g.values.numpy(), r.values.numpy())
 
 
-def test_smoothing_sweeps_left_to_the_device_are_fixed_by_the_solver(device):
+def test_smoothing_sweeps_left_to_the_device_are_fixed_by_the_solver(device, monkeypatch):
     """Smoothing counts left None (the default) are filled in as the solver's own config (the caller's is left as it
-    was): V(1,1) on the finest level and V(2,2) below it on both devices unless the finest level's were given; a
-    value given is kept, also beside a None."""
+    was): V(1,2) on the finest level (V(1,1) beyond ``POST_SMOOTH_TWO_MAX_CELLS`` cells of all worlds and slices) and
+    V(2,2) below it on both devices unless the finest level's were given; a value given is kept, also beside a
+    None."""
     cfg = ls.PoissonConfig(num_theta=2)
     assert cfg.pre_smooth is None and cfg.post_smooth is None and cfg.coarse_pre_smooth is None
     counts = lambda c: (c.pre_smooth, c.post_smooth, c.coarse_pre_smooth, c.coarse_post_smooth)  # noqa: E731
     for is_cuda in (True, False):
-        assert counts(cfg.smoothing_for(is_cuda)) == (1, 1, 2, 2)
+        assert counts(cfg.smoothing_for(is_cuda)) == (1, 2, 2, 2)
         # a count given for the finest level serves the levels below it too, one left None takes 2 there
-        assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(is_cuda)) == (0, 1, 0, 2)
+        assert counts(ls.PoissonConfig(pre_smooth=0).smoothing_for(is_cuda)) == (0, 2, 0, 2)
+        assert counts(ls.PoissonConfig(post_smooth=1).smoothing_for(is_cuda)) == (1, 1, 2, 1)
     assert counts(ls.PoissonConfig(pre_smooth=3, post_smooth=3).smoothing_for(False)) == (3, 3, 3, 3)
     coarse = ls.PoissonConfig(pre_smooth=1, post_smooth=0, coarse_post_smooth=3).smoothing_for(True)
     assert counts(coarse) == (1, 0, 1, 3)
     with pytest.raises(ConfigError):  # the coarse levels' sweeps as filled in must not be zero
         ls.PoissonConfig(pre_smooth=0, post_smooth=1, coarse_post_smooth=0).smoothing_for(True)
+    # the finest level's second post-smoothing sweep only up to POST_SMOOTH_TWO_MAX_CELLS cells in all
+    limit = ls.config.POST_SMOOTH_TWO_MAX_CELLS
+    assert counts(cfg.smoothing_for(True, limit)) == (1, 2, 2, 2)
+    assert counts(cfg.smoothing_for(True, limit + 1)) == (1, 1, 2, 2)
+    assert counts(ls.PoissonConfig(post_smooth=3).smoothing_for(False, limit + 1)) == (1, 3, 2, 3)
+    monkeypatch.setattr(ls.config, "POST_SMOOTH_TWO_MAX_CELLS", 32 * 32 * 2)  # one world of 32 x 32 x 2: 2048 cells
+    assert counts(make(32, 2, device=device).config) == (1, 2, 2, 2)
+    two = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(32, 32), resolution=RES), ls.Footprint.circle(0.0),
+                                   ls.PoissonConfig(num_theta=2), device=device, nworld=2)
+    assert counts(two.config) == (1, 1, 2, 2)
+    monkeypatch.undo()
     psf = make(32, 2, device=device)
-    assert counts(psf.config) == (1, 1, 2, 2)
+    assert counts(psf.config) == (1, 2, 2, 2)
     field = psf.solve(random_map(np.random.default_rng(3), 32), (0.0, 0.0))
     # Each V-cycle (the full-multigrid start counts as one) adds its finest level's pre + post sweeps.
     d = field.diagnostics
-    assert field.converged and d.cycles > 1 and d.sweeps == d.cycles * 2
+    assert field.converged and d.cycles > 1 and d.sweeps == d.cycles * 3
 
 
 def test_max_skipped_checks_is_validated():
@@ -1032,7 +1045,8 @@ def test_packed_tiles_need_their_region_to_fit_shared_memory(device, monkeypatch
 
 def test_small_packed_tiles_where_large_ones_leave_sms_idle(device, monkeypatch):
     """A level below the finest takes ``_PACKED_TILE_SMALL``'s side where ``_PACKED_TILES``'s would launch fewer than
-    ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM (the CPU counts one SM), the finest level never; more worlds, more
+    ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM (the CPU counts one SM), the finest level only its own rule's (see
+    ``test_finest_packed_tiles_shrink_to_give_every_sm_blocks``); more worlds, more
     blocks (a launch of as many blocks as the threshold keeps its tiles); the small side is the largest even one
     down to half of it that divides the level; the SMs scale the threshold (``tile_side``; None: no small tiles). 256 x 256 x 2,
     tiles of 32: the 128^2 level 32 blocks a world, the 64^2 one 8; 240 x 240: tiles of 12 on its 120^2 and 60^2
@@ -1059,7 +1073,7 @@ def test_small_packed_tiles_where_large_ones_leave_sms_idle(device, monkeypatch)
     assert psf._tile_sides == {0: 32, 1: 16}  # (its 50 x 34 level is below the tiles' 50^2 cells)
     psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(144, 112), resolution=RES), ls.Footprint.circle(0.0),
                                    ls.PoissonConfig(num_theta=2), device=device)
-    assert psf._tile_sides == {1: 8}  # 72 x 56: only half the small side divides it (144 x 112: below 128^2 cells)
+    assert psf._tile_sides == {0: 32, 1: 8}  # 72 x 56: only half the small side divides it
     # the SMs count: 64^2 cells in tiles of 32, 8 slices = 32 blocks, against one block an SM
     monkeypatch.setattr(P, "_PACKED_TILE_SMALL_BLOCKS", 1.0)
     assert P.tile_side(2, 64, 64, 8, 32, 16, sms=32) == 32 and P.tile_side(2, 64, 64, 8, 32, 16, sms=33) == 16
@@ -1067,6 +1081,29 @@ def test_small_packed_tiles_where_large_ones_leave_sms_idle(device, monkeypatch)
     monkeypatch.setattr(P, "_PACKED_TILE_SMALL", {"cuda": 15, "cpu": 15})  # odd: no tile aligns with coarse cells
     with pytest.raises(ValueError, match="even"):
         ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.0), ls.PoissonConfig(num_theta=2), device=device)
+
+
+def test_finest_packed_tiles_shrink_to_give_every_sm_blocks(monkeypatch):
+    """The finest level's tiles (``tile_side`` at level 0): ``_PACKED_TILES``' side while its launch has at least
+    ``_PACKED_TILE_FINEST_BLOCKS`` blocks an SM, else the largest even side from it down to three quarters of it
+    that divides the level and reaches that many blocks, else the side itself (no smaller side, and no side that
+    leaves a partial tile). 120 x 120 x 18 on 132 SMs: 32 gives 288 blocks (< 396), 30 divides 120 but gives 288 too,
+    24 gives 450."""
+    import layered_safety.poisson as P
+
+    monkeypatch.setattr(P, "_PACKED_TILE_FINEST_BLOCKS", 3.0)
+    assert P.tile_side(0, 120, 120, 18, 32, 16, sms=132) == 24
+    assert P.tile_side(0, 120, 120, 18, 32, 16, sms=96) == 32  # 288 blocks = 3 an SM: enough
+    assert P.tile_side(0, 120, 120, 18, 32, 16, sms=97) == 24
+    assert P.tile_side(0, 120, 120, 36, 32, 16, sms=132) == 32  # two worlds: 576 blocks
+    assert P.tile_side(0, 120, 120, 18, 32, 16, sms=151) == 32  # 24's 450 blocks too few, 20 is below 3/4 of 32
+    assert P.tile_side(0, 100, 100, 18, 32, 16, sms=132) == 32  # nothing from 32 down to 24 divides 100
+    assert P.tile_side(0, 96, 96, 18, 32, 16, sms=60) == 24  # 162 blocks of 32 < 180, 288 of 24
+    assert P.tile_side(0, 256, 256, 32, 32, 16, sms=132) == 32  # 2048 blocks
+    assert P.tile_side(0, 120, 120, 18, 32, None, sms=132) == 24  # (the small tiles' knob is the coarse levels')
+    assert P.tile_side(0, 120, 120, 18, 0, 16, sms=132) == 0  # no tiles
+    monkeypatch.setattr(P, "_PACKED_TILE_FINEST_BLOCKS", 0.0)
+    assert P.tile_side(0, 120, 120, 18, 32, 16, sms=132) == 32
 
 
 def test_packed_tiles_serve_the_large_per_cell_levels_on_cuda(device):

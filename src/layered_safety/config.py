@@ -519,6 +519,13 @@ class SimConfig:
 POISSON_FORCINGS = ("flux", "constant")
 POISSON_BORDERS = ("dirichlet", "neumann")
 POISSON_SOLVERS = ("multigrid", "sor")
+POST_SMOOTH_TWO_MAX_CELLS = 1 << 23
+"""The default finest-level post-smoothing (``PoissonConfig.post_smooth`` None) is 2 sweeps up to this many finest
+cells of one launch (worlds x slices x cells a slice), 1 beyond: a V-cycle on a grid this small is bound by its
+passes' latency, so the second sweep (inside the finest level's packed-tile launch on CUDA) costs little and saves
+about a V-cycle; on a larger one a sweep costs its bytes and saved none on the bench sequence (H100, 2026-12-22:
+2.484 against 2.605 ms at 256 x 256 x 32 = 2.1 M cells, 6 against 7 V-cycles; 14.03 against 12.89 ms at
+512 x 512 x 64 = 16.8 M cells, 7 V-cycles either way)."""
 POISSON_ACCELERATIONS = ("gcr", "none")
 
 
@@ -560,12 +567,29 @@ class PoissonConfig:
     """SOR sweeps between two residual checks."""
     pre_smooth: int | None = None
     """Multigrid pre-smoothing red-black Gauss-Seidel sweeps on the finest level. None: the default
-    (``smoothing_for``): 1 (V(1,1) on the finest level) on CUDA and on the CPU. Measured 2026-12-13 on the bench
-    sequence (20 k points): V(1,1) everywhere takes 8 V-cycles a frame instead of 6 and is faster than V(2,2) on CUDA
-    (H100 frame graph 1.10 vs 1.12 ms at 120 x 120 x 18, 3.64 vs 3.89 ms at 256 x 256 x 32, 19.2 vs 21.3 ms at
-    512 x 512 x 64); see ``coarse_pre_smooth`` for the levels below it."""
+    (``smoothing_for``): 1 on CUDA and on the CPU (with ``post_smooth``'s default V(1,2) on the finest level up to
+    ``POST_SMOOTH_TWO_MAX_CELLS`` cells, V(1,1) beyond). Measured
+    2026-12-13 on the bench sequence (20 k points): V(1,1) everywhere takes 8 V-cycles a frame instead of 6 and is
+    faster than V(2,2) on CUDA (H100 frame graph 1.10 vs 1.12 ms at 120 x 120 x 18, 3.64 vs 3.89 ms at
+    256 x 256 x 32, 19.2 vs 21.3 ms at 512 x 512 x 64); see ``coarse_pre_smooth`` for the levels below it."""
     post_smooth: int | None = None
-    """Multigrid post-smoothing sweeps on the finest level. None: the default, as ``pre_smooth``."""
+    """Multigrid post-smoothing sweeps on the finest level. None: the default, on CUDA and on the CPU alike, 2 (V(1,2)
+    on the finest level) where the finest level has at most ``POST_SMOOTH_TWO_MAX_CELLS`` cells in all (worlds x
+    slices x cells: 120 x 120 x 18 and 256 x 256 x 32 for one world), else 1 (V(1,1); every size until 2026-12-22).
+    The second post-smoothing sweep saves about a V-cycle where the
+    coarse-grid correction leaves a rough error near the obstacles' cut cells (V-cycles to 1e-6 on the CPU,
+    ``benchmarks/bench_poisson_cycles.py --smooth 1+1,1+2,2+1,2+2``, 2026-12-22; V(1,1) / V(1,2) / V(2,1) /
+    V(2,2) on the finest level): the bench sequence at 120 x 120 x 18 7 (7-8) / 6 / 6 (6-7) / 6 warm, at
+    256 x 256 x 32 7 (7-9) / 7 (6-7) / 7 (6-7) / 6 (6-7); the structured maps of ``tests/test_poisson.py`` at
+    120 x 120 6-14 / 5-10 / 5-10 / 4-9 cold, the crowded random maps 7-9 / 6-7 / 6-7 / 5-6. Frame graphs on an H100
+    (``benchmarks/ab_poisson_cuda.py``, each comparison in one call; the finest level by packed tiles where
+    ``poisson.tile_side`` gives them): 0.739 against 0.810 ms warm and 0.882 against 0.864 ms cold at
+    120 x 120 x 18 (6 / 7 V-cycles warm, 7 cold), 2.728 against 2.621 ms warm and 2.918 against 3.072 ms cold at
+    256 x 256 x 32 (these with V(1,2) below the finest level too; with the default 2 + 2 there, 0.756 against 0.808 /
+    0.814 ms warm and 0.823 against 0.865 ms cold at 120 x 120 x 18, 2.484 against 2.605 ms warm and 3.059 against
+    3.072 ms cold at 256 x 256 x 32), but 14.03 against 12.89 ms at 512 x 512 x 64 (20 frames; 7 V-cycles either
+    way, hence the cells' limit); V(2,2): 0.810, 2.661 / 2.894 (6 V-cycles), 14.27 ms. On the CPU (one thread,
+    frames interleaved, 120 x 120 x 18): 58.0 / 61.4 against 60.0 / 62.7 ms."""
     coarse_pre_smooth: int | None = None
     """Multigrid pre-smoothing sweeps on every level below the finest (the coarsest level gets its own SOR sweeps).
     None: the finest level's ``pre_smooth`` where it is given, else 2 (``smoothing_for``; on both devices since
@@ -655,14 +679,17 @@ class PoissonConfig:
     def replace(self, **changes) -> "PoissonConfig":
         return dataclasses.replace(self, **changes)
 
-    def smoothing_for(self, is_cuda: bool) -> "PoissonConfig":
+    def smoothing_for(self, is_cuda: bool, cells: int | None = None) -> "PoissonConfig":
         """This config with every smoothing count set (what a solver on that device runs;
-        ``PoissonSafetyFunction.config``): ``pre_smooth`` / ``post_smooth`` left None take 1;
-        ``coarse_pre_smooth`` / ``coarse_post_smooth`` left None take the finest level's count where that was given,
-        else 2. The same on both devices since 2026-12-22 (``is_cuda`` is kept for callers; CUDA's coarse levels
-        took the finest level's 1 before)."""
+        ``PoissonSafetyFunction.config``) for a finest level of ``cells`` cells in all (worlds x slices x cells a
+        slice; None: a small one): ``pre_smooth`` left None takes 1, ``post_smooth`` 2 up to
+        ``POST_SMOOTH_TWO_MAX_CELLS`` cells and 1 beyond; ``coarse_pre_smooth`` / ``coarse_post_smooth`` left None
+        take the finest level's count where that was given, else 2. The same on both devices since 2026-12-22
+        (``is_cuda`` is kept for callers; CUDA's coarse levels took the finest level's 1 before)."""
         pre = 1 if self.pre_smooth is None else self.pre_smooth
-        post = 1 if self.post_smooth is None else self.post_smooth
+        post = self.post_smooth
+        if post is None:
+            post = 2 if cells is None or cells <= POST_SMOOTH_TWO_MAX_CELLS else 1
         coarse_pre, coarse_post = (c if c is not None else 2 for c in self._coarse_counts_given())
         return self.replace(pre_smooth=pre, post_smooth=post, coarse_pre_smooth=coarse_pre,
                             coarse_post_smooth=coarse_post)

@@ -108,8 +108,10 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   gives exactly the global red-black sweeps; its pre-smoothing launch also restricts the residual, its
   post-smoothing one adds the prolonged correction first and accumulates the residual norms: 2 launches
   instead of 10 + 2 for the finest level (coarse levels have stored arms, which its tiles do not load);
-* on CUDA the per-cell levels of at least ``_PACKED_TILE_MIN_CELLS`` cells a slice (128^2; the levels below the
-  finest from ``_PACKED_TILE_MIN_COARSE_CELLS``, 50^2) are smoothed by *packed tiles* instead (``packed_tile_kernel``, ``_PACKED_TILES``): each block copies a 32 x 32 tile of u and b (smaller on a coarse level that tiles of 32 would leave SMs idle on, ``_PACKED_TILE_SMALL``) with a
+* on CUDA the per-cell levels of at least ``_PACKED_TILE_MIN_CELLS`` cells a slice (100^2; the levels below the
+  finest from ``_PACKED_TILE_MIN_COARSE_CELLS``, 50^2) are smoothed by *packed tiles* instead (``packed_tile_kernel``,
+  ``_PACKED_TILES``): each block copies a 32 x 32 tile of u and b (smaller where tiles of 32 would give too few
+  blocks an SM: ``_PACKED_TILE_FINEST_BLOCKS`` on the finest level, ``_PACKED_TILE_SMALL`` below it) with a
   halo of 2 sweeps + 1 cells into shared memory (plus the prolonged correction), relaxes it there on the level's
   mask and packed rows, writes its tile back and restricts its residual: a level's V-cycle is two launches (u -> u2
   -> u) instead of six, with the per-cell launches' bits;
@@ -141,9 +143,10 @@ The same arithmetic runs in several kernel forms (one Shortley-Weller row from i
   ``_REDUCE_BLOCKS_PER_SM`` blocks an SM, each thread adding its cells in a fixed order, and the kernels whose
   heavy path is rare (a cut cell's row beside plain cells) are built with a register cap
   (``kernels.poisson.CAPPED_REGISTERS``), so an SM holds enough threads to hide the plain cells' loads. Both
-  devices smooth with V(1,1) on the finest level and V(2,2) below it (``PoissonConfig.pre_smooth`` /
-  ``post_smooth`` / ``coarse_pre_smooth`` / ``coarse_post_smooth`` None; CUDA had V(1,1) everywhere until
-  2026-12-22, which took up to 23 V-cycles on structured maps on an H100, 28 on the CPU).
+  devices smooth with V(1,2) on the finest level up to ``config.POST_SMOOTH_TWO_MAX_CELLS`` cells in all (V(1,1)
+  beyond it, and everywhere until 2026-12-22) and V(2,2) below it
+  (``PoissonConfig.pre_smooth`` / ``post_smooth`` / ``coarse_pre_smooth`` / ``coarse_post_smooth`` None; CUDA had
+  V(1,1) everywhere until 2026-12-22, which took up to 23 V-cycles on structured maps on an H100, 28 on the CPU).
 
 The convergence loop is a ``wp.capture_while`` on a device flag (checked on the host each V-cycle on the CPU).
 
@@ -202,7 +205,7 @@ barriers, every block resident) instead of ~20 launches; 0: never. The same pass
 (tested on the CPU, where it runs as one thread); its residual norms add the cells in another order (per block of its
 launch), so their last bits differ, and a solve whose residual lands within that rounding of the tolerance may stop a
 V-cycle apart. Only where every level smooths with the finest level's counts (see ``_make_grid_vcycle``): never
-under the default counts (V(2,2) below a V(1,1) finest level)."""
+under the default counts (V(2,2) below a V(1,2) finest level)."""
 _BLOCK_SHARED = True
 """The block V-cycle's u and b of every level in the block's shared memory (CUDA, where they fit
 ``kernels.poisson.BLOCK_SHARED_BYTES``) instead of global scratch (the packed rows stay there). H100, frame graph
@@ -362,7 +365,8 @@ in, one launch each (two a level a V-cycle instead of six at V(1,1)), on the lev
 2026-12-14 ~02:45 UTC, frame graph, per-cell launches / tiles of 32 on every per-cell level / tiles of 32 from
 128 x 128 cells a slice, one run: 0.989 / 1.006 / 0.983 ms at 120 x 120 x 18 (its levels are below 128^2: no
 tiles), 3.278 / 3.148 / 3.132 ms at 256 x 256 x 32, 16.70 / 15.22 ms / (from 256^2) 15.23 ms at 512 x 512 x 64
-(-9 %). Tiles of 16 lost everywhere (1.165 / 5.20 / 31.5 ms with the kernel's first form), 512 threads a block
+(-9 %; the finest level from 100^2 cells since 2026-12-22, see ``_PACKED_TILE_MIN_CELLS``). Tiles of 16 lost
+everywhere (1.165 / 5.20 / 31.5 ms with the kernel's first form), 512 threads a block
 too; loading two cells a thread before storing either spilled under the register cap and lost (3.69 ms at
 256^2). CPU (tests): only with ``_CPU_ROW_KERNELS`` False (the CUDA kernels' wiring on the CPU)."""
 _PACKED_TILE_SMALL = {"cuda": 16, "cpu": None}
@@ -386,11 +390,21 @@ _PACKED_TILE_SMALL_BLOCKS = 1.0
 one SM)."""
 _PACKED_TILE_BLOCK_DIM = 256
 """Threads per block of ``packed_tile_kernel``."""
-_PACKED_TILE_MIN_CELLS = 128 * 128
-"""Packed tiles (``_PACKED_TILES``) on the finest level only from this many cells a slice: below it (120 x 120 at
-120 x 120 x 18) a tile launch of its V(1,1) has too few blocks to hide its passes' latency and the per-cell
-launches are as fast or faster (see ``_PACKED_TILES``). The levels below the finest, with their 2 + 2 sweeps, have
-their own threshold, ``_PACKED_TILE_MIN_COARSE_CELLS``."""
+_PACKED_TILE_MIN_CELLS = 100 * 100
+"""Packed tiles (``_PACKED_TILES``) on the finest level only from this many cells a slice (128^2 until 2026-12-22):
+below it a tile launch has too few blocks to hide its passes' latency. At 120 x 120 x 18 with V(1,1) the per-cell
+launches were as fast or faster (see ``_PACKED_TILES``); with the V(1,2) of 2026-12-22 (``PoissonConfig.post_smooth``)
+the tiles' second post-smoothing sweep costs less than two per-cell launches: H100, frame graph, one call, 0.739 ms
+(tiles of 24, ``_PACKED_TILE_FINEST_BLOCKS``) / 0.754 (30) / 0.763 (32) against 0.761 ms by per-cell launches (6
+V-cycles each). The levels below the finest, with their 2 + 2 sweeps, have their own threshold."""
+_PACKED_TILE_FINEST_BLOCKS = 3.0
+"""Blocks an SM below which the finest level's packed tiles take a smaller side: the largest even one from
+``_PACKED_TILES``'s down to three quarters of it that divides the level's sides and gives at least this many blocks
+an SM (``_PACKED_TILES``' side where none does): 120 x 120 x 18's tiles of 32 (288 blocks on 132 SMs, the last row and
+column of tiles 24 wide) become 24 (450). H100, frame graph, one call, V(1,2) on the finest level: 0.739 ms with
+tiles of 24 against 0.754 (30: 288 blocks) and 0.763 ms (32); with V(1,1): 0.798-0.803 (24) against 0.816 (32),
+0.813 (30), 0.855 (20), 0.871 ms (16), so smaller sides than three quarters lose. 256 x 256 x 32 and larger keep 32
+(2048 blocks)."""
 _PACKED_TILE_MIN_COARSE_CELLS = 50 * 50
 """The same threshold for the levels below the finest (None: ``_PACKED_TILE_MIN_CELLS``): from 50^2 cells a slice
 (120 x 120's 60 x 60 level, 256 x 256's 64 x 64), where the default 2 + 2 sweeps below the finest level
@@ -510,12 +524,24 @@ def _arms_tiled_threads(block: int) -> int:
 
 def tile_side(li: int, nx: int, ny: int, slices: int, side: int, small: int, sms: int) -> int:
     """The side of the packed tiles of level ``li`` (nx x ny cells, ``slices`` slices of all worlds; 0: none) for
-    tiles of ``side`` and small tiles up to ``small`` (0: none) on a device of ``sms`` SMs: ``side``, but below the
-    finest level, where a launch of ``side`` tiles would have fewer than ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM,
-    the largest even side from ``small`` down to half of it that divides nx and ny (``small`` where none does)."""
-    if li == 0 or not side or not small:
+    tiles of ``side`` and small tiles up to ``small`` (0: none) on a device of ``sms`` SMs. The finest level: ``side``,
+    or where its launch would have fewer than ``_PACKED_TILE_FINEST_BLOCKS`` blocks an SM the largest even side from
+    ``side`` down to three quarters of it that divides nx and ny and gives that many (``side`` where none does).
+    Below the finest level: ``side``, but where a launch of ``side`` tiles would have fewer than
+    ``_PACKED_TILE_SMALL_BLOCKS`` blocks an SM, the largest even side from ``small`` down to half of it that divides
+    nx and ny (``small`` where none does)."""
+    def blocks(s):
+        return slices * -(-ny // s) * -(-nx // s)
+
+    if not side:
         return side
-    if slices * -(-ny // side) * -(-nx // side) >= _PACKED_TILE_SMALL_BLOCKS * sms:
+    if li == 0:
+        least = _PACKED_TILE_FINEST_BLOCKS * sms
+        if blocks(side) >= least:
+            return side
+        return next((s for s in range(side, (3 * side) // 4 - 1, -2)
+                     if nx % s == 0 and ny % s == 0 and blocks(s) >= least), side)
+    if not small or blocks(side) >= _PACKED_TILE_SMALL_BLOCKS * sms:
         return side
     return next((s for s in range(small, small // 2 - 1, -2) if nx % s == 0 and ny % s == 0), small)
 
@@ -559,8 +585,9 @@ class PoissonSafetyFunction:
             raise InputShapeError(f"nworld must be a positive integer, got {nworld!r}")
         self.device = resolve_device(device)
         # The smoothing sweeps a config leaves to the device (None) are fixed here: config is what this solver runs.
-        self.config = self.config.smoothing_for(self.device.is_cuda)
         self.nworld = int(nworld)
+        cells = self.nworld * self.config.num_theta * self.map_config.nx * self.map_config.ny
+        self.config = self.config.smoothing_for(self.device.is_cuda, cells)
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
         cfg, mc, dev, n = self.config, self.map_config, self.device, self.nworld
         nx, ny, res, K = mc.nx, mc.ny, mc.resolution, cfg.num_theta
@@ -806,7 +833,7 @@ class PoissonSafetyFunction:
         """The grid V-cycle's kernel and arrays where ``_GRID_VCYCLE`` selects it (else None): the levels above the
         block level per-cell and packed (at most ``kernels.poisson.GRID_LEVELS``), multigrid without GCR, no tile
         smoother, no ``cpu_threads`` shards, every level smoothed with the finest level's counts (the kernel takes one
-        pair: not the default of either device, V(2,2) below a V(1,1) finest level; give ``pre_smooth`` /
+        pair: not the default of either device, V(2,2) below a V(1,2) finest level; give ``pre_smooth`` /
         ``post_smooth`` to smooth every level alike)."""
         dev, cfg, bl = self.device, self.config, self._block_level
         limit = _GRID_VCYCLE["cuda" if dev.is_cuda else "cpu"]
