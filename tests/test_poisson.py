@@ -2068,6 +2068,85 @@ def reference_coarse_arms(phi0, block, dirichlet=True):
     return phic, arms
 
 
+def reference_level_matrix(phic, arms, dirichlet=True, s_min=1e-3):
+    """The rows of a coarse level from its phi (the sign; 0: pinned) and stored arm codes [cy, cx, 4] (-x, +x, -y,
+    +y: 2 a plain link to the neighbour, a length in [0, 1] a cut, negative the window border), built cell by cell as
+    ``reference_system`` builds the finest level's (see ``kernels.poisson.ARM_LINK``): a sparse matrix in coarse
+    cells (a row sum_a w_a (v_a - h) = b; pinned rows h = 0)."""
+    ny, nx = phic.shape
+    idx = np.arange(nx * ny).reshape(ny, nx)
+    rows, cols, vals = [], [], []
+    for iy in range(ny):
+        for ix in range(nx):
+            i = idx[iy, ix]
+            arm = []
+            for a, (jy, jx) in enumerate(((iy, ix - 1), (iy, ix + 1), (iy - 1, ix), (iy + 1, ix))):
+                code = float(arms[iy, ix, a])
+                if code > 1.5:
+                    arm.append((1.0, True, idx[jy, jx]))
+                elif code >= 0.0:
+                    arm.append((code, True, None))
+                else:
+                    arm.append((0.5, True, None) if dirichlet else (1.0, False, None))
+            if phic[iy, ix] == 0 or min(x[0] for x in arm) < s_min or not any(x[1] for x in arm):
+                rows.append(i), cols.append(i), vals.append(1.0)
+                continue
+            diag = 0.0
+            for a in range(4):
+                length, active, j = arm[a]
+                if active:
+                    wgt = 2.0 / (length * (length + arm[a ^ 1][0]))
+                    diag -= wgt
+                    if j is not None:
+                        rows.append(i), cols.append(j), vals.append(wgt)
+            rows.append(i), cols.append(i), vals.append(diag)
+    return sp.csr_matrix((vals, (rows, cols)), shape=(nx * ny, nx * ny))
+
+
+def reference_vcycle(mats, shapes, h, b, level, counts, coarsest, ghost):
+    """One V-cycle of the documented multigrid (``layered_safety.poisson``) from ``level`` down, in plain NumPy on
+    the levels' sparse rows ``mats`` ([ny, nx] ``shapes``, row-major vectors): red-black Gauss-Seidel smoothing
+    (red, (iy + ix) even, first) with ``counts[level]`` = (pre, post) sweeps, the residual restricted by summing
+    each coarse cell's four children, the coarse solution prolonged bilinearly (cell-centred 9/16, 3/16, 3/16,
+    1/16, mirrored across the window border with sign ``ghost``), and on the coarsest level ``coarsest`` = (sweeps,
+    omega) SOR sweeps."""
+    A = mats[level]
+    ny, nx = shapes[level]
+    diag = A.diagonal()
+    colour = (np.add.outer(np.arange(ny), np.arange(nx)) % 2).ravel()
+
+    pinned = diag > 0  # (an unpinned row's diagonal is -W < 0)
+
+    def relax(h, sweeps, omega):
+        for _ in range(sweeps):
+            for c in (0, 1):
+                new = np.where(pinned, 0.0, h + omega * ((b - (A @ h - diag * h)) / diag - h))
+                h = np.where(colour == c, new, h)
+        return h
+
+    if level == len(mats) - 1:
+        return relax(h, *coarsest)
+    pre, post = counts[level]
+    h = relax(h, pre, 1.0)
+    r = (b - A @ h).reshape(ny, nx)
+    bc = (r[0::2, 0::2] + r[1::2, 0::2] + r[0::2, 1::2] + r[1::2, 1::2]).ravel()
+    e = reference_vcycle(mats, shapes, np.zeros_like(bc), bc, level + 1, counts, coarsest, ghost)
+    cy, cx = shapes[level + 1]
+    ep = np.pad(e.reshape(cy, cx), 1, mode="edge")
+    ep[0, :] *= ghost
+    ep[-1, :] *= ghost
+    ep[:, 0] *= ghost
+    ep[:, -1] *= ghost
+    fine = np.zeros((ny, nx))
+    for dy in (0, 1):
+        for dx in (0, 1):
+            oy, ox = 2 * dy - 1, 2 * dx - 1  # towards the fine cell's side of its coarse cell
+            c = ep[1:-1, 1:-1]
+            fine[dy::2, dx::2] = (9 * c + 3 * ep[1 + oy:1 + oy + cy, 1:-1] + 3 * ep[1:-1, 1 + ox:1 + ox + cx]
+                                  + ep[1 + oy:1 + oy + cy, 1 + ox:1 + ox + cx]) / 16
+    return relax(h + fine.ravel(), post, 1.0)
+
+
 def sign_bits_of(fine, device):
     """``kernels.poisson.sign_bits`` of a finest phi [w, k, ny, nx] (the coarse arms' input)."""
     import warp as wp
@@ -2127,6 +2206,57 @@ def sparse_field(ny, nx, clamp, seed):
         d = np.minimum(d, np.hypot(yy - cy, xx - cx) - r)
     d = np.minimum(d, np.where((yy < 0.6 * ny) | (yy > 0.6 * ny + 5), np.abs(xx - 0.7 * nx) - 0.3, np.inf))
     return np.clip(0.3 * d, -clamp, clamp).astype(np.float32)
+
+
+@pytest.mark.parametrize("border,counts", [("dirichlet", None), ("neumann", None), ("dirichlet", (2, 1, 1, 3))])
+def test_vcycles_match_an_independent_numpy_multigrid(device, border, counts):
+    """The solver's V-cycles (from h = 0, no full-multigrid start) are those of a plain NumPy multigrid written from
+    the documentation (``reference_vcycle``) on the same right-hand side: the finest level's rows from phi
+    (``reference_system``), the coarse levels' from the solver's stored arms and coarse phi (``reference_level_matrix``;
+    the arms themselves are tested against a reference walk), red-black smoothing with the solver's counts (the
+    defaults: V(1,2) on the finest level, V(2,2) below; and given ones), restriction, bilinear prolongation and the
+    coarsest level's SOR sweeps. After 1, 2 and 3 V-cycles h agrees to 1e-9 of its size, on two slices of a 64 x 48
+    window with discs cut through by both borders (so that prolongation mirrors across them), on whatever device
+    runs (CUDA: per-cell launches, packed tiles or the block V-cycle; CPU: the C++ rows a slice at a time)."""
+    import layered_safety.poisson as P
+
+    ny, nx, K = 48, 64, 2
+    xs = (np.arange(nx) + 0.5) * RES
+    ys = (np.arange(ny) + 0.5) * RES
+    X, Y = np.meshgrid(xs, ys)
+    discs = [[(0.3, 0.6, 0.28), (1.55, 0.35, 0.4), (2.0, 1.45, 0.3), (0.9, 1.2, 0.12)],
+             [(0.05, 0.2, 0.3), (1.1, 0.8, 0.35), (2.1, 0.6, 0.22), (1.3, 1.55, 0.2)]]
+    phi = np.stack([np.min([np.hypot(X - x, Y - y) - r for x, y, r in d], axis=0) for d in discs]).astype(np.float32)
+    smoothing = {} if counts is None else dict(zip(("pre_smooth", "post_smooth", "coarse_pre_smooth",
+                                                    "coarse_post_smooth"), counts))
+    for cycles in (1, 2, 3):
+        psf = ls.PoissonSafetyFunction(ls.MapConfig(size_cells=(nx, ny), resolution=RES), ls.Footprint.circle(0.0),
+                                       ls.PoissonConfig(num_theta=K, border=border, tolerance=1e-15, max_cycles=cycles,
+                                                        max_skipped_checks=0, **smoothing), device=device)
+        psf._use_fmg = False
+        d = psf.solve_clearance(phi, (0.0, 0.0)).diagnostics
+        assert d.cycles == cycles and not d.converged and not d.fallback
+        cfg = psf.config
+        assert (cfg.pre_smooth, cfg.post_smooth, cfg.coarse_pre_smooth, cfg.coarse_post_smooth) == (counts or (1, 2, 2, 2))
+        levels = psf._levels
+        assert [(lev.ny, lev.nx) for lev in levels] == [(48, 64), (24, 32), (12, 16), (6, 8)]
+        last = levels[-1]
+        coarsest = (psf._coarsest_sweeps, 2.0 / (1.0 + math.sin(math.pi / max(last.nx, last.ny))))
+        level_counts = [(cfg.pre_smooth, cfg.post_smooth)] + [(cfg.coarse_pre_smooth, cfg.coarse_post_smooth)] * 3
+        u = psf._u.numpy()[0]
+        rhs = levels[0].rhs.numpy()[0]
+        dirichlet = psf._dirichlet.numpy()[0]
+        for k in range(K):
+            finest, _ = reference_system(levels[0].phi.numpy()[0, k], 0.0, 0.0, dirichlet=bool(dirichlet[k]),
+                                         s_min=cfg.min_fraction)
+            mats = [finest] + [reference_level_matrix(lev.phi.numpy()[0, k], lev.arms.numpy()[0, k],
+                                                      bool(dirichlet[k]), cfg.min_fraction) for lev in levels[1:]]
+            h = np.zeros(nx * ny)
+            for _ in range(cycles):
+                h = reference_vcycle(mats, [(lev.ny, lev.nx) for lev in levels], h, rhs[k].ravel(), 0, level_counts,
+                                     coarsest, -1.0 if dirichlet[k] else 1.0)
+            np.testing.assert_allclose(u[k].ravel(), h, rtol=0, atol=1e-9 * np.abs(h).max())
+            assert np.abs(h).max() > 0
 
 
 @pytest.mark.parametrize("field", ["crossings", "sparse"])
