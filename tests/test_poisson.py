@@ -2218,7 +2218,6 @@ def test_vcycles_match_an_independent_numpy_multigrid(device, border, counts):
     coarsest level's SOR sweeps. After 1, 2 and 3 V-cycles h agrees to 1e-9 of its size, on two slices of a 64 x 48
     window with discs cut through by both borders (so that prolongation mirrors across them), on whatever device
     runs (CUDA: per-cell launches, packed tiles or the block V-cycle; CPU: the C++ rows a slice at a time)."""
-    import layered_safety.poisson as P
 
     ny, nx, K = 48, 64, 2
     xs = (np.arange(nx) + 0.5) * RES
