@@ -9,7 +9,7 @@ C++; its 120 x 120 x 18 points from the second run of that size alone, `..._s6_b
 session's A/B ("session start": the code at 5c3bc17, the first session's solver), the fifth session's bench
 (commit 5b15a76), the sixth's (commit 97a343a, 20 k points) and the seventh's; H200: the seventh session's
 load-first kernels and the eighth session's final code; H100 the tenth and twelfth sessions' benches and the fifteenth's at its start (968fcbb), H200 the fifteenth's
-final code (f9b3e28), H100 the eighteenth's and nineteenth's final code, the eighteenth's CPU benches at 120 x 120 x 18 (on a slower VM than the earlier sessions'); the seventh and
+final code (f9b3e28), H100 the eighteenth's, nineteenth's and twentieth's final code, the eighteenth's and twentieth's CPU benches at 120 x 120 x 18 (on slower VMs than the earlier sessions'); the seventh and
 twelfth sessions' CPU benches at 120 x 120 x 18 (the twelfth's on one thread and with ``cpu_threads=2``). See
 benchmarks/RESULTS.md.
 """
@@ -56,10 +56,13 @@ def records():
                         ("h200_2026-12-22_s15_bench_final.json", "fifteenth session (slice views)"),
                         ("h100_2026-12-22_s18_bench_final.json", "eighteenth session (held coarsest sweeps)"),
                         ("h100_2026-12-22_s19_bench_final.json", "nineteenth session (small coarse tiles)"),
+                        ("h100_2026-12-22_s20_bench_final.json", "twentieth session (V(1,2) on the finest level)"),
                         ("cpu_2026-12-14_s12_bench_120_t1.json", "twelfth session"),
                         ("cpu_2026-12-14_s12_bench_120_t2.json", "twelfth session, cpu_threads=2"),
                         ("cpu_2026-12-22_s15_bench_120_t1.json", "fifteenth session, a slower VM"),
                         ("cpu_2026-12-22_s15_bench_120_t2.json", "fifteenth session, a slower VM, cpu_threads=2"),
+                        ("cpu_2026-12-22_s20_bench_120_t1.json", "twentieth session"),
+                        ("cpu_2026-12-22_s20_bench_120_t2.json", "twentieth session, cpu_threads=2"),
                         ("cpu_2026-12-13_s7_bench_120_t2.json", "seventh session, cpu_threads=2"),
                         ("h100_2026-12-13_s5_bench.json", "fifth session")):
         recs += pipeline(name, "multigrid, " + label)

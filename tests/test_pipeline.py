@@ -221,6 +221,19 @@ def test_stage_profile_names_the_stage_of_every_kernel_of_a_frame():
         _stage_of(kf.query.key)
 
 
+def test_the_derivatives_floor_counts_the_bytes_the_frame_writes():
+    """``stage_bytes``' derivatives: dh/dt reads h, h_prev and dh/dt_prev and writes dh/dt (4 float64), the packed
+    derivatives read h and dh/dt (2 float64) and write one record a cell of the solver's own field array (8 float32:
+    32 B, which the floor had counted as 64)."""
+    from layered_safety.bench import stage_bytes
+
+    psf = PoissonSafetyFunction(MapConfig(size_cells=(16, 12)), Footprint.circle(0.0), PoissonConfig(num_theta=2),
+                                device=TEST_DEVICE)
+    record = wp.types.type_size_in_bytes(psf._field.dtype)
+    assert record == 32 and psf._field.shape[-3:] == (2, 12, 16)
+    assert stage_bytes(16, 12, 2, 100, 4, 2)["derivatives"] == (4 * 8 + 2 * 8 + record) * 16 * 12 * 2
+
+
 def test_the_solve_floor_counts_the_coarse_levels_own_sweeps():
     """``poisson_bytes``' passes at minimal traffic, counted by hand for 2 V-cycles of V(1,1) on a 10 x 8 x 3 grid:
     28 B a cell a sweep, 76 B a cell a V-cycle for its residual, restriction, prolongation and norm, a third of

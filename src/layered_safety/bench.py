@@ -602,8 +602,11 @@ def stage_bytes(nx: int, ny: int, num_theta: int, num_points: int, sweeps: int, 
                 coarse_sweeps: int | None = None) -> dict:
     """Bytes each stage must move at least (float32 maps and phi, float64 h; see :func:`poisson_bytes`):
     mapping (cloud + six map grids), lifting (read M_hat, write phi on every level, the coarse arms), forcing (read phi, write b),
-    solve (the passes of the solver at minimal traffic), derivatives (read h, h_prev, dh/dt_prev; write dh/dt
-    and the packed 8-double derivative record)."""
+    solve (the passes of the solver at minimal traffic), derivatives (dh/dt: read h, h_prev, dh/dt_prev, write
+    dh/dt; the packed derivatives: read h and dh/dt, write the record of ``kernels.field.vec8``, 8 float32; until
+    2026-12-22 this counted 8 float64, 32 B a cell too many)."""
+    from layered_safety.kernels import field as kfield
+
     c, ck = nx * ny, nx * ny * num_theta
     solve = (poisson_bytes(nx, ny, num_theta, sweeps, cycles, coarse_sweeps)["algorithm"]
              - poisson_bytes(nx, ny, num_theta, 0, 0)["once"])
@@ -616,7 +619,8 @@ def stage_bytes(nx: int, ny: int, num_theta: int, num_points: int, sweeps: int, 
     # level, as the walks then did.
     lifting = 4 * c + 4 * ck * 4 / 3 + 4 * ck * min(coarse, 1) + 16 * ck / 3
     return {"mapping": mapping_bytes(num_points, nx, ny), "lifting": int(lifting),
-            "forcing": 12 * ck, "solve": int(solve), "derivatives": (8 * 4 + 8 * 2 + 64) * ck}
+            "forcing": 12 * ck, "solve": int(solve),
+            "derivatives": (8 * 4 + 8 * 2 + wp.types.type_size_in_bytes(kfield.vec8)) * ck}
 
 
 _REPLAY_ZERO_FIRST_OUTPUT = ("compact_boundary",)
