@@ -2109,7 +2109,7 @@ def reference_vcycle(mats, shapes, h, b, level, counts, coarsest, ghost):
     (red, (iy + ix) even, first) with ``counts[level]`` = (pre, post) sweeps, the residual restricted by summing
     each coarse cell's four children, the coarse solution prolonged bilinearly (cell-centred 9/16, 3/16, 3/16,
     1/16, mirrored across the window border with sign ``ghost``), and on the coarsest level ``coarsest`` = (sweeps,
-    omega) SOR sweeps."""
+    omega) SOR sweeps (or ``coarsest(b)``, a callable: its solution, e.g. exact, ``benchmarks/mg_replica.py``)."""
     A = mats[level]
     ny, nx = shapes[level]
     diag = A.diagonal()
@@ -2125,7 +2125,7 @@ def reference_vcycle(mats, shapes, h, b, level, counts, coarsest, ghost):
         return h
 
     if level == len(mats) - 1:
-        return relax(h, *coarsest)
+        return coarsest(b) if callable(coarsest) else relax(h, *coarsest)
     pre, post = counts[level]
     h = relax(h, pre, 1.0)
     r = (b - A @ h).reshape(ny, nx)
