@@ -7,7 +7,8 @@ captures the next frame's warm start and right-hand side as its solve begins, re
 (``tests/test_poisson.py``: ``reference_system`` for the finest level from phi, ``reference_level_matrix`` for the
 coarse levels from the solver's stored arms) and runs the documented V-cycle on them (``reference_vcycle``, the
 reference of ``test_vcycles_match_an_independent_numpy_multigrid``). It prints
-- the replica's relative residual after each V-cycle from the warm start, beside the V-cycles the solver needed;
+- the replica's relative residual after each V-cycle from the warm start, beside the V-cycles the solver needed,
+  and the same with level 1 solved exactly (the fewest V-cycles any coarse solve could give);
 - what the warm start's residual is made of (its share on cut cells, on the largest 1000 rows, the error of h);
 - the rate a V-cycle from h = 0 settles at, for several smoothing counts on the finest level (V(1,1), V(1,2),
   V(2,2); V(2,2) below it), and with level 1 solved exactly (a two-grid method: the rate the coarse-grid correction
@@ -116,6 +117,11 @@ def main(argv=None) -> int:
         hist.append(np.linalg.norm(rep.residual(h, b)) / nb)
     print("the replica from the warm start, after each V-cycle:", " ".join(f"{x:.1e}" for x in hist))
     lus = [spla.splu(m[1].tocsc()) for m in rep.mats]
+    h, hist = h0.copy(), []
+    for _ in range(max(diag.cycles + 1, 2)):
+        h = rep.vcycle(h, b, fine, lus)
+        hist.append(np.linalg.norm(rep.residual(h, b)) / nb)
+    print("... with level 1 solved exactly (two-grid):", " ".join(f"{x:.1e}" for x in hist))
     for label, counts, two_grid in (("V(1,1)", (1, 1), None), ("V(1,2)", (1, 2), None), ("V(2,2)", (2, 2), None),
                                     ("two-grid V(1,1)", (1, 1), lus), ("two-grid V(1,2)", (1, 2), lus)):
         h, prev, rates = np.zeros_like(b), 1.0, []
