@@ -51,9 +51,11 @@ Variants of the committed code, switched at run time through module knobs (no fi
              alone; cs2c8, cs2tc8: with at least 8 coarsest sweeps. Since 2026-12-22 the default is cs2t (2 + 2
              below the finest level on both devices, those tiles from 50^2 cells: cs2, cs2t and t1 are then the
              default); v11: CUDA's former default (V(1,1)
-             everywhere, the coarse levels by per-cell launches), cs2p: 2 + 2 by per-cell launches
-  s22, s3    2 + 2 / 3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 1 + 1 on the finest
-             level, on CUDA since 2026-12-13 22:40 UTC, 2 + 2 before)
+             everywhere, the coarse levels by per-cell launches, the finest level's tiles from 128^2 cells), cs2p:
+             2 + 2 by per-cell launches
+  s22, s3    2 + 2 / 3 + 3 smoothing sweeps (PoissonConfig.pre_smooth/post_smooth; default 1 + 2 on the finest
+             level up to 2^23 finest cells and 1 + 1 beyond since 2026-12-22, 1 + 1 on CUDA from 2026-12-13
+             22:40 UTC, 2 + 2 before)
   unpacked, packed  the per-cell levels' rows rebuilt in every pass / packed once a frame on both devices
              (default: packed on CUDA only, poisson._PACKED_ROWS)
   split2, nosplit  coarse arms by a thread an arm from cells of 2 finest cells a side / never (default 4)
@@ -87,12 +89,14 @@ Variants of the committed code, switched at run time through module knobs (no fi
              (poisson._CUDA_CELLS_PER_THREAD; default 4 since 2026-12-14 02:30 UTC, 1 before)
   ptile8, ptile16, ptile32  the per-cell levels' smoothing steps by packed tiles of 8 / 16 / 32 cells a side, the
              restriction and prolongation fused in (poisson._PACKED_TILES; default 32 from 128^2 cells a slice since
-             2026-12-14 02:50 UTC), ptile0: none (the per-cell launches); ptile16t128, ptile32t512: with 128 / 512
+             2026-12-14 02:50 UTC, from 100^2 since 2026-12-22, smaller on the finest level where 32 gives under 3
+             blocks an SM, poisson._PACKED_TILE_FINEST_BLOCKS), ptile0: none (the per-cell launches); ptile16t128, ptile32t512: with 128 / 512
              threads a block (default 256); ptile32m16k, ptile32m64k: only on finest levels of at least 128^2 /
              256^2 cells a slice (poisson._PACKED_TILE_MIN_CELLS; the coarse levels keep their own threshold,
              50^2 since 2026-12-22)
-  ptile120   packed tiles from 100^2 cells a slice on the finest level (120^2's too); ptile120m50: from 50^2
-             (the coarse levels from 50^2 by default since 2026-12-22)
+  ptile120   packed tiles from 100^2 cells a slice on the finest level (120^2's too; the default since
+             2026-12-22, so now the same as default); ptile120m50: from 50^2 (the coarse levels from 50^2 by default
+             since 2026-12-22)
   cpusteps   (the CPU) a V-cycle as two launches a level (a step and its restriction, the prolongation and a step,
              a thread a slice each) instead of one launch a thread a slice through every level
              (poisson._CPU_SLICE_VCYCLE); cpusplit: three launches a level (sweeps, restriction, prolongation;
@@ -177,7 +181,8 @@ VARIANTS = {"default": {},
             "cs2tc8": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2},
                        "_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50, "_COARSEST_SWEEPS_MIN": 8},
             "t1": {"_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50},
-            "v11": {"config": {"coarse_pre_smooth": 1, "coarse_post_smooth": 1}, "_PACKED_TILE_MIN_COARSE_CELLS": None},
+            "v11": {"config": {"pre_smooth": 1, "post_smooth": 1, "coarse_pre_smooth": 1, "coarse_post_smooth": 1},
+                    "_PACKED_TILE_MIN_COARSE_CELLS": None, "_PACKED_TILE_MIN_CELLS": 128 * 128},
             "cs2p": {"config": {"coarse_pre_smooth": 2, "coarse_post_smooth": 2}, "_PACKED_TILE_MIN_COARSE_CELLS": None},
             "cs12t": {"config": {"coarse_pre_smooth": 1, "coarse_post_smooth": 2},
                       "_PACKED_TILE_MIN_COARSE_CELLS": 50 * 50},

@@ -16,7 +16,9 @@ are nearly singular (the same ``--coarsest`` choice; "fixed4" also drops the Neu
 only that, "all" runs the three), and the structured maps of ``tests/test_poisson.py`` (a corridor, a room, a
 maze, clutter, half a window, a pocket; Go2 and a point robot; cold) at 100 x 100 and 120 x 120. ``--coarse-smooth``
 runs each scene with the device's smoothing below the finest level and / or given counts (``1+2``: one pre- and
-two post-smoothing sweeps; ``PoissonConfig.coarse_pre_smooth`` / ``coarse_post_smooth``). Counts are the diagnostics' ``cycles`` (a cold solve's full-multigrid start
+two post-smoothing sweeps; ``PoissonConfig.coarse_pre_smooth`` / ``coarse_post_smooth``), ``--smooth`` likewise on
+the finest level (``PoissonConfig.pre_smooth`` / ``post_smooth``; the levels below keep the default 2 + 2 unless
+``--coarse-smooth`` gives theirs). Counts are the diagnostics' ``cycles`` (a cold solve's full-multigrid start
 counts as one). Launches per cycle on CUDA are printed from the level sizes (tile smoother above the block level,
 one block V-cycle below).
 """

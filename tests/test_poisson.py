@@ -1081,6 +1081,10 @@ def test_small_packed_tiles_where_large_ones_leave_sms_idle(device, monkeypatch)
     monkeypatch.setattr(P, "_PACKED_TILE_SMALL", {"cuda": 15, "cpu": 15})  # odd: no tile aligns with coarse cells
     with pytest.raises(ValueError, match="even"):
         ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.0), ls.PoissonConfig(num_theta=2), device=device)
+    monkeypatch.setattr(P, "_PACKED_TILE_SMALL", {"cuda": 16, "cpu": 16})
+    monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": 31, "cpu": 31})  # the tiles' own side too
+    with pytest.raises(ValueError, match="_PACKED_TILES.*even"):
+        ls.PoissonSafetyFunction(mc, ls.Footprint.circle(0.0), ls.PoissonConfig(num_theta=2), device=device)
 
 
 def test_finest_packed_tiles_shrink_to_give_every_sm_blocks(monkeypatch):
@@ -1102,6 +1106,8 @@ def test_finest_packed_tiles_shrink_to_give_every_sm_blocks(monkeypatch):
     assert P.tile_side(0, 256, 256, 32, 32, 16, sms=132) == 32  # 2048 blocks
     assert P.tile_side(0, 120, 120, 18, 32, None, sms=132) == 24  # (the small tiles' knob is the coarse levels')
     assert P.tile_side(0, 120, 120, 18, 0, 16, sms=132) == 0  # no tiles
+    assert P.tile_side(0, 132, 132, 1, 30, 16, sms=10) == 30  # 22 would give the blocks, but is below 3/4 of 30
+    assert P.tile_side(0, 132, 132, 1, 30, 16, sms=8) == 30  # (25 blocks of 30 >= 24)
     monkeypatch.setattr(P, "_PACKED_TILE_FINEST_BLOCKS", 0.0)
     assert P.tile_side(0, 120, 120, 18, 32, 16, sms=132) == 32
 
@@ -2208,8 +2214,9 @@ def sparse_field(ny, nx, clamp, seed):
     return np.clip(0.3 * d, -clamp, clamp).astype(np.float32)
 
 
+@pytest.mark.parametrize("tiles", [False, True])
 @pytest.mark.parametrize("border,counts", [("dirichlet", None), ("neumann", None), ("dirichlet", (2, 1, 1, 3))])
-def test_vcycles_match_an_independent_numpy_multigrid(device, border, counts):
+def test_vcycles_match_an_independent_numpy_multigrid(device, monkeypatch, border, counts, tiles):
     """The solver's V-cycles (from h = 0, no full-multigrid start) are those of a plain NumPy multigrid written from
     the documentation (``reference_vcycle``) on the same right-hand side: the finest level's rows from phi
     (``reference_system``), the coarse levels' from the solver's stored arms and coarse phi (``reference_level_matrix``;
@@ -2217,7 +2224,17 @@ def test_vcycles_match_an_independent_numpy_multigrid(device, border, counts):
     defaults: V(1,2) on the finest level, V(2,2) below; and given ones), restriction, bilinear prolongation and the
     coarsest level's SOR sweeps. After 1, 2 and 3 V-cycles h agrees to 1e-9 of its size, on two slices of a 64 x 48
     window with discs cut through by both borders (so that prolongation mirrors across them), on whatever device
-    runs (CUDA: per-cell launches, packed tiles or the block V-cycle; CPU: the C++ rows a slice at a time)."""
+    runs: by default CUDA's per-cell launches on the finest level (below 100^2 cells) and its block V-cycle from
+    level 1, the CPU's C++ rows a slice at a time; with ``tiles`` CUDA's wiring on both devices with every level
+    above a block V-cycle of the coarsest one by packed tiles of 8."""
+    import layered_safety.poisson as P
+
+    if tiles:
+        monkeypatch.setattr(P, "_CPU_ROW_KERNELS", False)  # the CPU runs CUDA's per-cell and tile kernels
+        monkeypatch.setattr(P, "_BLOCK_CELLS", {"cuda": 64, "cpu": 64})
+        monkeypatch.setattr(P, "_PACKED_TILES", {"cuda": 8, "cpu": 8})
+        monkeypatch.setattr(P, "_PACKED_TILE_MIN_CELLS", 0)
+        monkeypatch.setattr(P, "_PACKED_TILE_MIN_COARSE_CELLS", 0)
 
     ny, nx, K = 48, 64, 2
     xs = (np.arange(nx) + 0.5) * RES
@@ -2239,6 +2256,8 @@ def test_vcycles_match_an_independent_numpy_multigrid(device, border, counts):
         assert (cfg.pre_smooth, cfg.post_smooth, cfg.coarse_pre_smooth, cfg.coarse_post_smooth) == (counts or (1, 2, 2, 2))
         levels = psf._levels
         assert [(lev.ny, lev.nx) for lev in levels] == [(48, 64), (24, 32), (12, 16), (6, 8)]
+        if tiles:
+            assert psf._tiled_levels == {0, 1, 2} and psf._block_level == 3
         last = levels[-1]
         coarsest = (psf._coarsest_sweeps, 2.0 / (1.0 + math.sin(math.pi / max(last.nx, last.ny))))
         level_counts = [(cfg.pre_smooth, cfg.post_smooth)] + [(cfg.coarse_pre_smooth, cfg.coarse_post_smooth)] * 3

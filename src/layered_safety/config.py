@@ -589,7 +589,10 @@ class PoissonConfig:
     0.814 ms warm and 0.823 against 0.865 ms cold at 120 x 120 x 18, 2.484 against 2.605 ms warm and 3.059 against
     3.072 ms cold at 256 x 256 x 32), but 14.03 against 12.89 ms at 512 x 512 x 64 (20 frames; 7 V-cycles either
     way, hence the cells' limit); V(2,2): 0.810, 2.661 / 2.894 (6 V-cycles), 14.27 ms. On the CPU (one thread,
-    frames interleaved, 120 x 120 x 18): 58.0 / 61.4 against 60.0 / 62.7 ms."""
+    frames interleaved, 120 x 120 x 18): 58.0 / 61.4 against 60.0 / 62.7 ms. The cells counted are the batch's
+    (``nworld`` worlds): 256 x 256 x 32 with 5 worlds or more takes V(1,1). For the former V(1,1) on the finest level
+    with the default 2 + 2 below, give ``post_smooth=1, coarse_post_smooth=2`` (a count given for the finest level
+    serves the levels below it too, see ``coarse_pre_smooth``)."""
     coarse_pre_smooth: int | None = None
     """Multigrid pre-smoothing sweeps on every level below the finest (the coarsest level gets its own SOR sweeps).
     None: the finest level's ``pre_smooth`` where it is given, else 2 (``smoothing_for``; on both devices since

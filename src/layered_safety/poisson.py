@@ -539,7 +539,7 @@ def tile_side(li: int, nx: int, ny: int, slices: int, side: int, small: int, sms
         least = _PACKED_TILE_FINEST_BLOCKS * sms
         if blocks(side) >= least:
             return side
-        return next((s for s in range(side, (3 * side) // 4 - 1, -2)
+        return next((s for s in range(side, -(-3 * side // 4) - 1, -2)  # (down to ceil(3/4 side))
                      if nx % s == 0 and ny % s == 0 and blocks(s) >= least), side)
     if not small or blocks(side) >= _PACKED_TILE_SMALL_BLOCKS * sms:
         return side
@@ -584,8 +584,8 @@ class PoissonSafetyFunction:
         if int(nworld) != nworld or nworld < 1:
             raise InputShapeError(f"nworld must be a positive integer, got {nworld!r}")
         self.device = resolve_device(device)
-        # The smoothing sweeps a config leaves to the device (None) are fixed here: config is what this solver runs.
         self.nworld = int(nworld)
+        # The smoothing sweeps a config leaves to the device (None) are fixed here: config is what this solver runs.
         cells = self.nworld * self.config.num_theta * self.map_config.nx * self.map_config.ny
         self.config = self.config.smoothing_for(self.device.is_cuda, cells)
         self.use_graph = self.device.is_cuda if use_graph is None else bool(use_graph and self.device.is_cuda)
@@ -743,6 +743,8 @@ class PoissonSafetyFunction:
         self._packed_tile_small = (_PACKED_TILE_SMALL[kind] or 0) if self._packed_tile else 0
         if self._packed_tile_small % 2:
             raise ValueError(f"poisson._PACKED_TILE_SMALL: the tile side must be even, got {self._packed_tile_small}")
+        if self._packed_tile % 2:  # (a tile's red-black colours and its 2 x 2 restriction need whole coarse cells)
+            raise ValueError(f"poisson._PACKED_TILES: the tile side must be even, got {self._packed_tile}")
         self._packed_tile_scratch = None
         self._tiled_levels = set()
         self._tile_sides = {}  # level -> side of its packed tiles (the levels of _tiled_levels)
