@@ -42,21 +42,32 @@ def reference_system(phi, f_free, f_obs, dirichlet=True, s_min=1e-3):
                     arms[name] = (0.5, True, None)
                 else:
                     arms[name] = (1.0, False, None)
-            if p == 0 or min(a[0] for a in arms.values()) < s_min:
+            row = reference_row(p, [arms[a] for a in "lrdu"], s_min)
+            if row is None:
                 rows.append(i), cols.append(i), vals.append(1.0)
                 continue
-            diag = 0.0
-            for a, o in (("l", "r"), ("r", "l"), ("d", "u"), ("u", "d")):
-                s, active, j = arms[a]
-                if not active:
-                    continue
-                wgt = 2.0 / (s * (s + arms[o][0]))
-                diag -= wgt
-                if j is not None:
-                    rows.append(i), cols.append(j), vals.append(wgt)
+            diag, links = row
+            for j, wgt in links:
+                rows.append(i), cols.append(j), vals.append(wgt)
             rows.append(i), cols.append(i), vals.append(diag)
             b[i] = RES ** 2 * (f_free if p > 0 else f_obs)
     return sp.csr_matrix((vals, (rows, cols)), shape=(nx * ny, nx * ny)), b
+
+
+def reference_row(p, arms, s_min):
+    """The scaled Shortley-Weller row of a cell with clearance ``p`` from its four arms (length s, active, the linked
+    neighbour's index or None; -x, +x, -y, +y): None where the cell is pinned (p = 0 or an arm shorter than
+    ``s_min``), else (the diagonal -W, [(neighbour, weight 2 / (s (s + s_opposite))) of the linked arms])."""
+    if p == 0 or min(a[0] for a in arms) < s_min:
+        return None
+    diag, links = 0.0, []
+    for a, (length, active, j) in enumerate(arms):
+        if active:
+            wgt = 2.0 / (length * (length + arms[a ^ 1][0]))
+            diag -= wgt
+            if j is not None:
+                links.append((j, wgt))
+    return diag, links
 
 
 def reference_flux_forcing(phi, dirichlet=True, dh0=1.0):
@@ -2076,9 +2087,9 @@ def reference_coarse_arms(phi0, block, dirichlet=True):
 
 def reference_level_matrix(phic, arms, dirichlet=True, s_min=1e-3):
     """The rows of a coarse level from its phi (the sign; 0: pinned) and stored arm codes [cy, cx, 4] (-x, +x, -y,
-    +y: 2 a plain link to the neighbour, a length in [0, 1] a cut, negative the window border), built cell by cell as
-    ``reference_system`` builds the finest level's (see ``kernels.poisson.ARM_LINK``): a sparse matrix in coarse
-    cells (a row sum_a w_a (v_a - h) = b; pinned rows h = 0)."""
+    +y: 2 a plain link to the neighbour, a length in [0, 1] a cut, negative the window border), each row by
+    ``reference_row`` as ``reference_system`` builds the finest level's (see ``kernels.poisson.ARM_LINK``): a sparse
+    matrix in coarse cells (a row sum_a w_a (v_a - h) = b; pinned rows h = 0)."""
     ny, nx = phic.shape
     idx = np.arange(nx * ny).reshape(ny, nx)
     rows, cols, vals = [], [], []
@@ -2094,17 +2105,13 @@ def reference_level_matrix(phic, arms, dirichlet=True, s_min=1e-3):
                     arm.append((code, True, None))
                 else:
                     arm.append((0.5, True, None) if dirichlet else (1.0, False, None))
-            if phic[iy, ix] == 0 or min(x[0] for x in arm) < s_min or not any(x[1] for x in arm):
+            row = reference_row(phic[iy, ix], arm, s_min)
+            if row is None or not any(x[1] for x in arm):  # (no active arm: no equation either)
                 rows.append(i), cols.append(i), vals.append(1.0)
                 continue
-            diag = 0.0
-            for a in range(4):
-                length, active, j = arm[a]
-                if active:
-                    wgt = 2.0 / (length * (length + arm[a ^ 1][0]))
-                    diag -= wgt
-                    if j is not None:
-                        rows.append(i), cols.append(j), vals.append(wgt)
+            diag, links = row
+            for j, wgt in links:
+                rows.append(i), cols.append(j), vals.append(wgt)
             rows.append(i), cols.append(i), vals.append(diag)
     return sp.csr_matrix((vals, (rows, cols)), shape=(nx * ny, nx * ny))
 
